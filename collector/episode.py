@@ -1,0 +1,658 @@
+"""The episode format: one MCAP file per episode, in Foxglove's protobuf schemas.
+
+Streams (topic "/<name>"):
+  image  foxglove.CompressedImage (jpeg)      rgb, tactile, any other camera
+  depth  foxglove.RawImage 16UC1, millimetres depth
+  audio  foxglove.RawAudio pcm-s16 chunks     audio
+  pose   foxglove.PoseInFrame                 pose (x, y, z in metres; phi as a rotation about z)
+  json   JSON with a named JSON schema        action, truth, stage
+  log    foxglove.Log                         log (sensor stalls, errors)
+Every message's log_time is its capture time on the recorder's one monotonic clock (collector.clock); the sensor's own
+stamp is publish_time and the message's `timestamp`. Metadata record "msbot.episode" describes the episode (task,
+parameters, operator, robot, sensors, software version, the task spec's text); "msbot.recording" is written when the
+recording ends (status, steps, dropped frames, stalled sensors). The writer writes "<name>.mcap.partial" and renames
+it when the file is complete, so a finished name always means a complete, indexed file.
+"""
+from __future__ import annotations
+
+import bisect
+import io
+import json
+import math
+import os
+import struct
+import threading
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import mcap.writer
+import numpy as np
+import zstandard
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.RawAudio_pb2 import RawAudio
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from . import __version__
+from .errors import EpisodeError
+
+
+
+class _Zstd1:
+    """The mcap writer compresses chunks with zstandard.compress at level 3, which on depth costs three times what
+    level 1 does for a ratio within a few percent; recording must keep up with the sensors, so use level 1."""
+    @staticmethod
+    def compress(data: bytes) -> bytes:
+        c = getattr(_LOCAL, "zstd_c", None)
+        if c is None:
+            c = _LOCAL.zstd_c = zstandard.ZstdCompressor(level=1)
+        return c.compress(data)
+
+
+mcap.writer.zstandard = _Zstd1
+_LOCAL = threading.local()   # zstandard (de)compressor objects are not thread-safe: one per thread
+
+
+def _decompress(data: bytes, size: int) -> bytes:
+    d = getattr(_LOCAL, "zstd", None)
+    if d is None:
+        d = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return d.decompress(data, max_output_size=size)
+
+FORMAT_VERSION = "1"
+MAGIC = b"\x89MCAP0\r\n"
+PARTIAL = ".partial"
+FLUSH_EVERY_NS = 500_000_000  # end a chunk at least twice a second: a crash loses at most ~0.5 s
+
+PROTO = {"image": CompressedImage, "depth": RawImage, "audio": RawAudio, "pose": PoseInFrame, "log": Log}
+KIND_OF_SCHEMA = {cls.DESCRIPTOR.full_name: kind for kind, cls in PROTO.items()}
+# Named JSON schemas so that Foxglove shows the JSON channels' fields.
+JSON_SCHEMAS = {
+    "action": ("msbot.Action", {"type": "object", "properties": {
+        "step": {"type": "integer"}, "action": {"type": "integer"}, "name": {"type": "string"},
+        "key": {"type": ["string", "null"]}, "move": {"type": "array", "items": {"type": "number"}}}}),
+    "truth": ("msbot.Truth", {"type": "object", "properties": {
+        "step": {"type": "integer"}, "stage": {"type": "integer"}, "events": {"type": "array"},
+        "state": {"type": "object"}}}),
+    "stage": ("msbot.Stage", {"type": "object", "properties": {
+        "step": {"type": "integer"}, "stage": {"type": "integer"}, "name": {"type": "string"},
+        "source": {"type": "string"}, "revision": {"type": ["integer", "null"]}}}),
+}
+DEFAULT_KINDS = {"rgb": "image", "tactile": "image", "depth": "depth", "audio": "audio", "pose": "pose",
+                 "action": "json", "truth": "json", "stage": "json", "log": "log"}
+
+
+def _stamp(msg, ns: int):
+    msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(ns), 1_000_000_000)
+
+
+# ---------------------------------------------------------------- encoding (runs in sensor threads: cv2 and zstd
+# release the GIL, so encoding in parallel with the writer is real parallelism)
+
+def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return encode_jpeg(buf.tobytes(), stamp_ns, frame_id)
+
+
+def encode_jpeg(jpeg: bytes, stamp_ns: int, frame_id: str = "camera") -> bytes:
+    msg = CompressedImage(frame_id=frame_id, data=jpeg, format="jpeg")
+    _stamp(msg, stamp_ns)
+    return msg.SerializeToString()
+
+
+def encode_depth(depth_mm: np.ndarray, stamp_ns: int, frame_id: str = "camera") -> bytes:
+    depth_mm = np.ascontiguousarray(depth_mm, dtype="<u2")   # millimetres, never wrapped into uint8
+    h, w = depth_mm.shape
+    msg = RawImage(frame_id=frame_id, width=w, height=h, encoding="16UC1", step=2 * w, data=depth_mm.tobytes())
+    _stamp(msg, stamp_ns)
+    return msg.SerializeToString()
+
+
+def encode_audio(pcm: np.ndarray, stamp_ns: int, sample_rate: int) -> bytes:
+    msg = RawAudio(data=np.ascontiguousarray(pcm, dtype="<i2").tobytes(), format="pcm-s16",
+                   sample_rate=int(sample_rate), number_of_channels=1)
+    _stamp(msg, stamp_ns)
+    return msg.SerializeToString()
+
+
+def encode_pose(xyzphi, stamp_ns: int, frame_id: str = "world") -> bytes:
+    x, y, z, phi = (float(v) for v in xyzphi)
+    msg = PoseInFrame(frame_id=frame_id)
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = x, y, z
+    msg.pose.orientation.z, msg.pose.orientation.w = math.sin(phi / 2), math.cos(phi / 2)
+    _stamp(msg, stamp_ns)
+    return msg.SerializeToString()
+
+
+def encode_log(text: str, stamp_ns: int, level: int = 3, name: str = "msbot") -> bytes:
+    msg = Log(level=level, message=text, name=name)
+    _stamp(msg, stamp_ns)
+    return msg.SerializeToString()
+
+
+def encode_json(obj: dict) -> bytes:
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+# ---------------------------------------------------------------- writing
+
+class EpisodeWriter:
+    """Writes one episode. Not thread-safe: the recorder gives it to one writer thread.
+
+    The file is "<path>.partial" until close() renames it; chunks are zstd-compressed and ended at least every
+    FLUSH_EVERY_NS of log time, so a killed writer leaves a file that `msbot recover` restores up to that point.
+    """
+
+    def __init__(self, path: str | Path, meta: dict, chunk_size: int = 1 << 20):
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + PARTIAL)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.partial, "wb")
+        self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._mcap.start(profile="", library=f"msbot {__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._seq: dict[str, int] = {}
+        self._last_flush_ns: int | None = None
+        self.counts: dict[str, int] = {}
+        self.bytes_written = 0
+        self.start_ns: int | None = None
+        self.end_ns: int | None = None
+        self._mcap.add_metadata("msbot.episode", _strings({"format_version": FORMAT_VERSION,
+                                                            "software_version": __version__, **meta}))
+        self._mcap.flush()
+
+    def channel(self, stream: str, kind: str | None = None) -> int:
+        kind = kind or DEFAULT_KINDS.get(stream)
+        if kind is None:
+            raise ValueError(f"stream {stream!r} needs an explicit kind")
+        if stream in self._channels:
+            return self._channels[stream][0]
+        if kind == "json":
+            schema_name, schema = JSON_SCHEMAS.get(stream, (f"msbot.{stream}", {"type": "object"}))
+            sid = self._schema(schema_name, "jsonschema", json.dumps(schema).encode())
+            encoding = "json"
+        else:
+            cls = PROTO[kind]
+            sid = self._schema(cls.DESCRIPTOR.full_name, "protobuf",
+                               build_file_descriptor_set(cls).SerializeToString())
+            encoding = "protobuf"
+        cid = self._mcap.register_channel(topic=f"/{stream}", message_encoding=encoding, schema_id=sid,
+                                          metadata={"msbot.kind": kind})
+        self._channels[stream] = (cid, kind)
+        return cid
+
+    def _schema(self, name: str, encoding: str, data: bytes) -> int:
+        if name not in self._schemas:
+            self._schemas[name] = self._mcap.register_schema(name=name, encoding=encoding, data=data)
+        return self._schemas[name]
+
+    def write(self, stream: str, log_ns: int, payload: bytes, stamp_ns: int | None = None, kind: str | None = None):
+        """Append one encoded message (see the encode_* functions)."""
+        cid = self.channel(stream, kind)
+        seq = self._seq.get(stream, 0)
+        self._seq[stream] = seq + 1
+        self._mcap.add_message(channel_id=cid, log_time=int(log_ns), data=payload,
+                               publish_time=int(log_ns if stamp_ns is None else stamp_ns), sequence=seq)
+        self.counts[stream] = seq + 1
+        self.bytes_written += len(payload)
+        self.start_ns = log_ns if self.start_ns is None else min(self.start_ns, log_ns)
+        self.end_ns = log_ns if self.end_ns is None else max(self.end_ns, log_ns)
+        if self._last_flush_ns is None:
+            self._last_flush_ns = log_ns
+        elif log_ns - self._last_flush_ns >= FLUSH_EVERY_NS:
+            self.flush()
+            self._last_flush_ns = log_ns
+
+    def write_json(self, stream: str, log_ns: int, obj: dict, stamp_ns: int | None = None):
+        self.write(stream, log_ns, encode_json(obj), stamp_ns, "json")
+
+    def flush(self):
+        self._mcap.flush()
+
+    def close(self, recording: dict | None = None) -> Path:
+        """Finish the file (summary and indexes), make it durable, then give it its final name."""
+        self._mcap.add_metadata("msbot.recording", _strings({"status": "complete", **(recording or {})}))
+        self._mcap.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        os.replace(self.partial, self.path)
+        _fsync_dir(self.path.parent)
+        return self.path
+
+    def discard(self):
+        """Drop the episode (re-record)."""
+        try:
+            self._file.close()
+        finally:
+            self.partial.unlink(missing_ok=True)
+
+
+def _strings(d: dict) -> dict[str, str]:
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in d.items()}
+
+
+def _fsync_dir(path: Path):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# ---------------------------------------------------------------- reading
+
+@dataclass
+class Sample:
+    """One message of a stream. `value` decodes lazily: a window read never decodes JPEG it does not show."""
+    stream: str
+    kind: str
+    t_ns: int        # capture time on the recorder's clock (log_time)
+    stamp_ns: int    # the sensor's own stamp (publish_time)
+    data: bytes = field(repr=False)
+
+    @cached_property
+    def message(self):
+        if self.kind == "json":
+            return json.loads(self.data)
+        msg = PROTO[self.kind]()
+        msg.ParseFromString(self.data)
+        return msg
+
+    @cached_property
+    def value(self):
+        m = self.message
+        if self.kind == "image":
+            img = cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR)
+            if img is None:
+                raise EpisodeError(f"/{self.stream}: undecodable {m.format} image at {self.t_ns}")
+            return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        if self.kind == "depth":
+            return np.frombuffer(m.data, "<u2").reshape(m.height, m.width)
+        if self.kind == "audio":
+            return np.frombuffer(m.data, "<i2")
+        if self.kind == "pose":
+            p, q = m.pose.position, m.pose.orientation
+            return np.array([p.x, p.y, p.z, 2 * math.atan2(q.z, q.w)])
+        if self.kind == "log":
+            return m.message
+        return m
+
+
+@dataclass
+class StreamInfo:
+    name: str
+    kind: str
+    schema: str
+    count: int
+    first_ns: int
+    last_ns: int
+
+    @property
+    def rate_hz(self) -> float:
+        span = (self.last_ns - self.first_ns) / 1e9
+        return (self.count - 1) / span if self.count > 1 and span > 0 else 0.0
+
+
+@dataclass
+class Step:
+    """One control step: the action and, per stream, the samples in the window before it."""
+    index: int
+    t_ns: int
+    action: dict
+    window: dict[str, list[Sample]]
+
+
+class Episode:
+    """A finished episode, read through the MCAP summary and indexes (never by scanning the file)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self._file = open(self.path, "rb")
+        except OSError as e:
+            raise EpisodeError(f"{self.path}: cannot open ({e.strerror})") from None
+        try:
+            head = self._file.read(len(MAGIC))
+            if not head:
+                raise EpisodeError(f"{self.path}: empty file, not an episode")
+            if head != MAGIC:
+                raise EpisodeError(f"{self.path}: not an MCAP file")
+            self._file.seek(0)
+            self._reader = make_reader(self._file)
+            summary = self._reader.get_summary()
+        except EpisodeError:
+            self._file.close()
+            raise
+        except (McapError, struct.error, ValueError, EOFError, OSError) as e:
+            self._file.close()
+            raise EpisodeError(f"{self.path}: no readable index ({type(e).__name__}); "
+                               f"if its writer died, run: msbot recover {self.path}") from None
+        if summary is None or summary.statistics is None:
+            self._file.close()
+            raise EpisodeError(f"{self.path}: no summary section (its writer did not finish); "
+                               f"run: msbot recover {self.path}")
+        self._summary = summary
+        self._topic_of = {cid: ch.topic for cid, ch in summary.channels.items()}
+        self._kind = {}
+        for cid, ch in summary.channels.items():
+            schema = summary.schemas.get(ch.schema_id)
+            kind = ch.metadata.get("msbot.kind") or (
+                "json" if ch.message_encoding == "json" else KIND_OF_SCHEMA.get(schema.name if schema else "", "raw"))
+            self._kind[ch.topic.lstrip("/")] = kind
+
+    def close(self):
+        self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- description
+    @cached_property
+    def metadata(self) -> dict[str, dict[str, str]]:
+        try:
+            return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+        except (McapError, struct.error, ValueError) as e:
+            raise EpisodeError(f"{self.path}: unreadable metadata ({e})") from None
+
+    @cached_property
+    def meta(self) -> dict:
+        """The "msbot.episode" record with JSON values decoded."""
+        raw = self.metadata.get("msbot.episode")
+        if raw is None:
+            raise EpisodeError(f"{self.path}: not an msbot episode (no msbot.episode metadata)")
+        return {k: _maybe_json(v) for k, v in raw.items()}
+
+    @cached_property
+    def recording(self) -> dict:
+        return {k: _maybe_json(v) for k, v in self.metadata.get("msbot.recording", {}).items()}
+
+    @cached_property
+    def spec(self):
+        """The task spec the episode was recorded with (its text is stored in the file)."""
+        from .spec import parse_task
+        text = self.meta.get("spec")
+        if not text:
+            raise EpisodeError(f"{self.path}: episode metadata has no task spec")
+        return parse_task(text, f"{self.path}#spec")
+
+    @property
+    def start_ns(self) -> int:
+        return self._summary.statistics.message_start_time
+
+    @property
+    def end_ns(self) -> int:
+        return self._summary.statistics.message_end_time
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_ns - self.start_ns) / 1e9
+
+    @cached_property
+    def _times(self) -> dict[str, np.ndarray]:
+        """Every message's log time per stream, from the uncompressed message indexes (chunks stay untouched)."""
+        per: dict[int, list[np.ndarray]] = {cid: [] for cid in self._topic_of}
+        for ci in self._summary.chunk_indexes:
+            if not ci.message_index_length:
+                continue
+            self._file.seek(ci.chunk_start_offset + ci.chunk_length)
+            buf = self._file.read(ci.message_index_length)
+            pos = 0
+            while pos < len(buf):
+                length = int.from_bytes(buf[pos + 1:pos + 9], "little")
+                cid = int.from_bytes(buf[pos + 9:pos + 11], "little")
+                n = int.from_bytes(buf[pos + 11:pos + 15], "little") // 16
+                entries = np.frombuffer(buf, "<u8", count=2 * n, offset=pos + 15)
+                per.setdefault(cid, []).append(entries[0::2])
+                pos += 9 + length
+        return {self._topic_of[cid].lstrip("/"): np.sort(np.concatenate(v)) if v else np.zeros(0, np.uint64)
+                for cid, v in per.items()}
+
+    def times(self, stream: str) -> np.ndarray:
+        self._check(stream)
+        return self._times[stream]
+
+    @cached_property
+    def streams(self) -> dict[str, StreamInfo]:
+        out = {}
+        for cid, topic in sorted(self._topic_of.items()):
+            name = topic.lstrip("/")
+            t = self._times[name]
+            schema = self._summary.schemas.get(self._summary.channels[cid].schema_id)
+            out[name] = StreamInfo(name, self._kind[name], schema.name if schema else "", len(t),
+                                   int(t[0]) if len(t) else 0, int(t[-1]) if len(t) else 0)
+        return out
+
+    def kind(self, stream: str) -> str:
+        self._check(stream)
+        return self._kind[stream]
+
+    def _check(self, stream: str):
+        if stream not in self._kind:
+            raise EpisodeError(f"{self.path}: no stream {stream!r} (has {', '.join(sorted(self._kind))})")
+
+    # -- messages
+    def read(self, stream: str, start_ns: int | None = None, end_ns: int | None = None) -> list[Sample]:
+        """The stream's samples with start_ns <= t < end_ns, read through the chunk index."""
+        return self.read_many([stream], start_ns, end_ns)[stream]
+
+    def read_many(self, streams, start_ns: int | None = None, end_ns: int | None = None) -> dict[str, list[Sample]]:
+        for s in streams:
+            self._check(s)
+        start = 0 if start_ns is None else start_ns
+        end = (1 << 64) if end_ns is None else end_ns
+        wanted = {cid: t[1:] for cid, t in self._topic_of.items() if t[1:] in streams}
+        out = {s: [] for s in streams}
+        try:
+            chunks = [ci for ci in self._summary.chunk_indexes
+                      if ci.message_end_time >= start and ci.message_start_time < end
+                      and (not ci.message_index_offsets or wanted.keys() & ci.message_index_offsets.keys())]
+            if not chunks and self._summary.chunk_indexes:
+                return out
+            if not self._summary.chunk_indexes:   # an unchunked file from another writer
+                for _, channel, m in self._reader.iter_messages(topics=[f"/{s}" for s in streams],
+                                                                starting_at=start_ns, ending_before=end_ns):
+                    name = channel.topic[1:]
+                    out[name].append(Sample(name, self._kind[name], m.log_time, m.publish_time, m.data))
+                return out
+            for records in _pool().map(self._chunk_records, chunks):
+                for cid, log_time, publish_time, data in _messages(records):
+                    if cid in wanted and start <= log_time < end:
+                        name = wanted[cid]
+                        out[name].append(Sample(name, self._kind[name], log_time, publish_time, data))
+        except (McapError, struct.error, ValueError, zstandard.ZstdError) as e:
+            raise EpisodeError(f"{self.path}: damaged data ({type(e).__name__}: {e})") from None
+        for v in out.values():
+            v.sort(key=lambda m: m.t_ns)
+        return out
+
+    def _chunk_records(self, ci) -> bytes:
+        """One chunk's records, decompressed. Runs in a thread pool: zstd releases the GIL, so the chunks of a
+        window decompress in parallel (os.pread needs no shared file position)."""
+        raw = os.pread(self._file.fileno(), ci.chunk_length, ci.chunk_start_offset)
+        pos = 1 + 8 + 8 + 8          # opcode, record length, message start and end times
+        size = int.from_bytes(raw[pos:pos + 8], "little")
+        pos += 8 + 4                 # uncompressed size, crc
+        n = int.from_bytes(raw[pos:pos + 4], "little")
+        compression = raw[pos + 4:pos + 4 + n].decode()
+        pos += 4 + n
+        length = int.from_bytes(raw[pos:pos + 8], "little")
+        data = raw[pos + 8:pos + 8 + length]
+        if compression == "zstd":
+            return _decompress(data, size)
+        if compression == "lz4":
+            import lz4.frame
+            return lz4.frame.decompress(data)
+        if compression == "":
+            return data
+        raise ValueError(f"unsupported chunk compression {compression!r}")
+
+    def window(self, t_ns: int, seconds: float, streams=None) -> dict[str, list[Sample]]:
+        """Every stream's samples in the `seconds` before t_ns."""
+        streams = list(streams or self._kind)
+        return self.read_many(streams, t_ns - int(seconds * 1e9), t_ns)
+
+    def actions(self) -> np.ndarray:
+        """The action id of every control step, in order."""
+        return np.array([s.message["action"] for s in self.read("action")], dtype=np.int64)
+
+    def truth(self) -> list[dict]:
+        return [s.message for s in self.read("truth")] if "truth" in self._kind else []
+
+    def steps(self, window_s: float = 3.0, streams=None):
+        """The control-step view: for each action, the samples of each stream in the window before it."""
+        streams = [s for s in (streams or self._kind) if s not in ("action", "truth", "stage", "log")]
+        for i, a in enumerate(self.read("action")):
+            yield Step(i, a.t_ns, a.message, self.window(a.t_ns, window_s, streams))
+
+    def nearest(self, stream: str, t_ns: int) -> Sample | None:
+        """The latest sample of `stream` at or before t_ns (one indexed read)."""
+        t = self.times(stream)
+        i = bisect.bisect_right(t, t_ns) - 1
+        if i < 0:
+            return None
+        got = self.read(stream, int(t[i]), int(t[i]) + 1)
+        return got[-1] if got else None
+
+
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL = ThreadPoolExecutor(max(2, min(4, os.cpu_count() or 2)), thread_name_prefix="mcap-read")
+    return _POOL
+
+
+_MESSAGE_HEAD = struct.Struct("<HIQQ")   # channel id, sequence, log time, publish time
+
+
+def _messages(records: bytes):
+    """(channel id, log time, publish time, data) of every Message record in a chunk's records."""
+    pos, n = 0, len(records)
+    view = memoryview(records)
+    while pos + 9 <= n:
+        opcode = records[pos]
+        length = int.from_bytes(view[pos + 1:pos + 9], "little")
+        body = pos + 9
+        if opcode == 0x05:
+            cid, _, log_time, publish_time = _MESSAGE_HEAD.unpack_from(records, body)
+            yield cid, log_time, publish_time, bytes(view[body + 22:body + length])
+        pos = body + length
+
+
+def _maybe_json(v: str):
+    try:
+        return json.loads(v)
+    except (json.JSONDecodeError, TypeError):
+        return v
+
+
+def open_episode(path: str | Path) -> Episode:
+    return Episode(path)
+
+
+# ---------------------------------------------------------------- recovery
+
+@dataclass
+class Recovered:
+    source: Path
+    output: Path
+    messages: int
+    chunks: int
+    channels: int
+    damaged_tail: bool
+
+
+def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
+    """Copy every complete record of an MCAP file whose writer died into a new, indexed file.
+
+    The source is only read. Works for any MCAP writer's files: schemas, channels, messages (chunked or not),
+    metadata and attachments are copied; reading stops at the first incomplete record.
+    """
+    from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    src = Path(src)
+    if dst is None:
+        dst = src.with_name(src.name[:-len(PARTIAL)]) if src.name.endswith(PARTIAL) else \
+            src.with_name(src.stem + ".recovered.mcap")
+    dst = Path(dst)
+    if dst.resolve() == src.resolve():
+        raise EpisodeError(f"{src}: the output must be a different file")
+    if dst.exists():
+        raise EpisodeError(f"{dst}: already exists; choose another output with -o")
+    try:
+        data = src.read_bytes()
+    except OSError as e:
+        raise EpisodeError(f"{src}: cannot read ({e.strerror})") from None
+    if not data:
+        raise EpisodeError(f"{src}: empty file, nothing to recover")
+    if not data.startswith(MAGIC):
+        raise EpisodeError(f"{src}: not an MCAP file")
+
+    tmp = dst.with_name(dst.name + ".tmp")
+    out = Writer(str(tmp), compression=CompressionType.ZSTD)
+    out.start(profile="", library=f"msbot {__version__} (recovered)")
+    schema_map, channel_map = {}, {}
+    pending: dict[int, Channel] = {}
+    messages = chunks = 0
+    damaged = False
+    has_episode = False
+
+    def emit(m: Message):
+        nonlocal messages
+        if m.channel_id not in channel_map and m.channel_id in pending:
+            ch = pending.pop(m.channel_id)
+            channel_map[ch.id] = out.register_channel(ch.topic, ch.message_encoding,
+                                                      schema_map.get(ch.schema_id, 0), ch.metadata)
+        if m.channel_id in channel_map:
+            out.add_message(channel_map[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+            messages += 1
+
+    def take(record):
+        nonlocal chunks, has_episode
+        if isinstance(record, Schema):
+            if record.id not in schema_map:
+                schema_map[record.id] = out.register_schema(record.name, record.encoding, record.data)
+        elif isinstance(record, Channel):
+            if record.id not in channel_map:
+                pending[record.id] = record
+        elif isinstance(record, Message):
+            emit(record)
+        elif isinstance(record, Chunk):
+            chunks += 1
+            for inner in breakup_chunk(record, validate_crc=True):
+                take(inner)
+        elif isinstance(record, Metadata):
+            has_episode |= record.name == "msbot.episode"
+            if record.name != "msbot.recording":
+                out.add_metadata(record.name, record.metadata)
+        elif isinstance(record, Attachment):
+            out.add_attachment(record.log_time, record.create_time, record.name, record.media_type, record.data)
+
+    try:
+        for record in StreamReader(io.BytesIO(data), skip_magic=False).records:
+            take(record)
+    except (McapError, struct.error, ValueError, EOFError, KeyError):
+        damaged = True   # the incomplete tail the dead writer left
+    if has_episode:
+        out.add_metadata("msbot.recording", {"status": "recovered", "recovered_messages": str(messages)})
+    out.finish()
+    os.replace(tmp, dst)
+    return Recovered(src, dst, messages, chunks, len(channel_map), damaged)

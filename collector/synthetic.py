@@ -1,0 +1,80 @@
+"""Synthetic sensor data with the paper's sensor set, for benchmarks and tests of the episode format.
+
+Frames are drawn from a small pool of pre-rendered, textured images so that generating them costs nothing next to
+encoding them, while JPEG and zstd still see realistic content (gradients, edges, noise).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .episode import EpisodeWriter, encode_audio, encode_depth, encode_image, encode_pose
+
+PAPER_SENSORS = {"rgb": (30.0, 640, 480), "depth": (30.0, 640, 480), "tactile": (15.0, 400, 300)}
+AUDIO_RATE, AUDIO_CHUNK = 44100, 2205          # 50 ms chunks
+CONTROL_HZ = 5.0
+
+
+@dataclass
+class SyntheticSource:
+    seed: int = 0
+    pool: int = 8
+
+    def __post_init__(self):
+        rng = np.random.default_rng(self.seed)
+        self.rgb = [self._scene(rng, 480, 640) for _ in range(self.pool)]
+        self.tactile = [self._scene(rng, 300, 400) for _ in range(self.pool)]
+        yy, xx = np.mgrid[0:480, 0:640]
+        self.depth = [(600 + 300 * np.sin(xx / 97 + k) * np.cos(yy / 71) + rng.integers(0, 4, (480, 640)))
+                      .astype(np.uint16) for k in range(self.pool)]
+        self.audio = (rng.normal(0, 800, AUDIO_RATE)).astype(np.int16)
+
+    @staticmethod
+    def _scene(rng, h, w):
+        yy, xx = np.mgrid[0:h, 0:w]
+        img = np.stack([(xx * 255 // w), (yy * 255 // h), ((xx + yy) % 256)], -1).astype(np.int16)
+        for _ in range(6):
+            x0, y0 = rng.integers(0, w - 60), rng.integers(0, h - 60)
+            img[y0:y0 + 60, x0:x0 + 60] = rng.integers(0, 255, 3)
+        img += rng.integers(-6, 7, img.shape)
+        return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def write_synthetic(writer: EpisodeWriter, seconds: float, t0_ns: int = 0, source: SyntheticSource | None = None,
+                    actions=(0, 1, 2, 3, 4), encode_pool=None):
+    """Write `seconds` of every stream of the paper's sensor set in capture order. Returns the number of steps."""
+    src = source or SyntheticSource()
+    events = []
+    for name, (hz, _, _) in PAPER_SENSORS.items():
+        events += [(int(i * 1e9 / hz), name, i) for i in range(int(seconds * hz))]
+    events += [(int(i * AUDIO_CHUNK * 1e9 / AUDIO_RATE), "audio", i) for i in range(int(seconds * AUDIO_RATE / AUDIO_CHUNK))]
+    n_steps = int(seconds * CONTROL_HZ)
+    events += [(int((i + 1) * 1e9 / CONTROL_HZ) - 1, "step", i) for i in range(n_steps)]
+    events.sort()
+
+    def encode(name, i, t):
+        if name == "rgb":
+            return encode_image(src.rgb[i % src.pool], t)
+        if name == "tactile":
+            return encode_image(src.tactile[i % src.pool], t, "tactile")
+        if name == "depth":
+            return encode_depth(src.depth[i % src.pool], t)
+        if name == "audio":
+            k = (i * AUDIO_CHUNK) % (AUDIO_RATE - AUDIO_CHUNK)
+            return encode_audio(src.audio[k:k + AUDIO_CHUNK], t, AUDIO_RATE)
+        return None
+
+    sensor_events = [(t0_ns + t, n, i) for t, n, i in events if n != "step"]
+    payloads = encode_pool.map(lambda e: encode(e[1], e[2], e[0]), sensor_events) if encode_pool else \
+        (encode(n, i, t) for t, n, i in sensor_events)
+    payloads = iter(payloads)
+    for t, name, i in events:
+        t += t0_ns
+        if name == "step":
+            a = actions[i % len(actions)]
+            writer.write("pose", t, encode_pose([0.001 * i, 0, 0.3, 0.0], t))
+            writer.write_json("action", t, {"step": i, "action": int(a), "name": str(a), "key": None})
+        else:
+            writer.write(name, t, next(payloads), t)
+    return n_steps

@@ -1,0 +1,1 @@
+"""Stage labels from rules, from an LLM and from change points, each scored against a reference."""

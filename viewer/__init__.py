@@ -1,0 +1,1 @@
+"""A Viser web app for scrubbing episodes and correcting stage labels."""
