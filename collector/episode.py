@@ -647,7 +647,7 @@ def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
             out.add_attachment(record.log_time, record.create_time, record.name, record.media_type, record.data)
 
     try:
-        for record in StreamReader(io.BytesIO(data), skip_magic=False).records:
+        for record in StreamReader(io.BytesIO(data), skip_magic=False, emit_chunks=True).records:
             take(record)
     except (McapError, struct.error, ValueError, EOFError, KeyError):
         damaged = True   # the incomplete tail the dead writer left

@@ -109,7 +109,7 @@ class Env:
         info["truth"]["events"] = sorted(self.events, key=lambda e: e[1])
         terminated = self._terminated()
         truncated = t >= self.cfg.max_seconds - 1e-9
-        return {"t": t, "samples": samples}, float(info["success"]), terminated, truncated, info
+        return {"t": t, "samples": samples}, float(terminated and info["success"]), terminated, truncated, info
 
     def render(self, stream: str):
         """Render one sample of a stream from the current state (also used by the sample clock)."""
