@@ -78,3 +78,47 @@ def write_synthetic(writer: EpisodeWriter, seconds: float, t0_ns: int = 0, sourc
         else:
             writer.write(name, t, next(payloads), t)
     return n_steps
+
+
+def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), rates=None, episode_id=None,
+                 operator="synthetic", seed=0):
+    """Write and register a small episode with the given action ids (and optional per-step truth stages).
+
+    Streams follow the spec's modalities (plus pose, action, truth) at reduced resolution, so tests and tools get a
+    real episode file in milliseconds. Returns the catalog row.
+    """
+    from .record import episode_meta
+    rng = np.random.default_rng(seed)
+    params = spec.resolve_params(params or {})
+    rates = {"rgb": 30.0, "depth": 30.0, "tactile": 15.0, "audio": 20.0, **(rates or {})}
+    w, h = size
+    eid, path = ds.new_episode_path(spec.name) if episode_id is None else (episode_id, ds.episodes_dir / f"{episode_id}.mcap")
+    sensors = {m: {"rate_hz": rates[m]} for m in spec.modalities}
+    writer = EpisodeWriter(path, episode_meta(spec, params, eid, operator, "synthetic", sensors, seed=seed))
+    dt = 1.0 / spec.control_hz
+    n = len(actions)
+    events = []
+    for m in spec.modalities:
+        events += [(k / rates[m], m, k) for k in range(int(n * dt * rates[m]) + 1)]
+    events += [(i * dt, "step", i) for i in range(n)]
+    events.sort(key=lambda e: (e[0], e[1] != "step"))
+    for t, name, i in events:
+        ns = int(round(t * 1e9))
+        if name == "step":
+            a = spec.action(int(actions[i]))
+            writer.write("pose", ns, encode_pose([0.001 * i, 0, 0.3, 0.0], ns))
+            writer.write_json("action", ns, {"step": i, "action": a.id, "name": a.name, "key": a.key,
+                                             "move": a.move()})
+            if truth is not None:
+                writer.write_json("truth", ns, {"step": i, "stage": int(truth[i]), "events": [], "state": {}})
+        elif name in ("rgb", "tactile"):
+            img = np.full((h, w, 3), 40 + 20 * (i % 8), np.uint8)
+            img[:, : w // 4] = (200, 60, 60) if name == "rgb" else (90, 90, 200)
+            writer.write(name, ns, encode_image(img, ns, name), ns)
+        elif name == "depth":
+            writer.write(name, ns, encode_depth(np.full((h, w), 500 + i, np.uint16), ns), ns)
+        elif name == "audio":
+            pcm = (rng.normal(0, 500, int(44100 / rates["audio"]))).astype(np.int16)
+            writer.write(name, ns, encode_audio(pcm, ns, 44100), ns)
+    writer.close({"steps": n})
+    return ds.register(path)
