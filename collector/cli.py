@@ -50,12 +50,24 @@ def _register_core(sub):
     p.set_defaults(func=cmd_tasks)
 
 
+_GROUPS: dict[str, argparse._SubParsersAction] = {}
+
+
+def subgroup(sub, name: str, help: str):
+    """The sub-subcommands of a group shared by several packages (e.g. `msbot export lerobot|mcap|rrd`)."""
+    if name not in _GROUPS:
+        p = sub.add_parser(name, help=help)
+        _GROUPS[name] = p.add_subparsers(dest=f"{name}_format", required=True, metavar="FORMAT")
+    return _GROUPS[name]
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     parser = argparse.ArgumentParser(
         prog="msbot", description="Record, label, review and learn from multi-sensory robot demonstrations.")
     parser.add_argument("--version", action="version", version=f"msbot {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _GROUPS.clear()
     _register_core(sub)
     from .record import register as register_collect
     register_collect(sub)
