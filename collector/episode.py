@@ -651,6 +651,10 @@ def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
             take(record)
     except (McapError, struct.error, ValueError, EOFError, KeyError):
         damaged = True   # the incomplete tail the dead writer left
+    if messages == 0:
+        out.finish()
+        tmp.unlink(missing_ok=True)
+        raise EpisodeError(f"{src}: no complete message to recover")
     if has_episode:
         out.add_metadata("msbot.recording", {"status": "recovered", "recovered_messages": str(messages)})
     out.finish()

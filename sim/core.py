@@ -6,7 +6,7 @@ import numpy as np
 
 from .sensors import AudioSynth, Tactile
 
-PHYSICS_HZ = 120          # physics substeps per sim second; sensor rates dividing it are sampled exactly
+PHYSICS_HZ = 240          # physics substeps per sim second; sensor rates dividing it are sampled exactly
 CONTROL_HZ = 5.0
 
 

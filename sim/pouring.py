@@ -13,9 +13,10 @@ from .sensors import View, box
 
 SRC, TGT, FLOOR, BEAD, PILE = range(1, 6)          # collision types
 PITCH = {SRC: 2600.0, TGT: 1100.0, FLOOR: 500.0, PILE: 3800.0}   # Hz of the surface each bead strikes
-CUP_W, CUP_H, CUP_BOTTOM = 5.0, 9.0, -5.0            # source cup interior (cm, gripper frame)
+CUP_W, CUP_H, CUP_BOTTOM = 3.6, 12.0, -5.0           # source cylinder interior (cm, gripper frame)
 TGT_W, TGT_H, SCALE_H = 7.0, 8.0, 1.5                # target cup interior, scale height
-GRIP_Z, TX0, POUR_LEAD = 17.0, 3.0, 5.0              # gripper height, target x at zero offset, stream reach
+GRIP_Z, TX0, POUR_LEAD = 17.0, 3.0, 7.0              # gripper height, target x at zero offset, stream reach
+SPOUT = 0.95                                         # spout gap (cm)
 WHITE, RED = (235, 235, 230), (200, 40, 35)
 
 
@@ -62,7 +63,7 @@ class PouringEnv(Env):
 
         def slab(x0, x1, z0, z1, kind):
             s = pymunk.Poly(sp.static_body, [(x0, z0), (x1, z0), (x1, z1), (x0, z1)], radius=0.02)
-            s.collision_type, s.friction, s.elasticity = kind, 0.5, 0.2
+            s.collision_type, s.friction, s.elasticity = kind, 0.5, 0.0
             sp.add(s)
         slab(-80, 80, -5, 0, FLOOR)
         slab(-85, -80, -5, 60, FLOOR); slab(80, 85, -5, 60, FLOOR)
@@ -72,12 +73,15 @@ class PouringEnv(Env):
 
         self.cup = cup = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         cup.position = (0.0, GRIP_Z)
-        r, hw, b = 0.15, CUP_W / 2 + 0.15, CUP_BOTTOM - 0.15
-        for a, bb in (((-hw, b), (hw, b)), ((-hw, b), (-hw, CUP_BOTTOM + CUP_H)), ((hw, b), (hw, CUP_BOTTOM + CUP_H))):
-            s = pymunk.Segment(cup, a, bb, r)
-            s.collision_type, s.friction, s.elasticity = SRC, 0.4, 0.2
-            sp.add(s)
         sp.add(cup)
+        r, hw, b = 0.15, CUP_W / 2 + 0.15, CUP_BOTTOM - 0.15
+        top = CUP_BOTTOM + CUP_H
+        # a spout: the rim is covered but for a gap on the pouring side, so beads leave as a steady stream
+        # (flow through an orifice barely depends on the fill) instead of avalanching over the whole lip
+        for a, bb in (((-hw, b), (hw, b)), ((-hw, b), (-hw, top)), ((hw, b), (hw, top)), ((-hw, top), (hw - SPOUT, top))):
+            s = pymunk.Segment(cup, a, bb, r)
+            s.collision_type, s.friction, s.elasticity = SRC, 0.3, 0.0
+            sp.add(s)
 
         n, rb = int(round(c.initial_mass_g / c.bead_mass_g)), c.bead_radius_cm
         pitch = 2 * rb * 1.05
@@ -90,7 +94,7 @@ class PouringEnv(Env):
             body = pymunk.Body(c.bead_mass_g, pymunk.moment_for_circle(c.bead_mass_g, 0, rb))
             body.position = (x, z)
             s = pymunk.Circle(body, rb)
-            s.collision_type, s.friction, s.elasticity = BEAD, 0.3, 0.1
+            s.collision_type, s.friction, s.elasticity = BEAD, 0.1, 0.0
             sp.add(body, s)
             self.beads.append(s)
         self.kind = np.full(n, BEAD)
@@ -129,7 +133,7 @@ class PouringEnv(Env):
     def _substep(self, dt):
         self.space.step(dt)
         self.angle_min = min(self.angle_min, self.cup.angle)
-        if (self.tick + 1) % 4 == 0:
+        if (self.tick + 1) % (PHYSICS_HZ // 30) == 0:
             self._refresh(self.tick + 1)
             self._flow_events()
 
@@ -142,7 +146,7 @@ class PouringEnv(Env):
         F = pymunk.batch.BodyFields
         self.buf.clear()
         pymunk.batch.get_space_bodies(self.space, F.POSITION | F.VELOCITY, self.buf)
-        st = np.frombuffer(self.buf.float_buf()).reshape(-1, 4)[1:]            # row 0 is the cup
+        st = np.frombuffer(self.buf.float_buf()).reshape(-1, 4)[-len(self.beads):]   # beads were added last
         self.pos, vel = st[:, :2], st[:, 2:]
         cx, cz = self.cup.position
         c, s = np.cos(-self.cup.angle), np.sin(-self.cup.angle)
@@ -286,16 +290,17 @@ class PouringExpert:
         k = env.cfg.expert_noise
         self.env = env
         self.aim = POUR_LEAD + r.normal(0, 0.4 * k)                     # cm left of the target's axis
-        self.lead_s = 0.9 + r.normal(0, 0.06 * k)                       # anticipation of the stream in flight
+        self.lead_s = 0.4 + r.normal(0, 0.03 * k)                       # time the stream takes to stop
         self.pause = 0.06 * k                                            # chance of a hesitation step
         self.wait = int(r.integers(0, 8))                                # leading holds
         self.overshoot = r.random() < 0.2 * k
-        self.phase, self.scale, self.held = "align", [], 0
+        self.phase, self.scale, self.src, self.held = "align", [], [], 0
 
     def act(self, obs, info=None):
         env = self.env
         truth = (info or env.info())["truth"]
         self.scale.append(truth["scale_g"])
+        self.src.append(truth["source_mass_g"])
         step_cm = env.cfg.step_scale * env.step_sizes[0] * 100
         hold, sign = np.zeros(4), lambda i, s: np.eye(4)[i] * s
         if self.wait > 0:
@@ -319,9 +324,12 @@ class PouringExpert:
             self.phase = "hold"
         if self.phase == "hold":
             self.held += 1
-            s = self.scale
-            rate = (s[-1] - s[-6]) / 1.0 if len(s) > 6 else 0.0      # g/s over the last second
-            if s[-1] + rate * self.lead_s >= env.cfg.target_mass_g:
+            # what has left the cup is on its way to the scale; extrapolate the outflow (felt as the load
+            # falling) over the time the stream needs to stop
+            s, out = self.scale, self.src
+            rate = (out[-4] - out[-1]) / 0.6 if len(out) > 4 else 0.0
+            coming = truth["in_flight_g"]
+            if s[-1] + coming + rate * self.lead_s >= env.cfg.target_mass_g:
                 self.phase = "return"
             elif self.held > 8 and rate < 2.0 and truth["in_flight_g"] < 1.0:
                 return sign(3, -1)                                  # stream dried up: tilt a little further

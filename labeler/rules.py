@@ -1,0 +1,76 @@
+"""The rule labeler: stage boundaries from the task spec's rule set, found with array operations on the action ids.
+
+Boundary k is the first step of stage k+1: the first (or last) step at or after boundary k-1 whose action is one of
+the rule's actions, plus its offset. With `trim_leading_holds = N`, the leading hold steps with index <= N are
+dropped before the rules search (the official code's cleanup); they keep stage 0 in the stored labels so that a
+revision always has one label per step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .stages import labels_from_boundaries
+from .store import load_target, select_rows, store
+
+
+@dataclass
+class RuleResult:
+    labels: np.ndarray
+    boundaries: list[int]
+    missing: list[str] = field(default_factory=list)   # stages whose boundary was not found (put at the end)
+    trimmed: int = 0                                     # leading hold steps dropped before the search
+    rules: str = ""
+
+    def info(self) -> dict:
+        out = {"rules": self.rules, "boundaries": self.boundaries}
+        if self.trimmed:
+            out["trimmed_leading_holds"] = self.trimmed
+            out["trimmed_steps_labelled"] = "stage 0"
+        if self.missing:
+            out["missing"] = self.missing
+        return out
+
+
+def leading_holds(actions: np.ndarray, hold_id: int, limit: int) -> int:
+    """How many leading steps are holds with index <= limit."""
+    head = np.asarray(actions[: limit + 1]) != hold_id
+    return int(np.argmax(head)) if head.any() else len(head)
+
+
+def rule_labels(spec, actions, rules: str | None = None) -> RuleResult:
+    rs = spec.rule_set(rules)
+    a = np.asarray(actions, dtype=np.int64)
+    n = len(a)
+    start = leading_holds(a, spec.hold.id, rs.trim_leading_holds) if rs.trim_leading_holds else 0
+    prev, bounds, missing = start, [], []
+    for b in rs.boundaries:
+        ids = [spec.action(name).id for name in b.actions]
+        hits = np.flatnonzero(np.isin(a[prev:], ids))
+        if len(hits) == 0:
+            missing.append(b.enters)
+            at = n
+        else:
+            at = prev + int(hits[0] if b.at == "first" else hits[-1]) + b.offset
+            at = min(max(at, prev), n)
+        bounds.append(at)
+        prev = at
+    return RuleResult(labels_from_boundaries(bounds, n), bounds, missing, start, rs.name)
+
+
+def label_dataset(ds, rules: str | None = None, episodes=None, spec_override: str | None = None,
+                  on_progress=None) -> dict:
+    """Rule-label every episode (or the given ones); store each result as a `rule` revision. Returns a summary."""
+    rows = select_rows(ds, episodes)
+    summary = {"episodes": len(rows), "stored": 0, "unchanged": 0, "missing": []}
+    for row in rows:
+        target = load_target(ds, row, spec_override)
+        result = rule_labels(target.spec, target.actions, rules)
+        rev = store(ds, row.id, result.labels, "rule", f"rules:{result.rules}", result.info())
+        summary["stored" if rev else "unchanged"] += 1
+        if result.missing:
+            summary["missing"].append({"episode": row.id, "stages": result.missing})
+        if on_progress:
+            on_progress(row)
+    return summary

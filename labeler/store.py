@@ -1,0 +1,50 @@
+"""What every labeler shares: choosing episodes, reading their actions, and appending label revisions."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from collector import Dataset, UserError, load_task
+from collector.catalog import EpisodeRow, Revision
+
+
+@dataclass
+class Target:
+    """One episode to label: its catalog row, the spec to label it with and its action ids."""
+    row: EpisodeRow
+    spec: object
+    actions: np.ndarray
+
+
+def select_rows(ds: Dataset, episodes=None, task: str | None = None) -> list[EpisodeRow]:
+    rows = ds.catalog.episodes(task=task)
+    if episodes:
+        known = {r.id: r for r in rows}
+        missing = [e for e in episodes if e not in known]
+        if missing:
+            raise UserError(f"{ds.root}: no episode {missing[0]!r}")
+        rows = [known[e] for e in episodes]
+    return [r for r in rows if r.n_steps > 0]
+
+
+def load_target(ds: Dataset, row: EpisodeRow, spec_override: str | None = None) -> Target:
+    """The episode's actions and the spec it was recorded with (stored in the file), unless overridden."""
+    with ds.open(row.id) as ep:
+        spec = load_task(spec_override) if spec_override else ep.spec
+        actions = ep.actions()
+    if spec.num_stages != row.num_stages:
+        raise UserError(f"spec {spec.name}: {spec.num_stages} stages, but episode {row.id} has {row.num_stages}")
+    return Target(row, spec, actions)
+
+
+def store(ds: Dataset, episode_id: str, labels, source: str, author: str, info: dict) -> Revision | None:
+    """Append a revision unless the newest one of this source and author already holds the same labels (re-running
+    a labeler must not bloat the append-only catalog). Returns the new revision or None when unchanged."""
+    labels = [int(x) for x in labels]
+    for rev in reversed(ds.catalog.revisions(episode_id, source)):
+        if rev.author == author:
+            if rev.labels == labels:
+                return None
+            break
+    return ds.catalog.add_revision(episode_id, labels, source, author, info=info)
