@@ -94,8 +94,8 @@ class Env:
 
     def step(self, move):
         move = np.asarray(move, float).reshape(4) * self.cfg.step_scale
-        self._command(move)
         self.events = []
+        self._command(move)
         samples = {k: [] for k in self.streams}
         t0 = self.tick / PHYSICS_HZ
         for _ in range(self.substeps):

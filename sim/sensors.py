@@ -70,7 +70,7 @@ class AudioSynth:
         return self._pcm(self.rng.normal(0, self.noise, 1))
 
     def chunk(self, tick):
-        end = int(round(tick * self.per_tick))
+        end = int(round(tick * self.per_tick)) + 1     # samples up to and including the one at this tick
         n, L = end - self.done, len(self.t)
         buf = np.zeros(n + L, np.float32)
         buf[:L] += self.tail

@@ -1,0 +1,162 @@
+"""Tests of the 2-D simulator: API shape, determinism, physics truth, sensors and the scripted experts."""
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import pytest
+
+import sim
+
+SMALL = dict(rgb_size=(160, 120), depth_size=(160, 120), tactile_size=(100, 75))
+NONE = sim.SensorConfig(enabled=())
+
+
+def run_expert(task, seed, sensors=NONE, **params):
+    env = sim.make(task, sensors=sensors, **params)
+    obs, info, log = env.reset(seed), None, []
+    expert = env.expert(seed)
+    while (signs := expert.act(obs, info)) is not None:
+        obs, _, term, trunc, info = env.step(env.move_for(signs))
+        log.append((obs, info))
+        if term or trunc:
+            break
+    return env, info, log
+
+
+def test_make_rejects_unknown_task():
+    with pytest.raises(ValueError, match="juggling"):
+        sim.make("juggling")
+    assert set(sim.TASKS) == {"pouring", "peg_insertion"}
+    assert set(sim.default_steps("pouring")) == {"hold", "+x", "-x", "+phi", "-phi"}
+    assert len(sim.default_steps("peg_insertion")) == 7
+
+
+@pytest.mark.parametrize("task", sim.TASKS)
+def test_determinism(task):
+    a, b = (sim.make(task, sensors=sim.SensorConfig(**SMALL)) for _ in range(2))
+    oa, ob = a.reset(3), b.reset(3)
+    moves = [a.move_for(s) for s in np.eye(4)[[0, 3, 3]]] + [np.zeros(4)]
+    for m in moves:
+        oa, *_ = a.step(-m)
+        ob, *_ = b.step(-m)
+    for k in oa["samples"]:
+        for (ta, va), (tb, vb) in zip(oa["samples"][k], ob["samples"][k]):
+            assert ta == tb and np.array_equal(va, vb), k
+
+
+@pytest.mark.parametrize("task", sim.TASKS)
+def test_sensor_shapes_dtypes_rates(task):
+    senses = ("rgb", "depth", "tactile", "audio", "pose")
+    env = sim.make(task, sensors=sim.SensorConfig(enabled=senses, **SMALL))
+    obs = env.reset(0)
+    assert obs["t"] == 0.0 and all(len(obs["samples"][k]) == 1 for k in senses)
+    counts = {k: 0 for k in senses}
+    audio_t, n_audio = [], 0
+    for _ in range(10):                                   # 2 s
+        obs, *_ = env.step(np.zeros(4))
+        for k, samples in obs["samples"].items():
+            info = env.streams[k]
+            for t, v in samples:
+                assert v.dtype == info.dtype
+                if k != "audio":
+                    assert v.shape == info.shape
+                    assert t <= obs["t"] + 1e-9
+            counts[k] += len(samples)
+        (t, chunk), = obs["samples"]["audio"]
+        audio_t.append(t)
+        n_audio += len(chunk)
+    assert counts["rgb"] == 60 and counts["depth"] == 60 and counts["tactile"] == 30 and counts["pose"] == 10
+    assert n_audio == 2 * 44100                          # contiguous: no gaps, no overlaps
+    assert np.allclose(np.diff(audio_t), 0.2)
+    assert env.streams["rgb"].shape == (120, 160, 3) and env.streams["tactile"].shape == (75, 100, 3)
+    assert sim.make(task).streams["rgb"].shape == (480, 640, 3)
+
+
+def test_pouring_mass_conservation_and_events():
+    env, info, log = run_expert("pouring", 1)
+    for _, inf in log:
+        t = inf["truth"]
+        assert t["source_mass_g"] + t["poured_mass_g"] + t["spilled_mass_g"] == pytest.approx(90.0)
+    events = [e for _, inf in log for e in inf["truth"]["events"]]
+    assert [n for n, _ in events] == ["flow_start", "return_start", "flow_stop"]
+    assert events[0][1] < events[1][1] and events[0][1] < events[2][1]
+    stages = [inf["truth"]["stage"] for _, inf in log]
+    assert stages == sorted(stages) and set(stages) == {0, 1, 2, 3}
+
+
+def test_peg_events_in_order():
+    env, info, log = run_expert("peg_insertion", 2)
+    events = [e for _, inf in log for e in inf["truth"]["events"]]
+    assert [n for n, _ in events] == ["key_contact", "key_aligned", "peg_bottom"]
+    assert [t for _, t in events] == sorted(t for _, t in events)
+    stages = [inf["truth"]["stage"] for _, inf in log]
+    assert stages == sorted(stages) and set(stages) == {0, 1, 2}
+    assert info["success"]
+
+
+def _pour_error(args):
+    init, target, seed = args
+    return run_expert("pouring", seed, initial_mass_g=init, target_mass_g=target)[1]["error_g"]
+
+
+@pytest.mark.parametrize("init,target", [(90, 40), (90, 60), (120, 40), (120, 60)])
+def test_pouring_expert_accuracy(init, target):
+    with ProcessPoolExecutor(2) as pool:
+        errors = list(pool.map(_pour_error, [(init, target, s) for s in range(10)]))
+    assert np.mean(errors) <= 3.0, errors
+
+
+def test_peg_expert_success():
+    ok = [run_expert("peg_insertion", s)[1]["success"] for s in range(20)]
+    assert np.mean(ok) >= 0.95
+
+
+def test_camera_blind_to_poured_mass():
+    cfg = sim.SensorConfig(enabled=("rgb",), **SMALL)
+    a, b = sim.make("pouring", sensors=cfg), sim.make("pouring", sensors=cfg)
+    a.reset(4), b.reset(4)
+    tx = b.tx
+    for i, bead in enumerate(b.beads[-40:]):            # teleport 20 g from the source into the target cup
+        bead.body.position = (tx - 3 + 0.4 * (i % 15), 2.0 + 0.4 * (i // 15))
+        bead.body.velocity = (0, 0)
+    for _ in range(5):
+        oa, *_ = a.step(np.zeros(4))
+        ob, _, _, _, ib = b.step(np.zeros(4))
+    assert ib["truth"]["poured_mass_g"] == pytest.approx(20.0)
+    fa, fb = oa["samples"]["rgb"][-1][1], ob["samples"]["rgb"][-1][1]
+    assert np.abs(fa.astype(int) - fb.astype(int)).mean() < 0.5
+
+
+def test_sound_rises_when_beads_flow():
+    env, info, log = run_expert("pouring", 5, sensors=sim.SensorConfig(enabled=("audio",)))
+    fs = env.fired["flow_start"]
+    energy = {"before": [], "during": []}
+    for obs, _ in log:
+        (t, chunk), = obs["samples"]["audio"]
+        rms = float(np.sqrt(np.mean(chunk.astype(float) ** 2)))
+        if t + 0.2 < fs - 1.0:
+            energy["before"].append(rms)
+        elif fs + 0.4 < t < env.fired["return_start"]:
+            energy["during"].append(rms)
+    assert np.mean(energy["during"]) > 2 * np.mean(energy["before"])
+
+
+def test_tactile_changes_when_key_aligns():
+    env, info, log = run_expert("peg_insertion", 6, sensors=sim.SensorConfig(enabled=("tactile",), **SMALL))
+    frames = [(t, v) for obs, _ in log for t, v in obs["samples"]["tactile"]]
+    ta = env.fired["key_aligned"]
+    before = [v for t, v in frames if ta - 0.6 < t < ta][-1].astype(int)
+    after = [v for t, v in frames if ta + 0.1 < t < ta + 0.5 and t < env.fired["peg_bottom"]]
+    free = [v for t, v in frames if t < env.fired["key_contact"] - 0.5][-1].astype(int)
+    assert np.abs(before - free).mean() > 2.0                       # blocking shows as shear
+    assert np.abs(after[-1].astype(int) - before).mean() > 2.0      # and is released once aligned
+
+
+def test_unknown_param_and_distractors():
+    with pytest.raises(TypeError):
+        sim.make("pouring", bogus=1)
+    cfg = sim.SensorConfig(enabled=("rgb",), **SMALL)
+    for task in sim.TASKS:
+        plain = sim.make(task, sensors=cfg).reset(0)["samples"]["rgb"][0][1]
+        for d in ("color", "clutter"):
+            img = sim.make(task, sensors=cfg, distractor=d).reset(0)["samples"]["rgb"][0][1]
+            assert np.abs(img.astype(int) - plain).mean() > 0.3, (task, d)
