@@ -71,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     _register_core(sub)
     from .record import register as register_collect
     register_collect(sub)
+    from .cli_export import register_export
+    register_export(sub)
     for ep in sorted(entry_points(group="msbot.commands"), key=lambda e: e.name):
         ep.load()(sub)
     # help lines sorted so `msbot --help` reads as a list

@@ -1,0 +1,75 @@
+"""Small real datasets for the export tests, and `msbot` run in process with the export formats registered."""
+import argparse
+
+import pytest
+
+from collector import Dataset, load_task
+from collector.synthetic import make_episode
+
+
+def rule_like(n, num_stages, shift=0):
+    """Stages of roughly equal length in order (what a rule labeller gives), moved by `shift` steps."""
+    return [min(num_stages - 1, max(0, (k - shift) * num_stages // n)) for k in range(n)]
+
+
+def _build(root, task, lengths, params=None):
+    spec = load_task(task)
+    ds = Dataset(root, create=True)
+    ids = [a.id for a in spec.actions]
+    rows = []
+    for j, n in enumerate(lengths):
+        actions = [ids[(k // 3 + j) % len(ids)] for k in range(n)]
+        row = make_episode(ds, spec, actions, truth=rule_like(n, spec.num_stages), params=params,
+                           episode_id=f"{task}-{j:02d}", seed=j)
+        ds.catalog.add_revision(row.id, rule_like(n, spec.num_stages, shift=2), "rule", "rules")
+        rows.append(row)
+    return ds, spec, rows
+
+
+@pytest.fixture(scope="session")
+def pouring_ds(tmp_path_factory):
+    """Four pouring episodes: rule labels on all, a human revision on one, one episode rejected."""
+    ds, spec, rows = _build(tmp_path_factory.mktemp("pour") / "ds", "pouring", [20, 30, 25, 22])
+    ds.catalog.add_revision(rows[1].id, rule_like(30, spec.num_stages, shift=-3), "human", "ann")
+    ds.catalog.review(rows[3].id, "rejected", "ann", "blurry")
+    ds.catalog.review(rows[0].id, "accepted", "ann")
+    ds.catalog.review(rows[2].id, "accepted", "ann")
+    ds.close()
+    return ds.root
+
+
+@pytest.fixture(scope="session")
+def peg_ds(tmp_path_factory):
+    ds, _, _ = _build(tmp_path_factory.mktemp("peg") / "ds", "peg_insertion", [20, 24])
+    ds.close()
+    return ds.root
+
+
+@pytest.fixture(scope="session")
+def msbot():
+    return run_msbot
+
+
+def run_msbot(argv) -> int:
+    """collector.cli.main with the export formats present even before they are wired into the entry points."""
+    from collector import cli
+    from collector.cli_export import register_export
+    from trainer.cli_export import register
+
+    original = cli.build_parser
+
+    def build_parser():
+        parser = original()
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        group = cli._GROUPS.get("export")
+        if group is None or "mcap" not in group.choices:
+            register_export(sub)
+        if "lerobot" not in cli._GROUPS["export"].choices:
+            register(sub)
+        return parser
+
+    cli.build_parser = build_parser
+    try:
+        return cli.main([str(a) for a in argv])
+    finally:
+        cli.build_parser = original

@@ -1,0 +1,34 @@
+"""`msbot export lerobot`: the trainer's format in the export group the collector shares."""
+
+
+def register(sub):
+    from collector.cli import subgroup
+    from collector.cli_export import add_curation_args
+    g = subgroup(sub, "export", "export curated data: lerobot, mcap, rrd")
+    p = g.add_parser("lerobot", help="write a LeRobotDataset v3.0 directory (videos, parquet, stage labels)")
+    p.add_argument("dataset", help="source dataset directory")
+    p.add_argument("out", help="directory to create (must not exist)")
+    p.add_argument("--fps", type=int, help="frame rate: the task's control rate (default, e.g. 5: one frame per "
+                                           "step) or the camera rate (e.g. 30: the action held for its step)")
+    add_curation_args(p)
+    p.add_argument("--vcodec", choices=["h264", "av1"], default="h264",
+                   help="codec of the RGB and tactile videos (depth is always lossless HEVC, 12-bit mm)")
+    p.add_argument("--audio-window", type=float, metavar="SECONDS",
+                   help="seconds of audio per frame at 16 kHz (default: one control period)")
+    p.set_defaults(func=cmd_export_lerobot)
+
+
+def cmd_export_lerobot(args):
+    from collector import Dataset, UserError
+    from collector.cli_export import curation
+    from .export_lerobot import LeRobotExportConfig, export_lerobot
+    if args.fps is not None and args.fps <= 0:
+        raise UserError(f"--fps {args.fps}: must be a positive number of frames per second")
+    if args.audio_window is not None and args.audio_window <= 0:
+        raise UserError(f"--audio-window {args.audio_window}: must be positive")
+    cfg = LeRobotExportConfig(fps=args.fps, vcodec=args.vcodec, audio_window_s=args.audio_window, **curation(args))
+    with Dataset(args.dataset) as ds:
+        r = export_lerobot(ds, args.out, cfg)
+    print(f"exported {r.episodes} episodes, {r.frames} frames at {r.fps} fps to {r.out} "
+          f"(splits {', '.join(f'{k} {v}' for k, v in r.splits.items())})")
+    return 0
