@@ -9,18 +9,16 @@ from __future__ import annotations
 import os
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from .clock import Clock
 from .dataset import Dataset
-from .episode import EpisodeWriter, encode_audio, encode_depth, encode_image, encode_pose
+from .episode import encode_audio, encode_depth, encode_image, encode_pose
 from .errors import UserError
 from .spec import TaskSpec, load_task
 
-MAX_EPISODE_S = 600.0
+from .recorder import MAX_EPISODE_S
 
 
 def parse_params(items) -> dict[str, str]:
@@ -37,13 +35,25 @@ def register(sub):
     p = sub.add_parser("collect", help="record demonstrations (simulator by default) into a dataset")
     p.add_argument("dataset", help="dataset directory (created if missing)")
     p.add_argument("--task", default="pouring", help="task name or spec file (default: pouring)")
-    p.add_argument("--robot", choices=["sim", "xarm"], default="sim")
-    p.add_argument("--teleop", choices=["keyboard", "scripted"], default="scripted")
-    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--robot", choices=["sim", "xarm", "synthetic"], default="sim",
+                   help="sim: the simulator; xarm: the real setup (pip install .[hardware]); synthetic: the paper's "
+                        "sensor set from synthetic frames, a dry run of the recording pipeline")
+    p.add_argument("--teleop", choices=["keyboard", "scripted"], default="scripted",
+                   help="keyboard: drive it from this terminal (works over SSH); keys from the task spec, no key = "
+                        "hold; Enter/n save + next, Backspace/r discard + redo, q/Esc save (if it has steps) + stop; "
+                        "Ctrl-C keeps the current take marked 'interrupted'")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to record (keyboard: the session's goal)")
+    p.add_argument("--max-seconds", type=float, default=MAX_EPISODE_S,
+                   help=f"longest episode; a take that reaches it is saved (default {MAX_EPISODE_S:.0f})")
     p.add_argument("--operator", default=os.environ.get("USER", "unknown"))
     p.add_argument("--param", action="append", metavar="KEY=VALUE", help="task parameter (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="first episode's seed (simulator)")
     p.add_argument("--recover", action="store_true", help="recover unfinished episode files found at start")
+    hw = p.add_argument_group("hardware (--robot xarm)")
+    hw.add_argument("--xarm-ip", default=os.environ.get("MSBOT_XARM_IP"), help="the arm's address ($MSBOT_XARM_IP)")
+    hw.add_argument("--camera", default=None, help="RealSense serial number (default: the only one connected)")
+    hw.add_argument("--tactile-device", default="0", help="GelSight Mini: video device index or path (default 0)")
+    hw.add_argument("--mic-device", default=None, help="microphone: sounddevice name or index (default: system)")
     p.set_defaults(func=cmd_collect)
 
 
@@ -52,23 +62,27 @@ def cmd_collect(args):
     params = spec.resolve_params(parse_params(args.param))
     if args.episodes < 1:
         raise UserError("--episodes must be at least 1")
+    if args.max_seconds <= 0:
+        raise UserError("--max-seconds must be positive")
     ds = Dataset(args.dataset, create=True)
     try:
         _handle_unfinished(ds, args.recover)
         if args.teleop == "scripted":
             if args.robot != "sim":
-                raise UserError("--teleop scripted drives the simulator only; use --teleop keyboard with --robot xarm")
+                raise UserError(f"--teleop scripted drives the simulator only; use --teleop keyboard with "
+                                f"--robot {args.robot}")
             from .progress import progress
             with progress() as bar:
                 task = bar.add_task(f"recording {spec.name}", total=args.episodes, status="")
                 for k in range(args.episodes):
-                    row = record_scripted(ds, spec, params, seed=args.seed + k, operator=args.operator)
+                    row = record_scripted(ds, spec, params, seed=args.seed + k, operator=args.operator,
+                                          max_seconds=args.max_seconds)
                     bar.update(task, advance=1, status=f"{row.id} {row.duration_s:.0f} s")
-            print(f"{args.episodes} episode(s) in {ds.root}; next: msbot info {ds.root}  |  "
-                  f"msbot label rules {ds.root}  |  msbot view {ds.root}")
+            print(f"{args.episodes} episode(s) in {ds.root}")
         else:
             from .teleop import record_keyboard
             record_keyboard(ds, spec, params, args)
+        print(f"next: msbot info {ds.root}  |  msbot label rules {ds.root}  |  msbot view {ds.root}")
     finally:
         ds.close()
     return 0
@@ -129,61 +143,27 @@ def sim_streams(env) -> tuple[dict, dict]:
 
 def record_scripted(ds: Dataset, spec: TaskSpec, params: dict, seed: int, operator: str = "scripted",
                     sim_params: dict | None = None, max_seconds: float = MAX_EPISODE_S):
-    """Record one episode of the simulator driven by its scripted expert; register it and return its catalog row."""
-    import sim
-    env = sim.make(spec.sim or spec.name, **params, **(sim_params or {}))
-    kinds, sensors = sim_streams(env)
-    encode = SampleEncoder(kinds)
-    clock = Clock()
-    episode_id, path = ds.new_episode_path(spec.name)
-    writer = EpisodeWriter(path, episode_meta(spec, params, episode_id, operator, "sim", sensors, seed=seed,
-                                              teleop="scripted", sim_params=sim_params or {}))
-    pool = ThreadPoolExecutor(2)
+    """Record one episode of the simulator driven by its scripted expert; register it and return its catalog row.
 
-    def write_samples(obs):
-        items = [(s, t, v) for s, samples in obs["samples"].items() for t, v in samples]
-        items.sort(key=lambda x: x[1])
-        payloads = pool.map(lambda x: encode(x[0], x[2], int(x[1] * 1e9)), items)
-        for (s, t, _), payload in zip(items, payloads):
-            writer.write(s, clock.at(t), payload, int(t * 1e9), kinds[s])
-
-    step = 0
-    try:
-        obs = env.reset(seed)
-        info: dict = {"truth": {}}
-        expert = env.expert(seed)
-        write_samples(obs)
-        while obs["t"] < max_seconds:
-            signs = expert.act(obs, info)
-            if signs is None:
-                break
-            action = spec.action_for_signs(np.sign(signs).astype(int))
-            t_action = obs["t"]
-            obs, _, terminated, truncated, info = env.step(np.array(action.move()))
-            log_ns = clock.at(t_action)
-            writer.write_json("action", log_ns, {"step": step, "action": action.id, "name": action.name,
-                                                 "key": action.key, "move": action.move()}, int(t_action * 1e9))
-            truth = info.get("truth", {})
-            writer.write_json("truth", log_ns, {"step": step, "stage": int(truth.get("stage", 0)),
-                                                "events": [list(e) for e in truth.get("events", [])],
-                                                "state": {k: v for k, v in truth.items()
-                                                          if k not in ("stage", "events")}}, int(t_action * 1e9))
-            write_samples(obs)
-            step += 1
-            if terminated or truncated:
-                break
-        result = {k: v for k, v in info.items() if k != "truth" and isinstance(v, (int, float, bool, str))}
-        writer.close({"steps": step, "dropped": {}, "result": result})
-    except BaseException as e:
-        # Ctrl-C or a failure: finish the file properly and keep it, marked, rather than lose what was recorded.
-        status = "interrupted" if isinstance(e, KeyboardInterrupt) else f"failed: {type(e).__name__}"
+    The simulator runs at full speed through the same threaded recorder as live teleoperation (offline mode: the
+    recorder blocks the simulator rather than drop a frame)."""
+    from .devices.sim import SimRobot
+    from .recorder import Session
+    robot = SimRobot(spec, params, sim_params, realtime=False)
+    with Session(ds, spec, params, robot, operator, "scripted", max_seconds=max_seconds,
+                 meta={"sim_params": sim_params or {}}, check_space=False) as session:
+        take = session.begin(seed)
         try:
-            writer.close({"status": status, "steps": step})
-            ds.register(path)
-        except Exception:
-            pass
-        raise
-    finally:
-        pool.shutdown()
-        env.close()
-    return ds.register(path)
+            expert = robot.expert(seed)
+            while not take.done:
+                signs = expert.act(robot.obs, robot.info)
+                if signs is None:
+                    break
+                take.step(spec.action_for_signs(np.sign(signs).astype(int)))
+            result = {k: v for k, v in take.last_info.items()
+                      if k != "truth" and isinstance(v, (int, float, bool, str))}
+            return take.save(result=result)
+        except BaseException:
+            # Ctrl-C or a failure: finish the file properly and keep it, marked, rather than lose what was recorded.
+            take.interrupted()
+            raise

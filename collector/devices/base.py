@@ -38,7 +38,9 @@ class Frame:
     end: bool = False          # end-of-episode marker (simulated sensors): nothing more for this episode
 
 
-END = Frame(None, 0, end=True)
+def end_marker(start_ns: int) -> Frame:
+    """The end of the episode that began at start_ns (so a late marker never ends the next episode)."""
+    return Frame(None, start_ns, end=True)
 
 
 @runtime_checkable
@@ -75,8 +77,8 @@ class Robot(Protocol):
     def sensors(self) -> list[Sensor]:
         """The sensors this robot brings (pose, and for the simulator every sense)."""
 
-    def reset(self, seed: int) -> int:
-        """Begin an episode; return its start time on the clock."""
+    def reset(self, seed: int, start_ns: int) -> None:
+        """Begin an episode that starts at start_ns on the clock (the recorder is already listening)."""
 
     def step(self, move: list[float]) -> StepResult:
         """Apply one relative move [dx m, dy m, dz m, dphi rad] (the task spec's Action.move())."""
