@@ -1,5 +1,243 @@
-"""The `msbot` subcommands of the labeler package."""
+"""The `msbot label ...` subcommands: rules, llm, changepoint, prompt, eval."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from collector.errors import UserError
+
+SOURCES = ("rule", "llm", "human", "truth", "changepoint")
 
 
 def register(sub):
     """Add this package's subcommands to the msbot parser."""
+    p = sub.add_parser("label", help="stage labels from rules, an LLM or change points; score them")
+    lsub = p.add_subparsers(dest="label_method", required=True, metavar="METHOD")
+
+    q = lsub.add_parser("rules", help="label every episode with the task spec's rules (source 'rule')")
+    q.add_argument("dataset")
+    q.add_argument("--rules", help="rule set of the spec (e.g. paper, code; default: the spec's default)")
+    _common(q)
+    q.set_defaults(func=cmd_rules)
+
+    q = lsub.add_parser("llm", help="label episodes with a language model (source 'llm'); rules as flagged fallback")
+    q.add_argument("dataset")
+    q.add_argument("--backend", choices=["openai", "anthropic", "local"], default="local",
+                   help="openai: any OpenAI-compatible server; anthropic: Claude; local: SmolLM2 in process "
+                        "(default)")
+    q.add_argument("--model", help="model name (openai, anthropic) or a .gguf file (local; default SmolLM2-135M)")
+    q.add_argument("--base-url", help="server URL, e.g. http://localhost:8080/v1 (vLLM, Ollama, llama.cpp)")
+    _prompt_options(q)
+    q.add_argument("--jobs", type=int, default=4, help="episodes in flight at once (default 4)")
+    q.add_argument("--retries", type=int, default=2, help="attempts after the first, each told its error (default 2)")
+    q.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for one reply (default 60)")
+    q.add_argument("--no-cache", action="store_true", help="ask again even when a reply to this prompt is cached")
+    q.add_argument("--rules", help="rule set to fall back to (default: the spec's default)")
+    q.add_argument("--price", help="USD per million tokens as IN,OUT (default: built-in table, 0 if unknown)")
+    q.add_argument("--response-format", choices=["auto", "json_schema", "json_object"], default="auto",
+                   help="openai backend: structured output kind (auto: json_schema on OpenAI, json_object + schema "
+                        "elsewhere, as llama.cpp's server needs)")
+    _common(q, spec=False)
+    q.set_defaults(func=cmd_llm)
+
+    q = lsub.add_parser("changepoint", help="label by segmenting actions and sensors into the stages "
+                                            "(source 'changepoint')")
+    q.add_argument("dataset")
+    q.add_argument("--sensors", action="store_true", help="add per-step sensor features (audio RMS, frame change) "
+                                                          "to the actions")
+    q.add_argument("--smooth", type=int, default=5, help="moving-average width over actions, in steps (default 5)")
+    q.add_argument("--sensor-weight", type=float, default=0.5, help="weight of each sensor feature (default 0.5)")
+    _common(q)
+    q.set_defaults(func=cmd_changepoint)
+
+    q = lsub.add_parser("prompt", help="print the exact LLM prompt for one episode")
+    q.add_argument("episode", help="an episode .mcap file, or a dataset directory followed by an episode id")
+    q.add_argument("episode_id", nargs="?", help="episode id when the first argument is a dataset")
+    _prompt_options(q)
+    q.add_argument("--rules", help="rule set for a computed example (default: the spec's default)")
+    q.add_argument("--json", action="store_true", help="print the chat messages and schema as JSON")
+    q.set_defaults(func=cmd_prompt)
+
+    q = lsub.add_parser("eval", help="score one label source against another (frame accuracy, boundary errors)")
+    q.add_argument("dataset")
+    q.add_argument("--source", required=True, choices=SOURCES, help="labels to score")
+    q.add_argument("--against", required=True, choices=SOURCES, help="reference labels (rule, truth, human, ...)")
+    q.add_argument("--episode", action="append", help="only this episode (repeatable)")
+    q.add_argument("--json", action="store_true", help="print the summary and per-episode rows as JSON")
+    q.set_defaults(func=cmd_eval)
+
+
+def _common(q, spec=True):
+    q.add_argument("--episode", action="append", help="only this episode (repeatable; default: all)")
+    if spec:
+        q.add_argument("--task", help="label with this spec (name or .toml) instead of the one stored in each episode")
+
+
+def _prompt_options(q):
+    q.add_argument("--no-compress", action="store_true", help="write every step instead of [action*num, ...] runs")
+    q.add_argument("--numbered", action="store_true", help="write each item with its index (index:item)")
+    q.add_argument("--allow-empty-stages", action="store_true", help="accept answers that leave a stage empty")
+    q.add_argument("--example", help="in-context example: an episode id of the dataset or an .mcap file "
+                                     "(default: a human- or rule-labelled episode of the same task)")
+
+
+def _open(path):
+    from collector import Dataset
+    return Dataset(path)
+
+
+def _bar(total: int, description: str):
+    """A progress bar and the callback that advances it."""
+    from collector.progress import progress
+    p = progress()
+    task = p.add_task(description, total=total, status="")
+    return p, lambda row, *_: p.update(task, advance=1, status=row.id)
+
+
+def _count(ds, episodes) -> int:
+    from .store import select_rows
+    return len(select_rows(ds, episodes))
+
+
+def cmd_rules(args):
+    from .rules import label_dataset
+    with _open(args.dataset) as ds:
+        bar, tick = _bar(_count(ds, args.episode), "rule labels")
+        with bar:
+            s = label_dataset(ds, args.rules, args.episode, args.task, on_progress=tick)
+    print(f"rule labels: {s['episodes']} episodes, {s['stored']} new revisions, {s['unchanged']} unchanged")
+    for m in s["missing"]:
+        print(f"  {m['episode']}: no transition found into {', '.join(m['stages'])} (placed at the end)")
+    return 0
+
+
+def _prompt_config(args):
+    from .prompt import PromptConfig
+    return PromptConfig(compress=not args.no_compress, numbered=args.numbered,
+                        allow_empty_stages=args.allow_empty_stages)
+
+
+def _price(text):
+    if text is None:
+        return None
+    try:
+        a, b = (float(x) for x in text.split(","))
+        if a < 0 or b < 0:
+            raise ValueError
+        return a, b
+    except ValueError:
+        raise UserError(f"--price {text!r}: expected IN,OUT in USD per million tokens, e.g. 3,15") from None
+
+
+def cmd_llm(args):
+    from .backends import BackendConfig, make_backend
+    from .llm import LLMConfig, label_dataset
+    if args.jobs < 1:
+        raise UserError("--jobs must be at least 1")
+    if args.retries < 0:
+        raise UserError("--retries must be 0 or more")
+    if args.timeout <= 0:
+        raise UserError("--timeout must be positive")
+    cfg = LLMConfig(prompt=_prompt_config(args), retries=args.retries, jobs=args.jobs, use_cache=not args.no_cache,
+                    rules=args.rules, price=_price(args.price))
+    bcfg = BackendConfig(args.backend, args.model, args.base_url, args.timeout, response_format=args.response_format)
+    with _open(args.dataset) as ds:
+        n = _count(ds, args.episode)
+        backend = make_backend(bcfg)
+        bar, tick = _bar(n, f"llm labels ({backend.name})")
+        with bar:
+            s = label_dataset(ds, bcfg, cfg, args.episode, args.example, backend=backend, on_progress=tick)
+    print(f"llm labels: {s['episodes']} episodes, {s['stored']} new revisions, {s['unchanged']} unchanged, "
+          f"{len(s['fallback'])} rule fallbacks; {s['calls']} calls ({s['cached_calls']} cached), "
+          f"{s['prompt_tokens']} prompt + {s['completion_tokens']} completion tokens, ${s['cost_usd']:.4f}")
+    for f in s["fallback"]:
+        print(f"  {f['episode']}: fell back to rules after: {'; '.join(f['errors'])[:300]}")
+    return 0
+
+
+def cmd_changepoint(args):
+    from .changepoint import ChangepointConfig, label_dataset
+    if args.smooth < 1:
+        raise UserError("--smooth must be at least 1")
+    cfg = ChangepointConfig(smooth_steps=args.smooth, sensor_weight=args.sensor_weight, sensors=args.sensors)
+    with _open(args.dataset) as ds:
+        bar, tick = _bar(_count(ds, args.episode), "change-point labels")
+        with bar:
+            s = label_dataset(ds, cfg, args.episode, args.task, on_progress=tick)
+    print(f"change-point labels: {s['episodes']} episodes, {s['stored']} new revisions, {s['unchanged']} unchanged")
+    return 0
+
+
+def cmd_prompt(args):
+    from collector import Dataset, Episode
+    from .llm import ExamplePicker, example_from_file
+    from .prompt import build_prompt
+    from .store import Target, load_target
+    path = Path(args.episode)
+    if path.is_dir():
+        if not args.episode_id:
+            raise UserError(f"{path}: a dataset; give the episode id after it")
+        ds = Dataset(path)
+        target = load_target(ds, ds.catalog.episode(args.episode_id))
+    else:
+        if not path.is_file():
+            raise UserError(f"{path}: no such episode file or dataset directory")
+        if args.episode_id:
+            raise UserError(f"{path}: an episode file takes no episode id")
+        home = path.resolve().parent.parent
+        ds = Dataset(home) if path.resolve().parent.name == "episodes" and (home / "catalog.sqlite").exists() else None
+        with Episode(path) as ep:
+            eid = ep.meta.get("episode_id") or path.stem
+            target = Target(_row_for(ds, eid, ep), ep.spec, ep.actions())
+    try:
+        if ds is not None:
+            example = ExamplePicker(ds, args.example, args.rules)(target)
+        elif args.example:
+            example = example_from_file(args.example, args.rules)
+        else:
+            raise UserError(f"{path}: not inside a dataset, so no labelled example to show; pass --example OTHER.mcap")
+    finally:
+        if ds is not None:
+            ds.close()
+    prompt = build_prompt(target.spec, target.actions, example, _prompt_config(args))
+    if args.json:
+        print(json.dumps({"messages": prompt.messages, "schema": prompt.schema}, indent=1))
+    else:
+        print(prompt.text)
+    return 0
+
+
+def _row_for(ds, eid, ep):
+    """The catalog row of a file (or a stand-in with what the prompt needs when the file is not catalogued)."""
+    if ds is not None:
+        for r in ds.catalog.episodes():
+            if r.id == eid:
+                return r
+    from collector.catalog import EpisodeRow
+    return EpisodeRow(eid, ep.spec.name, ep.meta.get("parameters", {}), ep.duration_s, len(ep.actions()),
+                      ep.spec.num_stages, str(ep.path), "", None, None, None, None)
+
+
+def cmd_eval(args):
+    from .evaluate import evaluate
+    with _open(args.dataset) as ds:
+        r = evaluate(ds, args.source, args.against, args.episode)
+    if not r["episodes"]:
+        raise UserError(f"{args.dataset}: no episode has both {args.source} and {args.against} labels")
+    if args.json:
+        print(json.dumps(r, indent=1))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+    t = Table("episode", "steps", "accuracy", "mean boundary err", "worst", "fallback")
+    for row in r["rows"]:
+        t.add_row(row["episode"], str(row["n_steps"]), f"{100 * row['accuracy']:.2f}%",
+                  f"{row['mean_boundary_error']:.1f}", str(row["worst_boundary_error"]), "yes" if row["fallback"] else "")
+    c = Console()
+    c.print(t)
+    c.print(f"[bold]{args.source} vs {args.against}[/]: frame accuracy {100 * r['accuracy']:.2f}% "
+            f"({r['matching']} / {r['steps']} steps, {r['episodes']} episodes); boundary error mean "
+            f"{r['mean_boundary_error']:.2f}, worst {r['worst_boundary_error']} steps"
+            + (f"; {r['fallbacks']} rule fallbacks" if r["fallbacks"] else "")
+            + (f"; {len(r['skipped'])} episodes skipped (missing labels)" if r["skipped"] else ""))
+    return 0

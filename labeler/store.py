@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collector import Dataset, UserError, load_task
+from collector import Dataset, Episode, UserError, load_task
 from collector.catalog import EpisodeRow, Revision
 
 
@@ -30,7 +30,7 @@ def select_rows(ds: Dataset, episodes=None, task: str | None = None) -> list[Epi
 
 def load_target(ds: Dataset, row: EpisodeRow, spec_override: str | None = None) -> Target:
     """The episode's actions and the spec it was recorded with (stored in the file), unless overridden."""
-    with ds.open(row.id) as ep:
+    with Episode(ds.path_of(row)) as ep:   # no catalog query: safe from worker threads
         spec = load_task(spec_override) if spec_override else ep.spec
         actions = ep.actions()
     if spec.num_stages != row.num_stages:
@@ -40,11 +40,12 @@ def load_target(ds: Dataset, row: EpisodeRow, spec_override: str | None = None) 
 
 def store(ds: Dataset, episode_id: str, labels, source: str, author: str, info: dict) -> Revision | None:
     """Append a revision unless the newest one of this source and author already holds the same labels (re-running
-    a labeler must not bloat the append-only catalog). Returns the new revision or None when unchanged."""
+    a labeler must not bloat the append-only catalog). A fallback and a real answer are never "the same".
+    Returns the new revision or None when unchanged."""
     labels = [int(x) for x in labels]
     for rev in reversed(ds.catalog.revisions(episode_id, source)):
         if rev.author == author:
-            if rev.labels == labels:
+            if rev.labels == labels and rev.info.get("fallback", False) == info.get("fallback", False):
                 return None
             break
     return ds.catalog.add_revision(episode_id, labels, source, author, info=info)

@@ -1,0 +1,229 @@
+"""The LLM labeler: prompt, ask, check, ask again with the error, or fall back to the rules (flagged).
+
+An invalid labelling is never stored: every stored `llm` revision is either a checked answer expanded to steps or
+the rule labels with info {"fallback": true, "errors": [...]}. Replies are cached by prompt hash inside the dataset
+(labels/llm-cache/<sha256>.json), so a re-run costs nothing; token usage and cost go into each revision's info.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from collector import Episode, UserError
+from collector.atomic import write_text
+
+from .backends import BackendConfig, BackendError, Reply, make_backend, price_of
+from .prompt import (Example, InvalidAnswer, Prompt, PromptConfig, build_prompt, example_usable, parse_answer,
+                     retry_messages)
+from .rules import rule_labels
+from .stages import labels_from_boundaries
+from .store import Target, load_target, select_rows, store
+
+CACHE_DIR = "labels/llm-cache"
+
+
+@dataclass(frozen=True)
+class LLMConfig:
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+    retries: int = 2                   # further attempts after the first, each told what was wrong
+    jobs: int = 4                      # episodes in flight at once
+    use_cache: bool = True
+    rules: str | None = None           # the rule set to fall back to (default: the spec's)
+    price: tuple[float, float] | None = None   # USD per million input/output tokens (default: PRICES table)
+
+
+class ReplyCache:
+    """Replies by the hash of everything that determines them (backend, model, messages, schema)."""
+
+    def __init__(self, root: Path | None):
+        self.root = root
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def key(backend_name: str, messages: list[dict], schema: dict, max_tokens: int) -> str:
+        doc = {"backend": backend_name, "messages": messages, "schema": schema, "max_tokens": max_tokens}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+    def get(self, key: str) -> Reply | None:
+        if self.root is None:
+            return None
+        try:
+            return Reply(**json.loads((self.root / f"{key}.json").read_text()))
+        except (OSError, ValueError, TypeError):
+            return None   # absent or torn: ask again
+
+    def put(self, key: str, reply: Reply):
+        if self.root is not None:
+            with self._lock:
+                write_text(self.root / f"{key}.json", json.dumps(asdict(reply)))
+
+
+@dataclass
+class Outcome:
+    labels: np.ndarray
+    info: dict
+
+    @property
+    def fallback(self) -> bool:
+        return bool(self.info.get("fallback"))
+
+
+def ask(prompt: Prompt, backend, cache: ReplyCache, retries: int) -> tuple[list[int] | None, dict]:
+    """Ask until an answer checks out or the attempts are spent. Returns (step boundaries or None, record)."""
+    messages, errors = prompt.messages, []
+    # tokens of every reply used, and those of the calls made now (what this run is billed for)
+    usage = {"prompt_tokens": 0, "completion_tokens": 0, "calls": 0, "cached_calls": 0,
+             "billed_prompt_tokens": 0, "billed_completion_tokens": 0}
+    first_key = None
+    for attempt in range(1 + max(0, retries)):
+        key = cache.key(backend.name, messages, prompt.schema, backend.cfg.max_tokens)
+        first_key = first_key or key
+        reply = cache.get(key)
+        if reply is None:
+            try:
+                reply = backend.complete(messages, prompt.schema)
+            except BackendError as e:
+                errors.append(f"attempt {attempt + 1}: {e}")
+                continue   # same messages again: nothing was said that could be corrected
+            cache.put(key, reply)
+            usage["calls"] += 1
+            usage["billed_prompt_tokens"] += reply.prompt_tokens
+            usage["billed_completion_tokens"] += reply.completion_tokens
+        else:
+            usage["cached_calls"] += 1
+        usage["prompt_tokens"] += reply.prompt_tokens
+        usage["completion_tokens"] += reply.completion_tokens
+        try:
+            if reply.refusal or not reply.text:
+                raise InvalidAnswer(f"the model gave no answer ({(reply.refusal or 'empty reply')[:120]})")
+            steps = prompt.steps(reply.text)
+            return steps, {"attempts": attempt + 1, "errors": errors, "usage": usage, "prompt_sha256": first_key,
+                           "answer": parse_answer(reply.text)}
+        except InvalidAnswer as e:
+            errors.append(f"attempt {attempt + 1}: {e}")
+            messages = retry_messages(messages, reply.text, str(e))
+    return None, {"attempts": 1 + max(0, retries), "errors": errors, "usage": usage, "prompt_sha256": first_key}
+
+
+def label_target(target: Target, example: Example, backend, cfg: LLMConfig, cache: ReplyCache) -> Outcome:
+    spec, n = target.spec, len(target.actions)
+    prompt = build_prompt(spec, target.actions, example, cfg.prompt)
+    steps, record = ask(prompt, backend, cache, cfg.retries)
+    if cfg.price:
+        price = cfg.price
+    elif backend.name.startswith("local:"):
+        price = (0.0, 0.0)   # runs here: no bill
+    else:
+        price = price_of(backend.model)
+    u = record["usage"]
+    cost = (u["billed_prompt_tokens"] * price[0] + u["billed_completion_tokens"] * price[1]) / 1e6 if price else 0.0
+    info = {"backend": backend.name, "compressed": cfg.prompt.compress, "numbered": cfg.prompt.numbered,
+            "items": prompt.n_items, "example": {"episode": example.episode_id, "source": example.source},
+            **record, "cost_usd": round(cost, 6), "price_known": price is not None, "fallback": steps is None}
+    if steps is None:
+        fb = rule_labels(spec, target.actions, cfg.rules)
+        info.update(fallback_rules=fb.rules, boundaries=fb.boundaries)
+        return Outcome(fb.labels, info)
+    info["boundaries"] = steps
+    return Outcome(labels_from_boundaries(steps, n), info)
+
+
+# ---------------------------------------------------------------- in-context examples
+
+def example_from_episode(ds, row, rules: str | None = None) -> Example:
+    """An episode as an example: its newest human labels, else its newest rule labels, else rules computed now."""
+    target = load_target(ds, row)
+    for source in ("human", "rule"):
+        rev = ds.catalog.newest(row.id, source)
+        if rev is not None:
+            return Example(row.id, target.actions, np.asarray(rev.labels), source)
+    r = rule_labels(target.spec, target.actions, rules)
+    return Example(row.id, target.actions, r.labels, f"rules:{r.rules} (computed)")
+
+
+def example_from_file(path, rules: str | None = None) -> Example:
+    with Episode(path) as ep:
+        actions, spec, eid = ep.actions(), ep.spec, ep.meta.get("episode_id") or Path(path).stem
+    r = rule_labels(spec, actions, rules)
+    return Example(eid, actions, r.labels, f"rules:{r.rules} (computed)")
+
+
+class ExamplePicker:
+    """The in-context example for each target: a labelled episode of the same task that is not the target (human
+    labels preferred over rule labels), or the one the user named."""
+
+    def __init__(self, ds, chosen: str | None = None, rules: str | None = None):
+        self.ds, self.rules, self._cache = ds, rules, {}
+        self.chosen = None
+        if chosen:
+            self.chosen = example_from_file(chosen, rules) if chosen.endswith(".mcap") else \
+                example_from_episode(ds, ds.catalog.episode(chosen), rules)
+
+    def _ranked(self, task: str) -> list:
+        if task not in self._cache:
+            rows = [r for r in self.ds.catalog.episodes(task=task) if r.n_steps > 0 and r.status != "rejected"]
+            rank = {"human": 0, "rule": 1}
+            def score(r):
+                have = self.ds.catalog.sources(r.id)
+                return min((rank[s] for s in have if s in rank), default=2)
+            self._cache[task] = [[r, None] for r in sorted(rows, key=score)]
+        return self._cache[task]
+
+    def __call__(self, target: Target) -> Example:
+        if self.chosen is not None:
+            if self.chosen.episode_id == target.row.id:
+                raise UserError(f"--example {self.chosen.episode_id}: the example cannot be the episode to label")
+            return self.chosen
+        for item in self._ranked(target.row.task):
+            row, ex = item
+            if row.id == target.row.id:
+                continue
+            if ex is None:
+                ex = item[1] = example_from_episode(self.ds, row, self.rules)
+            if len(ex.labels) == len(ex.actions) and example_usable(ex, target.spec.num_stages):
+                return ex
+        raise UserError(f"{self.ds.root}: no other {target.row.task} episode with usable labels to show the model "
+                        "as an example; record or label another one, or pass --example EPISODE.mcap")
+
+
+# ---------------------------------------------------------------- the dataset run
+
+def label_dataset(ds, backend_cfg: BackendConfig, cfg: LLMConfig = LLMConfig(), episodes=None,
+                  example: str | None = None, backend=None, on_progress=None) -> dict:
+    """LLM-label the episodes, `cfg.jobs` at a time; store each outcome (answer or flagged fallback) as it lands."""
+    backend = backend or make_backend(backend_cfg)
+    rows = select_rows(ds, episodes)
+    picker = ExamplePicker(ds, example, cfg.rules)
+    targets = [load_target(ds, r) for r in rows]
+    jobs = [(t, picker(t)) for t in targets]   # examples are picked here, in this thread (catalog reads)
+    cache = ReplyCache(ds.root / CACHE_DIR if cfg.use_cache else None)
+    summary = {"episodes": len(jobs), "stored": 0, "unchanged": 0, "fallback": [], "prompt_tokens": 0,
+               "completion_tokens": 0, "calls": 0, "cached_calls": 0, "cost_usd": 0.0}
+    author = f"llm:{backend.name}"
+    with ThreadPoolExecutor(max(1, cfg.jobs)) as pool:
+        futures = {pool.submit(label_target, t, ex, backend, cfg, cache): t for t, ex in jobs}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            for f in sorted(done, key=lambda f: f.exception() is not None):   # store finished work first
+                if f.exception() is not None:
+                    for p in pending:
+                        p.cancel()
+                    raise f.exception()
+                target, out = futures[f], f.result()
+                rev = store(ds, target.row.id, out.labels, "llm", author, out.info)
+                summary["stored" if rev else "unchanged"] += 1
+                if out.fallback:
+                    summary["fallback"].append({"episode": target.row.id, "errors": out.info["errors"]})
+                for k in ("prompt_tokens", "completion_tokens", "calls", "cached_calls"):
+                    summary[k] += out.info["usage"][k]
+                summary["cost_usd"] += out.info["cost_usd"]
+                if on_progress:
+                    on_progress(target.row, out)
+    return summary

@@ -1,0 +1,240 @@
+"""The LLM labeler against real HTTP servers on loopback that speak the OpenAI and Anthropic APIs, and against
+SmolLM2 in process."""
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import numpy as np
+import pytest
+
+from labeler.backends import BackendConfig, price_of
+from labeler.llm import CACHE_DIR, ExamplePicker, LLMConfig, label_dataset
+from labeler.prompt import PromptConfig, build_prompt
+from labeler.rules import label_dataset as rule_label_dataset
+from labeler.rules import rule_labels
+from labeler.stages import labels_from_boundaries
+from labeler.store import load_target
+
+
+class FakeServer:
+    """Answers each POST with the next scripted reply (the last one repeats); records every request body."""
+
+    def __init__(self, render):
+        self.replies, self.requests, self.render = [], [], render
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *a):
+                pass
+
+            def do_POST(self):
+                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+                server.requests.append({"path": self.path, "body": body, "key": self.headers.get("Authorization")
+                                        or self.headers.get("x-api-key")})
+                reply = server.replies[min(len(server.requests), len(server.replies)) - 1]
+                if reply.get("close"):
+                    self.close_connection = True
+                    self.connection.shutdown(2)   # drop the connection without an answer
+                    return
+                if reply.get("sleep"):
+                    time.sleep(reply["sleep"])
+                data = json.dumps(server.render(reply, body)).encode()
+                self.send_response(reply.get("status", 200))
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.port = self.httpd.server_address[1]
+        threading.Thread(target=self.httpd.serve_forever, daemon=True).start()
+
+    def close(self):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+def openai_shape(reply, body):
+    return {"id": "chatcmpl-1", "object": "chat.completion", "created": 0, "model": body["model"],
+            "choices": [{"index": 0, "finish_reason": "stop",
+                         "message": {"role": "assistant", "content": reply.get("content"),
+                                     "refusal": reply.get("refusal")}}],
+            "usage": {"prompt_tokens": 120, "completion_tokens": 9, "total_tokens": 129}}
+
+
+def anthropic_shape(reply, body):
+    content = ([{"type": "tool_use", "id": "toolu_01", "name": "stage_boundaries", "input": reply["input"]}]
+               if "input" in reply else [{"type": "text", "text": reply.get("text", "I cannot help with that.")}])
+    return {"id": "msg_01", "type": "message", "role": "assistant", "model": body["model"], "content": content,
+            "stop_reason": "tool_use" if "input" in reply else "end_turn", "stop_sequence": None,
+            "usage": {"input_tokens": 200, "output_tokens": 12}}
+
+
+@pytest.fixture
+def openai_server():
+    s = FakeServer(openai_shape)
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def labelled(dataset):
+    rule_label_dataset(dataset)
+    return dataset
+
+
+def right_items(ds, episode_id, compress=True):
+    """The run (or step) indices of the rule boundaries: the answer a perfect model gives."""
+    target = load_target(ds, ds.catalog.episode(episode_id))
+    prompt = build_prompt(target.spec, target.actions, ExamplePicker(ds)(target), PromptConfig(compress=compress))
+    bounds = rule_labels(target.spec, target.actions).boundaries
+    return [int(np.searchsorted(prompt.starts, b)) for b in bounds], prompt
+
+
+def run_openai(ds, server, retries=2, timeout=5.0, episode="pour-1", **kw):
+    cfg = BackendConfig("openai", "gpt-4o-mini", f"http://127.0.0.1:{server.port}/v1", timeout_s=timeout)
+    return label_dataset(ds, cfg, LLMConfig(retries=retries, jobs=2, **kw), episodes=[episode])
+
+
+def assert_catalog_valid(ds):
+    for rev in ds.catalog.revisions(source="llm"):
+        row = ds.catalog.episode(rev.episode_id)
+        assert len(rev.labels) == row.n_steps
+        assert np.all(np.diff(rev.labels) >= 0) and rev.labels[0] >= 0 and rev.labels[-1] < row.num_stages
+
+
+def test_correct_answer_is_expanded_and_stored_with_usage(labelled, openai_server, monkeypatch):
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test-secret-123")
+    items, prompt = right_items(labelled, "pour-1")
+    openai_server.replies = [{"content": json.dumps({"boundaries": items})}]
+    s = run_openai(labelled, openai_server)
+    assert s["stored"] == 1 and not s["fallback"] and s["calls"] == 1
+    rev = labelled.catalog.newest("pour-1", "llm")
+    assert rev.labels == labelled.catalog.newest("pour-1", "rule").labels
+    assert rev.author == "llm:openai:gpt-4o-mini" and rev.info["fallback"] is False
+    assert rev.info["usage"]["prompt_tokens"] == 120 and rev.info["cost_usd"] > 0 and rev.info["price_known"]
+    req = openai_server.requests[0]
+    assert req["path"] == "/v1/chat/completions"
+    assert req["body"]["response_format"]["type"] == "json_object"     # what llama.cpp's server accepts
+    assert req["body"]["response_format"]["schema"]["properties"]["boundaries"]["maxItems"] == 3
+    assert req["body"]["messages"] == prompt.messages
+    assert "sk-test-secret-123" not in json.dumps(rev.info)   # the key travels in the header only
+    assert req["key"] == "Bearer sk-test-secret-123"
+
+
+def test_off_by_one_is_valid_and_kept(labelled, openai_server):
+    items, prompt = right_items(labelled, "pour-0")
+    shifted = [i + 1 for i in items]
+    openai_server.replies = [{"content": json.dumps({"boundaries": shifted})}]
+    run_openai(labelled, openai_server, episode="pour-0")
+    rev = labelled.catalog.newest("pour-0", "llm")
+    assert rev.info["fallback"] is False and rev.info["answer"] == shifted
+    assert rev.labels == labels_from_boundaries([int(prompt.starts[i]) for i in shifted], prompt.n_steps).tolist()
+    assert rev.labels != labelled.catalog.newest("pour-0", "rule").labels
+
+
+def test_malformed_json_is_retried_with_the_error(labelled, openai_server):
+    items, _ = right_items(labelled, "pour-1")
+    openai_server.replies = [{"content": '{"boundaries": [1, 2'}, {"content": json.dumps({"boundaries": items})}]
+    run_openai(labelled, openai_server)
+    rev = labelled.catalog.newest("pour-1", "llm")
+    assert rev.info["fallback"] is False and rev.info["attempts"] == 2
+    assert "not valid JSON" in rev.info["errors"][0]
+    second = openai_server.requests[1]["body"]["messages"]
+    assert second[-2] == {"role": "assistant", "content": '{"boundaries": [1, 2'}
+    assert "not valid JSON" in second[-1]["content"]
+
+
+@pytest.mark.parametrize("reply, error", [
+    ({"content": json.dumps({"boundaries": [1, 2]})}, "expected 3 boundaries, got 2"),
+    ({"content": json.dumps({"boundaries": [3, 2, 1]})}, "strictly increasing"),
+    ({"content": json.dumps({"boundaries": [1, 2, 99]})}, "outside"),
+    ({"content": None, "refusal": "I'm sorry, I can't help with that."}, "no answer"),
+])
+def test_invalid_answers_end_in_a_flagged_rule_fallback(labelled, openai_server, reply, error):
+    openai_server.replies = [reply]
+    s = run_openai(labelled, openai_server, retries=2)
+    assert len(openai_server.requests) == 3 and len(s["fallback"]) == 1
+    rev = labelled.catalog.newest("pour-1", "llm")
+    assert rev.info["fallback"] is True and rev.info["fallback_rules"] == "paper"
+    assert len(rev.info["errors"]) == 3 and error in rev.info["errors"][0]
+    assert rev.labels == labelled.catalog.newest("pour-1", "rule").labels
+    assert_catalog_valid(labelled)
+
+
+@pytest.mark.parametrize("reply, error", [({"close": True}, "connection failed"), ({"sleep": 1.5}, "no answer within")])
+def test_no_answer_at_all_ends_in_a_flagged_fallback(labelled, openai_server, reply, error):
+    openai_server.replies = [reply]
+    run_openai(labelled, openai_server, retries=1, timeout=0.5)
+    rev = labelled.catalog.newest("pour-1", "llm")
+    assert rev.info["fallback"] is True and all(error in e for e in rev.info["errors"])
+    assert not (labelled.root / CACHE_DIR).exists() or not list((labelled.root / CACHE_DIR).glob("*.json"))
+
+
+def test_second_run_is_served_from_the_cache(labelled, openai_server):
+    items, _ = right_items(labelled, "pour-1")
+    openai_server.replies = [{"content": json.dumps({"boundaries": items})}]
+    run_openai(labelled, openai_server)
+    assert len(openai_server.requests) == 1
+    s = run_openai(labelled, openai_server)
+    assert len(openai_server.requests) == 1, "the server was asked again"
+    assert s["cached_calls"] == 1 and s["calls"] == 0 and s["unchanged"] == 1 and s["cost_usd"] == 0
+    assert len(list((labelled.root / CACHE_DIR).glob("*.json"))) == 1
+    run_openai(labelled, openai_server, use_cache=False)
+    assert len(openai_server.requests) == 2
+
+
+def test_whole_dataset_in_parallel_uncompressed(labelled, openai_server):
+    """Every episode labelled concurrently; the uncompressed prompt asks for step indices."""
+    answers = {}
+    for e in ("pour-0", "pour-1", "pour-2"):
+        items, prompt = right_items(labelled, e, compress=False)
+        answers[prompt.messages[1]["content"]] = items
+    server = FakeServer(lambda reply, body: openai_shape(
+        {"content": json.dumps({"boundaries": answers[body["messages"][1]["content"]]})}, body))
+    server.replies = [{}]
+    try:
+        cfg = BackendConfig("openai", "local-model", f"http://127.0.0.1:{server.port}/v1")
+        s = label_dataset(labelled, cfg, LLMConfig(prompt=PromptConfig(compress=False), jobs=3))
+    finally:
+        server.close()
+    assert s["stored"] == 3 and not s["fallback"] and len(server.requests) == 3
+    for e in ("pour-0", "pour-1", "pour-2"):
+        rev = labelled.catalog.newest(e, "llm")
+        assert rev.labels == labelled.catalog.newest(e, "rule").labels and rev.info["compressed"] is False
+        assert rev.info["price_known"] is False and rev.info["cost_usd"] == 0   # unknown model: no price
+
+
+def test_anthropic_backend_uses_forced_tool_use(labelled, monkeypatch):
+    monkeypatch.setenv("ANTHROPIC_API_KEY", "test-anthropic-key")
+    items, _ = right_items(labelled, "pour-2")
+    server = FakeServer(anthropic_shape)
+    server.replies = [{"text": "Sorry."}, {"input": {"boundaries": items}}]
+    try:
+        cfg = BackendConfig("anthropic", "claude-3-5-sonnet-20241022", f"http://127.0.0.1:{server.port}")
+        s = label_dataset(labelled, cfg, LLMConfig(retries=1), episodes=["pour-2"])
+    finally:
+        server.close()
+    assert not s["fallback"]
+    body = server.requests[0]["body"]
+    assert server.requests[0]["path"] == "/v1/messages" and "test-anthropic-key" in server.requests[0]["key"]
+    assert body["tool_choice"] == {"type": "tool", "name": "stage_boundaries"}
+    assert body["system"] and all(m["role"] != "system" for m in body["messages"])
+    rev = labelled.catalog.newest("pour-2", "llm")
+    assert rev.labels == labelled.catalog.newest("pour-2", "rule").labels and rev.info["attempts"] == 2
+    assert rev.info["usage"]["prompt_tokens"] == 400
+    assert rev.info["cost_usd"] == pytest.approx((400 * 3 + 24 * 15) / 1e6)
+    assert price_of("claude-3-5-sonnet-20241022") == (3.0, 15.0)
+
+
+def test_local_smollm2_end_to_end(labelled):
+    pytest.importorskip("llama_cpp", reason="llama-cpp-python is not installed")
+    s = label_dataset(labelled, BackendConfig("local"), LLMConfig(jobs=1, retries=1), episodes=["pour-1"])
+    rev = labelled.catalog.newest("pour-1", "llm")
+    assert rev.author.startswith("llm:local:SmolLM2")
+    assert s["calls"] >= 1 and rev.info["usage"]["prompt_tokens"] > 100
+    if rev.info["fallback"]:   # a 135M model may fail; then the rules stand in, flagged
+        assert rev.labels == labelled.catalog.newest("pour-1", "rule").labels and rev.info["errors"]
+    assert_catalog_valid(labelled)

@@ -1,0 +1,40 @@
+"""Rule labels of simulated demonstrations scored against the simulator's physics truth."""
+import pytest
+
+from collector import Dataset, load_task
+from labeler.evaluate import evaluate
+from labeler.rules import label_dataset
+from labeler.stages import boundaries_from_labels
+
+pytest.importorskip("sim", reason="the simulator package is not importable")
+from collector.record import record_scripted  # noqa: E402
+
+SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000}}
+
+
+@pytest.fixture(scope="module")
+def sim_ds(tmp_path_factory):
+    ds = Dataset(tmp_path_factory.mktemp("sim") / "ds", create=True)
+    for task in ("pouring", "peg_insertion"):
+        spec = load_task(task)
+        record_scripted(ds, spec, spec.resolve_params({}), seed=1, sim_params=SMALL)
+    yield ds
+    ds.close()
+
+
+def test_peg_rules_agree_with_physics_truth(sim_ds):
+    label_dataset(sim_ds)
+    peg = [r for r in sim_ds.catalog.episodes(task="peg_insertion")]
+    r = evaluate(sim_ds, "rule", "truth", [e.id for e in peg])
+    assert r["episodes"] == 1 and r["accuracy"] >= 0.9 and r["worst_boundary_error"] <= 5
+
+
+def test_pouring_rules_find_the_rotations_of_the_physics_truth(sim_ds):
+    label_dataset(sim_ds)
+    (row,) = sim_ds.catalog.episodes(task="pouring")
+    rule = boundaries_from_labels(sim_ds.catalog.newest(row.id, "rule").labels, 4)
+    truth = boundaries_from_labels(sim_ds.catalog.newest(row.id, "truth").labels, 4)
+    # the first -phi and the first +phi are where the physics says pouring starts and ends; "the first hold after
+    # rotating" is earlier than the flow's steady state whenever the demonstrator pauses mid-rotation
+    assert abs(rule[0] - truth[0]) <= 3 and abs(rule[2] - truth[2]) <= 3
+    assert rule[1] <= truth[1]
