@@ -56,6 +56,8 @@ class Env:
         if bad:
             raise ValueError(f"unknown sensor(s) {sorted(bad)}; choose from {sorted(known)}")
         self.streams = {k: known[k] for k in senses}
+        # step_scale: one factor for every axis or one per axis (x, y, z, phi)
+        self.scale = np.broadcast_to(np.asarray(cfg.step_scale, float), (4,)).copy()
         self.tactile = Tactile(s.tactile_size, s.tactile_noise) if "tactile" in self.streams else None
         self.audio = None
 
@@ -93,7 +95,7 @@ class Env:
         return {"t": 0.0, "samples": samples}
 
     def step(self, move):
-        move = np.asarray(move, float).reshape(4) * self.cfg.step_scale
+        move = np.asarray(move, float).reshape(4) * self.scale
         self.events = []
         self._command(move)
         samples = {k: [] for k in self.streams}

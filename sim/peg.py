@@ -223,8 +223,9 @@ class PegEnv(Env):
 
 
 class PegExpert:
-    """Aligns in x and y (random order, with hesitations), descends until the key meets the shoulder, turns +phi
-    until the key drops into the keyway, then inserts to the bottom."""
+    """Aligns in x and y (random order, with hesitations, sometimes overshooting in x and coming back), descends
+    until the key meets the shoulder (noticing it a few pushes late), turns +phi until the key drops into the
+    keyway, then inserts to the bottom; a short random pause may precede each phase."""
 
     def __init__(self, env: PegEnv, seed: int):
         r = self.r = np.random.default_rng(seed)
@@ -234,11 +235,16 @@ class PegExpert:
         self.order = r.choice(["xy", "yx", "mix"])
         self.extra = int(r.integers(0, 3))                 # pushes after contact before noticing the block
         self.aim = r.normal(0, 0.12 * k)                   # within the chamfer: it guides the rest
-        self.phase = "align"
+        self.overshoot = 3 * int(r.random() < 0.25 * k)    # steps past the hole in x, then corrected
+        self.gaps = {p: int(r.integers(0, 3)) for p in ("descend", "rotate", "insert")}   # pauses before a phase
+        self.phase, self.travel = "align", None
+
+    def _enter(self, phase):
+        self.phase, self.wait = phase, self.gaps[phase]
 
     def act(self, obs, info=None):
         env = self.env
-        step = env.cfg.step_scale * env.step_sizes[0] * 100
+        step = env.scale[0] * env.step_sizes[0] * 100
         hold, sign = np.zeros(4), lambda i, s: np.eye(4)[i] * s
         if self.wait > 0:
             self.wait -= 1
@@ -246,25 +252,37 @@ class PegExpert:
         if self.phase != "insert" and self.r.random() < self.pause:
             return hold
         if self.phase == "align":
-            ex, ey = env.g[0] - (env.bx + self.aim), env.gy - env.by
+            if self.travel is None:
+                self.travel = 1.0 if env.bx + self.aim > env.g[0] else -1.0
+            goal = env.bx + self.aim + self.travel * self.overshoot * step
+            ex, ey = env.g[0] - goal, env.gy - env.by
+            if self.overshoot and abs(ex) <= step / 2:
+                self.overshoot = 0                         # went past the hole: come back
+                ex = env.g[0] - (env.bx + self.aim)
             moves = [(0, ex), (1, ey)] if self.order != "yx" else [(1, ey), (0, ex)]
             if self.order == "mix":
                 self.r.shuffle(moves)
             for i, e in moves:
                 if abs(e) > step / 2:
                     return sign(i, -np.sign(e))
-            self.phase = "descend"
+            self._enter("descend")
+            if self.wait:
+                return self.act(obs, info)
         if self.phase == "descend":
             if "key_contact" not in env.fired:
                 return sign(2, -1)
             if self.extra > 0:
                 self.extra -= 1
                 return sign(2, -1)
-            self.phase = "rotate"
+            self._enter("rotate")
+            if self.wait:
+                return self.act(obs, info)
         if self.phase == "rotate":
             if "key_aligned" not in env.fired:
                 return sign(3, +1)
-            self.phase = "insert"
+            self._enter("insert")
+            if self.wait:
+                return self.act(obs, info)
         if "peg_bottom" in env.fired:
             return None
         return sign(2, -1)

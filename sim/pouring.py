@@ -26,7 +26,7 @@ class PouringConfig:
     target_mass_g: float = 40.0
     target_offset_range_m: tuple = (0.0, 0.03)   # paper: 0-3 cm in demonstrations, 0-6 cm at test
     distractor: str | None = None                # None | "color" (red cups) | "clutter" (objects by the target)
-    step_scale: float = 5.0                      # official steps (0.75 mm, 0.2 deg) x5: episodes of ~20-40 s
+    step_scale: float | tuple = 5.0              # official steps (0.75 mm, 0.2 deg) x5 (or per axis x, y, z, phi)
     bead_mass_g: float = 0.5
     bead_radius_cm: float = 0.18
     success_tol_g: float = 5.0
@@ -282,33 +282,36 @@ class PouringEnv(Env):
 
 
 class PouringExpert:
-    """Aligns with -x (an overshoot corrected with +x), tilts with -phi until beads flow, holds, and tilts back
-    with +phi when the scale, extrapolated by its recent rate, reaches the target."""
+    """Pours like the paper's demonstrations: after a few idle steps aligns with -x (sometimes overshooting and
+    correcting with +x), pauses, tilts with one unbroken run of -phi until beads flow, holds (tilting one step
+    further, now and then, when the stream dries up), and tilts back with +phi once the scale, plus what the
+    felt outflow says is still on its way, reaches the target."""
 
     def __init__(self, env: PouringEnv, seed: int):
         r = self.r = np.random.default_rng(seed)
         k = env.cfg.expert_noise
         self.env = env
         self.aim = POUR_LEAD + r.normal(0, 0.4 * k)                     # cm left of the target's axis
-        self.lead_s = 0.4 + r.normal(0, 0.03 * k)                       # time the stream takes to stop
-        self.pause = 0.06 * k                                            # chance of a hesitation step
-        self.wait = int(r.integers(0, 8))                                # leading holds
+        self.pause = 0.06 * k                                            # chance of a hesitation while aligning
+        self.wait = int(r.integers(0, 8))                                # idle steps before moving
+        self.wait_tilt = int(r.integers(0, 4))                           # pause between aligning and tilting
+        self.react = int(r.random() < 0.3 * k)                           # late to notice the first beads
+        self.gain = 2.3 + r.normal(0, 0.1 * k)                           # outflow still to come, per g/step felt
         self.overshoot = r.random() < 0.2 * k
-        self.phase, self.scale, self.src, self.held = "align", [], [], 0
+        self.phase, self.src, self.since_tilt = "align", [], 0
 
     def act(self, obs, info=None):
         env = self.env
         truth = (info or env.info())["truth"]
-        self.scale.append(truth["scale_g"])
-        self.src.append(truth["source_mass_g"])
-        step_cm = env.cfg.step_scale * env.step_sizes[0] * 100
+        self.src.append(truth["source_mass_g"])                         # the held load, felt through the gel
+        step_cm = env.scale[0] * env.step_sizes[0] * 100
         hold, sign = np.zeros(4), lambda i, s: np.eye(4)[i] * s
         if self.wait > 0:
             self.wait -= 1
             return hold
-        if self.phase in ("align", "tilt") and self.r.random() < self.pause:
-            return hold
         if self.phase == "align":
+            if self.r.random() < self.pause:
+                return hold
             err = env.cup.position.x - (env.tx - self.aim)
             if self.overshoot and err < 0:
                 self.overshoot = False
@@ -317,21 +320,26 @@ class PouringExpert:
                 return sign(0, -1)
             if err < -step_cm / 2:
                 return sign(0, +1)
-            self.phase = "tilt"
+            self.phase, self.wait = "tilt", self.wait_tilt
+            if self.wait:
+                return self.act(obs, info)
         if self.phase == "tilt":
             if "flow_start" not in env.fired:
                 return sign(3, -1)
+            if self.react > 0:
+                self.react -= 1
+                return sign(3, -1)
             self.phase = "hold"
         if self.phase == "hold":
-            self.held += 1
-            # what has left the cup is on its way to the scale; extrapolate the outflow (felt as the load
-            # falling) over the time the stream needs to stop
-            s, out = self.scale, self.src
+            self.since_tilt += 1
+            out = self.src
+            d1 = max(out[-2] - out[-1], 0.0) if len(out) > 1 else 0.0   # outflow over the last step
             rate = (out[-4] - out[-1]) / 0.6 if len(out) > 4 else 0.0
-            coming = truth["in_flight_g"]
-            if s[-1] + coming + rate * self.lead_s >= env.cfg.target_mass_g:
+            # the scale lags the stream: what leaves the cup now keeps arriving after the tilt-back starts
+            if truth["scale_g"] + self.gain * d1 >= env.cfg.target_mass_g:
                 self.phase = "return"
-            elif self.held > 8 and rate < 2.0 and truth["in_flight_g"] < 1.0:
+            elif self.since_tilt > 4 and rate < 2.0 and truth["in_flight_g"] < 1.0:
+                self.since_tilt = 0
                 return sign(3, -1)                                  # stream dried up: tilt a little further
             else:
                 return hold

@@ -160,3 +160,25 @@ def test_unknown_param_and_distractors():
         for d in ("color", "clutter"):
             img = sim.make(task, sensors=cfg, distractor=d).reset(0)["samples"]["rgb"][0][1]
             assert np.abs(img.astype(int) - plain).mean() > 0.3, (task, d)
+
+
+@pytest.mark.parametrize("task,rule", [("pouring", ("-phi", "hold", "+phi")), ("peg_insertion", ("+phi", "-z"))])
+def test_paper_rule_labels_follow_physics_stages(task, rule):
+    """The expert acts like the paper's demonstrators, so its paper-rule labels match the physics' stages."""
+    env = sim.make(task, sensors=NONE)
+    obs, info = env.reset(7), None
+    expert, names, truth = env.expert(7), {tuple(v): k for k, v in env.sign_patterns().items()}, []
+    labels, k, tilt = [], 0, []
+    while (signs := expert.act(obs, info)) is not None:
+        truth.append(env.info()["truth"]["stage"])          # the stage in which the action is chosen
+        name = names[tuple(np.sign(signs))]
+        k += k < len(rule) and name == rule[k]
+        labels.append(k)
+        tilt.append((name, "flow_start" in env.fired))
+        obs, _, term, trunc, info = env.step(env.move_for(signs))
+        if term or trunc:
+            break
+    assert np.mean(np.array(labels) == np.array(truth)) >= 0.9
+    if task == "pouring":   # one unbroken -phi run from the first tilt until the beads flow
+        first = [n for n, _ in tilt].index("-phi")
+        assert {n for n, flowing in tilt[first:] if not flowing} == {"-phi"}
