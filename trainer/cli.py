@@ -1,5 +1,81 @@
-"""The `msbot` subcommands of the trainer package."""
+"""The `msbot` subcommands of the trainer package: `trainset build`, `train` (and `eval`, in trainer/evaluate.py)."""
+from __future__ import annotations
+
+import json
 
 
 def register(sub):
     """Add this package's subcommands to the msbot parser."""
+    p = sub.add_parser("trainset", help="build a preprocessed, memory-mapped training set from curated episodes")
+    tsub = p.add_subparsers(dest="trainset_action", required=True, metavar="ACTION")
+    q = tsub.add_parser("build", help="preprocess the selected episodes once (images, log-mel audio, history)")
+    q.add_argument("dataset", help="dataset directory")
+    q.add_argument("out", help="training set directory to create (built in OUT.tmp, then renamed)")
+    q.add_argument("--split", default="20/10", help="train/validation proportion per setting (default 20/10)")
+    q.add_argument("--only-accepted", action="store_true", help="only episodes a reviewer accepted")
+    q.add_argument("--labels", default="human,llm,rule",
+                   help="label sources in order of preference (default human,llm,rule)")
+    q.add_argument("--task", help="the task to take when the dataset holds several")
+    q.add_argument("--seed", type=int, default=0, help="seed of the train/validation split (default 0)")
+    q.add_argument("--audio", default="window", metavar="MODE",
+                   help="window: six 0.5 s pieces of the last 3 s (paper, default) | anchored: the 0.5 s before each "
+                        "frame's step, so streaming inference encodes one new piece per step")
+    q.set_defaults(func=cmd_trainset_build)
+
+    p = sub.add_parser("train", help="train MS-Bot, a baseline or an ablation on a training set")
+    p.add_argument("trainset", help="directory written by 'msbot trainset build'")
+    p.add_argument("out", help="run directory (config.json, checkpoint.pt, best.pt, metrics.jsonl)")
+    p.add_argument("--method", default="msbot", help="msbot | concat | du | mulsa (default msbot)")
+    p.add_argument("--ablate", help="MS-Bot ablation, each removing one more: no_blur | no_stage | no_state")
+    p.add_argument("--config", default="small",
+                   help="small (small CNN, CPU dry run) | paper (ResNet-18, 75 epochs) (default small)")
+    p.add_argument("--epochs", type=int, help="number of epochs (default: the configuration's)")
+    p.add_argument("--batch-size", type=int, help="samples per batch (default 32)")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default 1e-4)")
+    p.add_argument("--gate-lambda", type=float, help="weight of the gate penalty λ (default 5)")
+    p.add_argument("--gamma-before", type=int, help="soft window before a stage boundary, steps (default 15)")
+    p.add_argument("--gamma-after", type=int, help="soft window after a stage boundary, steps (default 15; code: 5)")
+    p.add_argument("--pretrained", help="torchvision ResNet-18 state-dict file to start the encoders from")
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu); torchrun for several GPUs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: every core available)")
+    p.add_argument("--max-batches", type=int, help="batches per epoch at most (quick dry runs)")
+    p.add_argument("--resume", action="store_true", help="continue the run in OUT from its last checkpoint")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_trainset_build(args):
+    from collector.dataset import parse_labels, parse_split
+
+    from .trainset import BuildOptions, Preprocess, build
+    opts = BuildOptions(split=parse_split(args.split), only_accepted=args.only_accepted,
+                        labels=parse_labels(args.labels), task=args.task, seed=args.seed,
+                        pre=Preprocess(audio_mode=args.audio))
+    m = build(args.dataset, args.out, opts)
+    print(f"{args.out}: {m['samples']} samples from {len(m['episodes'])} {m['task']} episodes "
+          f"(train {m['counts']['train']}, val {m['counts']['val']})")
+    return 0
+
+
+def cmd_train(args):
+    from collector import UserError
+
+    from .train import make_config, train
+    for name in ("epochs", "batch_size", "threads", "max_batches"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise UserError(f"--{name.replace('_', '-')} {v}: must be at least 1")
+    if args.lr is not None and args.lr <= 0:
+        raise UserError(f"--lr {args.lr}: must be positive")
+    if args.pretrained:
+        from pathlib import Path
+        if not Path(args.pretrained).is_file():
+            raise UserError(f"--pretrained {args.pretrained}: no such file")
+    cfg = make_config(args.method, args.ablate, args.config, train__epochs=args.epochs,
+                      train__batch_size=args.batch_size, train__lr=args.lr, train__device=args.device,
+                      train__seed=args.seed, train__threads=args.threads, train__max_batches=args.max_batches,
+                      loss__gate_lambda=args.gate_lambda, loss__gamma_before=args.gamma_before,
+                      loss__gamma_after=args.gamma_after, model__pretrained=args.pretrained)
+    m = train(args.trainset, args.out, cfg, resume=args.resume)
+    print(json.dumps(m))
+    return 0

@@ -1,0 +1,107 @@
+"""Models: every method trains and overfits, the gate penalty reaches only the gate, blur, stage tokens."""
+import numpy as np
+import pytest
+import torch
+from conftest import tiny
+
+from trainer.model import LossConfig, ResNet18, build_model, loss_fn, penalty_weights, prepare
+from trainer.trainset import TrainSet
+
+VARIANTS = [("msbot", None), ("msbot", "no_blur"), ("msbot", "no_stage"), ("msbot", "no_state"),
+            ("concat", None), ("du", None), ("mulsa", None)]
+
+
+def fixed_batch(ts, n=8):
+    idx = ts.indices("train")[np.linspace(0, len(ts.indices("train")) - 1, n).astype(int)]
+    return prepare(ts.batch(idx), ts.info, ts.pre, False)
+
+
+@pytest.mark.parametrize("method,ablate", VARIANTS)
+def test_each_method_overfits_a_tiny_batch(pouring_ts, method, ablate):
+    ts = TrainSet(pouring_ts / "ts")
+    torch.manual_seed(0)
+    model = build_model(ts.info, tiny(method, ablate).model, ts.pre.frames)
+    batch = fixed_batch(ts)
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
+    first = None
+    for step in range(1, 151):
+        model.train()
+        loss, parts = loss_fn(model(batch), batch, LossConfig())
+        first = first if first is not None else float(parts["ce"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 10 == 0:
+            model.eval()
+            with torch.no_grad():
+                out = model(batch)
+            if (out["logits"].argmax(1) == batch["action"]).all():
+                break
+    assert (out["logits"].argmax(1) == batch["action"]).all(), f"not overfit after {step} steps"
+    assert float(torch.nn.functional.cross_entropy(out["logits"], batch["action"])) < 0.5 * first
+    assert (out["gate"] is not None) == (method == "msbot" and ablate not in ("no_stage", "no_state"))
+
+
+def test_gate_penalty_gradient_reaches_only_the_gate(pouring_ts):
+    ts = TrainSet(pouring_ts / "ts")
+    model = build_model(ts.info, tiny().model, ts.pre.frames)
+    model.set_stage_tokens(torch.randn(model.S, model.D), torch.ones(model.S, dtype=torch.bool))
+    batch = fixed_batch(ts)
+    out = model(batch)
+    pen = (out["gate"] * penalty_weights(batch, model.S, LossConfig())).mean()
+    named = list(model.named_parameters())
+    grads = torch.autograd.grad(pen, [p for _, p in named], allow_unused=True)
+    touched = {n for (n, _), g in zip(named, grads) if g is not None and g.abs().sum() > 0}
+    assert touched == {"gate.weight", "gate.bias"}
+    # the action loss, in contrast, reaches the state tokenizer and the encoders
+    ce = torch.nn.functional.cross_entropy(model(batch)["logits"], batch["action"])
+    grads = torch.autograd.grad(ce, [p for _, p in named], allow_unused=True)
+    touched = {n for (n, _), g in zip(named, grads) if g is not None and g.abs().sum() > 0}
+    assert "state_proj.weight" in touched and any(n.startswith("encoders.") for n in touched)
+
+
+def test_blur_replaces_attention_with_uniform_at_rate_p(pouring_ts):
+    ts = TrainSet(pouring_ts / "ts")
+    torch.manual_seed(1)
+    cfg = tiny().model
+    model = build_model(ts.info, cfg, ts.pre.frames)
+    B, M, T = 2000, model.M, model.T
+    tok = torch.randn(B, M, T, model.D)
+    batch = {"history": torch.randint(-1, model.A, (B, ts.pre.history)), "params": torch.zeros(B, 1, dtype=torch.long)}
+    with torch.no_grad():
+        model.train()
+        attn = model.fuse(tok, batch)["attn"]
+        uniform = torch.isclose(attn, torch.full_like(attn, 1 / (M * T)), atol=1e-7).all(-1).all(-1)
+        assert abs(uniform.float().mean().item() - cfg.blur_p) < 0.04
+        assert not torch.isclose(attn[~uniform], torch.full_like(attn[~uniform], 1 / (M * T)), atol=1e-7).all()
+        model.eval()
+        attn = model.fuse(tok, batch)["attn"]
+        assert not torch.isclose(attn, torch.full_like(attn, 1 / (M * T)), atol=1e-7).all(-1).all(-1).any()
+    no_blur = build_model(ts.info, tiny(ablate="no_blur").model, ts.pre.frames).train()
+    with torch.no_grad():
+        attn = no_blur.fuse(tok, batch)["attn"]
+    assert not torch.isclose(attn, torch.full_like(attn, 1 / (M * T)), atol=1e-7).all(-1).all(-1).any()
+
+
+def test_penalty_weights_soft_window():
+    S = 3
+    # steps 0..39: stage 0 until 20, then stage 1; sample at 10 steps before and 3 after the boundary, and far away
+    batch = {"stage": torch.tensor([0, 1, 0, 1]), "stage_prev": torch.tensor([-1, 0, -1, 0]),
+             "stage_next": torch.tensor([1, -1, 1, -1]), "since_start": torch.tensor([10, 3, 0, 40]),
+             "until_next": torch.tensor([10, 1 << 30, 30, 1 << 30])}
+    w = penalty_weights(batch, S, LossConfig(gamma_before=15, gamma_after=5))
+    assert w.tolist() == [[0, 0, 1], [0, 0, 1], [0, 1, 1], [1, 0, 1]]
+    w = penalty_weights(batch, S, LossConfig(gamma_before=5, gamma_after=2))
+    assert w.tolist() == [[0, 1, 1], [1, 0, 1], [0, 1, 1], [1, 0, 1]]
+
+
+def test_resnet18_loads_a_torchvision_state_dict(tmp_path):
+    src = ResNet18(3)
+    state = {k: torch.randn_like(v) if v.is_floating_point() else v for k, v in src.state_dict().items()}
+    state["fc.weight"], state["fc.bias"] = torch.zeros(1000, 512), torch.zeros(1000)   # as torchvision ships it
+    torch.save(state, tmp_path / "resnet18.pth")
+    rgb, audio = ResNet18(3), ResNet18(1)
+    rgb.load_torchvision(str(tmp_path / "resnet18.pth"))
+    audio.load_torchvision(str(tmp_path / "resnet18.pth"))
+    assert torch.equal(rgb.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
+    assert torch.allclose(audio.conv1.weight, state["conv1.weight"].sum(1, keepdim=True))

@@ -1,0 +1,113 @@
+"""The training loop (stage tokens after warm-up, exact resume, DDP path, CLI) and streaming inference."""
+import json
+import socket
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny
+
+from collector import Dataset
+from collector.cli import main as msbot
+from trainer.infer import Policy, replay
+from trainer.model import prepare
+from trainer.train import load_run, train
+from trainer.trainset import TrainSet
+
+
+def test_stage_tokens_equal_the_per_stage_mean_after_warmup(pouring_ts, tmp_path):
+    train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=1), quiet=True)
+    model, *_ = load_run(tmp_path / "run", "last")
+    assert bool(model.stage_ready)
+    ts = TrainSet(pouring_ts / "ts")
+    idx = ts.indices("train")
+    with torch.no_grad():
+        batch = prepare(ts.batch(idx), ts.info, ts.pre, False)
+        z = model(batch)["state"]
+    for s in range(model.S):
+        assert torch.allclose(model.stage_tokens[s], z[batch["stage"] == s].mean(0), atol=1e-5)
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and {"train_loss", "train_acc", "train_stage_acc", "val_acc"} <= json.loads(lines[0]).keys()
+
+
+def test_resume_reaches_the_same_loss(pouring_ts, tmp_path, monkeypatch):
+    import trainer.train as tt
+    full = train(pouring_ts / "ts", tmp_path / "full", tiny(train__epochs=2), quiet=True)
+    train(pouring_ts / "ts", tmp_path / "part", tiny(train__epochs=1), quiet=True)
+    steps = []
+    run_batch = tt.run_batch
+    monkeypatch.setattr(tt, "run_batch", lambda *a, **k: (steps.append(a[5]), run_batch(*a, **k))[1])
+    resumed = train(pouring_ts / "ts", tmp_path / "part", tiny(train__epochs=2), resume=True, quiet=True)
+    assert steps.count(True) == 2            # only the second epoch ran (max_batches=2)
+    assert resumed == full
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert len((tmp_path / "part" / "metrics.jsonl").read_text().splitlines()) == 2
+
+
+def test_ddp_world_size_one_gloo(pouring_ts, tmp_path, monkeypatch):
+    import torch.distributed as dist
+    if not dist.is_available():
+        pytest.skip("torch.distributed is not available in this build")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for k, v in {"WORLD_SIZE": "1", "RANK": "0", "LOCAL_RANK": "0", "MASTER_ADDR": "127.0.0.1",
+                 "MASTER_PORT": str(port)}.items():
+        monkeypatch.setenv(k, v)
+    m = train(pouring_ts / "ts", tmp_path / "ddp", tiny("mulsa", train__epochs=1, train__max_batches=1), quiet=True)
+    assert m["epoch"] == 1 and not dist.is_initialized()
+    assert (tmp_path / "ddp" / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("trainset,new_audio", [("ts", 6), ("ts_anchored", 1)])
+def test_streaming_gives_the_same_actions_as_full_reencoding(pouring_ts, tmp_path, trainset, new_audio):
+    train(pouring_ts / trainset, tmp_path / "run", tiny(train__epochs=1, train__max_batches=1), quiet=True)
+    ts = TrainSet(pouring_ts / trainset)
+    e = ts.manifest["episodes"][-1]
+    idx = np.arange(e["first_sample"], e["first_sample"] + e["n_steps"])
+    model, *_ = load_run(tmp_path / "run")
+    with torch.no_grad():   # the training-set path: every frame of every stack encoded in one batch
+        offline = torch.softmax(model(prepare(ts.batch(idx), ts.info, ts.pre, False))["logits"], 1)
+    runs = {}
+    with Dataset(pouring_ts / "ds") as ds:
+        for cache in (True, False):
+            policy = Policy.load(tmp_path / "run", cache=cache)
+            with ds.open(e["id"]) as ep:
+                runs[cache] = (replay(policy, ep), policy.analysis)
+    assert runs[True][0] == runs[False][0] == offline.argmax(1).tolist()
+    probs = torch.tensor([s.probs for s in runs[True][1]])
+    assert torch.allclose(probs, offline, atol=1e-5)
+    # streaming encodes only the newest frame of each visual modality (and the moving audio pieces)
+    assert [s.encoded for s in runs[True][1][1:]] == [2 + new_audio] * (e["n_steps"] - 1)
+    assert max(s.encoded for s in runs[False][1]) == 2 * 6 + 6
+    step = runs[True][1][-1]
+    assert set(step.modality_attention) == {"rgb", "audio", "tactile"}
+    assert abs(sum(step.modality_attention.values()) - 1) < 1e-5 and len(step.gate) == 4
+    assert json.loads(policy.analysis_json())["stages"][0] == "aligning"
+
+
+def test_policy_needs_the_conditioned_parameter_values_it_knows(pouring_ts, tmp_path):
+    train(pouring_ts / "ts", tmp_path / "run", tiny("concat", train__epochs=1, train__max_batches=1), quiet=True)
+    policy = Policy.load(tmp_path / "run")
+    policy.reset({"target_mass_g": 60})
+    assert policy.param_idx == [1]
+    with pytest.raises(Exception, match="target_mass_g"):
+        policy.reset({"target_mass_g": 50})
+
+
+def test_cli_trains_and_bad_input_is_one_line(pouring_ts, tmp_path, capsys):
+    assert msbot(["train", str(pouring_ts / "ts"), str(tmp_path / "r"), "--method", "du", "--epochs", "1",
+                  "--max-batches", "1", "--batch-size", "4", "--threads", "1"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["epoch"] == 1
+    for argv in (["train", str(pouring_ts / "ts"), str(tmp_path / "r")],                      # run exists
+                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--method", "lstm"],
+                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--method", "concat", "--ablate", "no_blur"],
+                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--device", "cuda:7"],
+                 ["train", str(tmp_path / "nothing"), str(tmp_path / "x")],
+                 ["trainset", "build", str(pouring_ts / "ds"), str(tmp_path / "t"), "--labels", "human,magic"],
+                 ["trainset", "build", str(tmp_path / "nothing"), str(tmp_path / "t")]):
+        assert msbot(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("msbot: error: "), err

@@ -1,0 +1,389 @@
+"""Training: one loop for every method, seeded, checkpointed every epoch, resumable, DDP under torchrun.
+
+A run directory holds
+  config.json      everything needed to rebuild the model and its inputs (configs, TaskInfo, preprocessing, spec)
+  checkpoint.pt    the last finished epoch: model, optimizer, scheduler, RNG states (written atomically)
+  best.pt          the weights with the best validation action accuracy (the last epoch's when there is no val split)
+  metrics.jsonl    one line per epoch: train and validation loss, action accuracy, stage accuracy, lr
+Randomness (shuffling, crops, jitter, blur) is drawn from generators seeded by (seed, epoch), so a resumed run repeats
+exactly what an uninterrupted one does.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import random
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from collector import UserError
+from collector.atomic import write_bytes, write_text
+from collector.progress import progress
+
+from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare
+from .trainset import TrainSet
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 75
+    batch_size: int = 32
+    lr: float = 1e-4
+    lr_step: int = 2              # epochs between learning-rate decays (paper; the code used 3)
+    lr_gamma: float = 0.9
+    warmup_epochs: int = 1        # then the stage tokens are set to the per-stage mean state token
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0              # torch CPU threads; 0: all cores this process may use
+    max_batches: int | None = None   # per epoch (dry runs, tests)
+    eval_batch_size: int = 64
+
+
+@dataclass
+class RunConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    augment: Augment = field(default_factory=Augment)
+
+    def to_dict(self) -> dict:
+        return {"model": asdict(self.model), "train": asdict(self.train), "loss": asdict(self.loss),
+                "augment": asdict(self.augment)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunConfig":
+        def make(kind, values):
+            names = {f.name for f in fields(kind)}
+            return kind(**{k: tuple(v) if isinstance(v, list) and k != "jitter" else v
+                           for k, v in values.items() if k in names})
+        aug = d.get("augment", {})
+        return cls(make(ModelConfig, d["model"]), make(TrainConfig, d["train"]), make(LossConfig, d["loss"]),
+                   Augment({k: tuple(v) for k, v in aug.get("jitter", {}).items()},
+                           tuple(aug.get("default", Augment().default))))
+
+
+PRESETS = {
+    # paper: ResNet-18 encoders, 75 epochs (a GPU job)
+    "paper": {"model": {"encoder": "resnet18"}, "train": {"epochs": 75}},
+    # small: a small CNN and a few epochs, for dry runs on a CPU
+    "small": {"model": {"encoder": "small"}, "train": {"epochs": 8}},
+}
+
+
+def make_config(method="msbot", ablate=None, preset="small", **overrides) -> RunConfig:
+    """A preset with overrides given as section__field=value, e.g. train__epochs=3, model__dim=32."""
+    if preset not in PRESETS:
+        raise UserError(f"--config {preset!r}: choose one of {', '.join(PRESETS)}")
+    cfg = RunConfig(ModelConfig(method=method, ablate=ablate))
+    for section, values in PRESETS[preset].items():
+        for k, v in values.items():
+            setattr(getattr(cfg, section), k, v)
+    for key, v in overrides.items():
+        section, name = key.split("__")
+        if v is not None:
+            setattr(getattr(cfg, section), name, v)
+    cfg.model.check()
+    return cfg
+
+
+# ---------------------------------------------------------------- distributed
+
+class Dist:
+    """torch.distributed when launched by torchrun (WORLD_SIZE set), else a single process."""
+
+    def __init__(self, device: str):
+        self.enabled = "WORLD_SIZE" in os.environ
+        self.rank, self.world = 0, 1
+        self.device = device
+        if not self.enabled:
+            return
+        import torch.distributed as dist
+        self.rank, self.world = int(os.environ.get("RANK", 0)), int(os.environ["WORLD_SIZE"])
+        if device.startswith("cuda"):
+            self.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+            torch.cuda.set_device(self.device)
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def sum(self, t: torch.Tensor) -> torch.Tensor:
+        if self.enabled:
+            import torch.distributed as dist
+            t = t.to(self.device)
+            dist.all_reduce(t)
+        return t
+
+    def barrier(self):
+        if self.enabled:
+            import torch.distributed as dist
+            dist.barrier()
+
+    def close(self):
+        if self.enabled:
+            import torch.distributed as dist
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
+
+def check_device(device: str):
+    if device == "cpu":
+        return
+    if not device.startswith("cuda"):
+        raise UserError(f"--device {device!r}: choose cpu or cuda")
+    if not torch.cuda.is_available():
+        raise UserError(f"--device {device}: no CUDA device is available here")
+
+
+# ---------------------------------------------------------------- the loop
+
+def epoch_generator(seed: int, epoch: int) -> torch.Generator:
+    """Seeds everything random in an epoch from (seed, epoch), so resuming repeats it exactly."""
+    s = seed * 1_000_003 + epoch
+    torch.manual_seed(s)
+    np.random.seed(s % (1 << 32))
+    random.seed(s)
+    return torch.Generator().manual_seed(s)
+
+
+def to_device(batch: dict, device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def batches(idx: np.ndarray, size: int, limit: int | None = None):
+    out = [idx[i:i + size] for i in range(0, len(idx), size)]
+    return out[:limit] if limit else out
+
+
+def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen=None):
+    batch = prepare(to_device(ts.batch(idx), device), ts.info, ts.pre, train, cfg.augment if train else None, gen)
+    out = model(batch)
+    loss, parts = loss_fn(out, batch, cfg.loss)
+    stats = {"n": len(idx), "loss": float(loss.detach()) * len(idx),
+             "acc": int((out["logits"].argmax(1) == batch["action"]).sum())}
+    if out["gate"] is not None:
+        stats["stage_acc"] = int((out["gate"].argmax(1) == batch["stage"]).sum())
+    return loss, stats
+
+
+def summarise(total: dict) -> dict:
+    n = max(1, total.get("n", 0))
+    out = {"loss": total.get("loss", 0.0) / n, "acc": total.get("acc", 0) / n}
+    if "stage_acc" in total:
+        out["stage_acc"] = total["stage_acc"] / n
+    return out
+
+
+def add(total: dict, stats: dict):
+    for k, v in stats.items():
+        total[k] = total.get(k, 0) + v
+
+
+@torch.no_grad()
+def evaluate(model, ts: TrainSet, idx, cfg: RunConfig, device) -> dict:
+    model.eval()
+    total = {}
+    for b in batches(idx, cfg.train.eval_batch_size):
+        add(total, run_batch(model, ts, b, cfg, device, False)[1])
+    return summarise(total)
+
+
+@torch.no_grad()
+def stage_means(model, ts: TrainSet, idx, cfg: RunConfig, device, dist: Dist):
+    """Per-stage mean of the state token over the training samples (no augmentation), summed over all ranks."""
+    model.eval()
+    S, D = model.S, model.D
+    sums = torch.zeros(S, D, dtype=torch.float64, device=device)
+    counts = torch.zeros(S, dtype=torch.float64, device=device)
+    for b in batches(idx, cfg.train.eval_batch_size):
+        batch = prepare(to_device(ts.batch(b), device), ts.info, ts.pre, False)
+        z = model(batch)["state"].double()
+        sums.index_add_(0, batch["stage"], z)
+        counts.index_add_(0, batch["stage"], torch.ones_like(batch["stage"], dtype=torch.float64))
+    sums, counts = dist.sum(sums), dist.sum(counts)
+    return (sums / counts.clamp(min=1).unsqueeze(1)).float(), counts > 0
+
+
+def save_torch(path: Path, obj):
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    write_bytes(path, buf.getvalue())
+
+
+def rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def run_config_json(cfg: RunConfig, ts: TrainSet) -> dict:
+    return {"format": "msbot-run/1", **cfg.to_dict(), "trainset": str(ts.root.resolve()), "task": ts.info.name,
+            "info": asdict(ts.info), "preprocess": asdict(ts.pre), "spec": ts.manifest["spec"],
+            "episodes": [{k: e[k] for k in ("id", "checksum", "split", "label_revision", "label_source")}
+                         for e in ts.manifest["episodes"]]}
+
+
+def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False, quiet: bool = False) -> dict:
+    """Train (or resume) a run; returns the last epoch's metrics."""
+    out = Path(out)
+    check_device(cfg.train.device)
+    ts = TrainSet(trainset)
+    ckpt_path = out / "checkpoint.pt"
+    state = None
+    if ckpt_path.exists():
+        if not resume:
+            raise UserError(f"{out}: holds a run already; pass --resume to continue it or choose a new directory")
+        saved = RunConfig.from_dict(json.loads((out / "config.json").read_text()))
+        for name in ("method", "ablate", "encoder", "dim"):
+            if getattr(saved.model, name) != getattr(cfg.model, name):
+                raise UserError(f"{out}: was trained with {name}={getattr(saved.model, name)!r}, "
+                                f"not {getattr(cfg.model, name)!r}")
+        saved.train.epochs, saved.train.device = cfg.train.epochs, cfg.train.device
+        cfg = saved
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    elif out.exists() and any(out.iterdir()) and not resume:
+        raise UserError(f"{out}: exists and is not empty; choose a new directory")
+
+    tc = cfg.train
+    torch.set_num_threads(tc.threads or max(1, len(os.sched_getaffinity(0))))
+    dist = Dist(tc.device)
+    device = torch.device(dist.device)
+    try:
+        torch.manual_seed(tc.seed)
+        model = build_model(ts.info, cfg.model, ts.pre.frames).to(device)
+        optim = torch.optim.Adam(model.parameters(), lr=tc.lr)
+        sched = torch.optim.lr_scheduler.StepLR(optim, step_size=tc.lr_step, gamma=tc.lr_gamma)
+        start, best = 0, -1.0
+        if state is not None:
+            model.load_state_dict(state["model"])
+            optim.load_state_dict(state["optimizer"])
+            sched.load_state_dict(state["scheduler"])
+            start, best = state["epoch"], state["best"]
+            torch.set_rng_state(state["rng"]["torch"])
+            np.random.set_state(state["rng"]["numpy"])
+            random.setstate(state["rng"]["python"])
+        net = model
+        if dist.enabled:
+            from torch.nn.parallel import DistributedDataParallel
+            net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                          find_unused_parameters=True)   # stage tokens sit unused during warm-up
+        if dist.main:
+            out.mkdir(parents=True, exist_ok=True)
+            write_text(out / "config.json", json.dumps(run_config_json(cfg, ts), indent=1))
+            _trim_metrics(out / "metrics.jsonl", start)
+        train_idx, val_idx = ts.indices("train"), ts.indices("val")
+        if not len(train_idx):
+            raise UserError(f"{ts.root}: has no training samples")
+        has_stage = cfg.model.method == "msbot" and cfg.model.stage
+        metrics = {}
+        with (progress() if dist.main and not quiet else _NoBar()) as bar:
+            task = bar.add_task("training", total=max(0, tc.epochs - start), status="")
+            for epoch in range(start, tc.epochs):
+                gen = epoch_generator(tc.seed, epoch)
+                order = _order(train_idx, gen, dist, tc.seed, epoch)
+                net.train()
+                total = {}
+                plan = batches(order, tc.batch_size, tc.max_batches)
+                inner = bar.add_task(f"epoch {epoch + 1}/{tc.epochs}", total=len(plan), status="")
+                for b in plan:
+                    loss, stats = run_batch(net, ts, b, cfg, device, True, gen)
+                    optim.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optim.step()
+                    add(total, stats)
+                    bar.update(inner, advance=1, status=_status(summarise(total)))
+                bar.remove_task(inner)
+                if has_stage and epoch + 1 == tc.warmup_epochs:
+                    model.set_stage_tokens(*stage_means(model, ts, train_idx, cfg, device, dist))
+                sched.step()
+                train_m = summarise({k: float(dist.sum(torch.tensor(float(v))).item()) for k, v in total.items()})
+                metrics = {"epoch": epoch + 1, "lr": optim.param_groups[0]["lr"],
+                           **{f"train_{k}": v for k, v in train_m.items()}}
+                if dist.main:
+                    if len(val_idx):
+                        metrics.update({f"val_{k}": v for k, v in evaluate(model, ts, val_idx, cfg, device).items()})
+                    score = metrics.get("val_acc", metrics["train_acc"])
+                    with open(out / "metrics.jsonl", "a") as f:
+                        f.write(json.dumps(metrics) + "\n")
+                    if score >= best:
+                        best = score
+                        save_torch(out / "best.pt", {"model": model.state_dict(), "epoch": epoch + 1,
+                                                     "metrics": metrics})
+                    save_torch(ckpt_path, {"epoch": epoch + 1, "best": best, "model": model.state_dict(),
+                                           "optimizer": optim.state_dict(), "scheduler": sched.state_dict(),
+                                           "rng": rng_state(), "config": cfg.to_dict()})
+                    bar.update(task, advance=1, status=_status(metrics))
+                dist.barrier()
+        return metrics
+    finally:
+        dist.close()
+
+
+class _NoBar:
+    """Stands in for the progress bar on non-main ranks and in quiet runs."""
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def add_task(self, *a, **k):
+        return None
+
+    def update(self, *a, **k):
+        pass
+
+    def remove_task(self, *a):
+        pass
+
+
+def _order(train_idx, gen, dist: Dist, seed: int, epoch: int) -> np.ndarray:
+    if dist.enabled:
+        from torch.utils.data import DistributedSampler
+        sampler = DistributedSampler(range(len(train_idx)), dist.world, dist.rank, shuffle=True, seed=seed)
+        sampler.set_epoch(epoch)
+        return train_idx[np.fromiter(iter(sampler), np.int64)]
+    return train_idx[torch.randperm(len(train_idx), generator=gen).numpy()]
+
+
+def _status(m: dict) -> str:
+    def get(k):
+        return m.get(k, m.get(f"train_{k}"))
+    s = f"loss {get('loss'):.3f} acc {get('acc'):.2f}"
+    if get("stage_acc") is not None:
+        s += f" stage {get('stage_acc'):.2f}"
+    if "val_acc" in m:
+        s += f" | val acc {m['val_acc']:.2f}"
+    return s
+
+
+def _trim_metrics(path: Path, start: int):
+    """Drop lines of epochs that a resume will redo (written before a crash that lost their checkpoint)."""
+    if not path.exists():
+        return
+    keep = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["epoch"] <= start]
+    write_text(path, "".join(line + "\n" for line in keep))
+
+
+def load_run(run: str | Path, which: str = "best", device: str = "cpu"):
+    """(model in eval mode, RunConfig, config.json dict) of a run directory."""
+    from .trainset import Preprocess, TaskInfo
+    run = Path(run)
+    cj = run / "config.json"
+    if not cj.exists():
+        raise UserError(f"{run}: not a training run (no config.json)")
+    d = json.loads(cj.read_text())
+    cfg = RunConfig.from_dict(d)
+    cfg.model.pretrained = None   # the weights come from the checkpoint
+    info = TaskInfo(**d["info"])
+    pre = Preprocess(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["preprocess"].items()})
+    path = run / ("best.pt" if which == "best" and (run / "best.pt").exists() else "checkpoint.pt")
+    if not path.exists():
+        raise UserError(f"{run}: has no checkpoint yet")
+    model = build_model(info, cfg.model, pre.frames)
+    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
+    return model.to(device).eval(), cfg, d, info, pre
