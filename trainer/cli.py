@@ -6,17 +6,13 @@ import json
 
 def register(sub):
     """Add this package's subcommands to the msbot parser."""
+    from collector.curation import add_curation_args
     p = sub.add_parser("trainset", help="build a preprocessed, memory-mapped training set from curated episodes")
     tsub = p.add_subparsers(dest="trainset_action", required=True, metavar="ACTION")
     q = tsub.add_parser("build", help="preprocess the selected episodes once (images, log-mel audio, history)")
     q.add_argument("dataset", help="dataset directory")
     q.add_argument("out", help="training set directory to create (built in OUT.tmp, then renamed)")
-    q.add_argument("--split", default="20/10", help="train/validation proportion per setting (default 20/10)")
-    q.add_argument("--only-accepted", action="store_true", help="only episodes a reviewer accepted")
-    q.add_argument("--labels", default="human,llm,rule",
-                   help="label sources in order of preference (default human,llm,rule)")
-    q.add_argument("--task", help="the task to take when the dataset holds several")
-    q.add_argument("--seed", type=int, default=0, help="seed of the train/validation split (default 0)")
+    add_curation_args(q)
     q.add_argument("--audio", default="window", metavar="MODE",
                    help="window: six 0.5 s pieces of the last 3 s (paper, default) | anchored: the 0.5 s before each "
                         "frame's step, so streaming inference encodes one new piece per step")
@@ -45,12 +41,12 @@ def register(sub):
 
 
 def cmd_trainset_build(args):
-    from collector.dataset import parse_labels, parse_split
+    from collector.curation import curation
 
     from .trainset import BuildOptions, Preprocess, build
-    opts = BuildOptions(split=parse_split(args.split), only_accepted=args.only_accepted,
-                        labels=parse_labels(args.labels), task=args.task, seed=args.seed,
-                        pre=Preprocess(audio_mode=args.audio))
+    c = curation(args)
+    opts = BuildOptions(split=c["split"] or (1, 0), only_accepted=c["only_accepted"], labels=c["prefer"],
+                        task=c["task"], seed=c["seed"], pre=Preprocess(audio_mode=args.audio))
     m = build(args.dataset, args.out, opts)
     print(f"{args.out}: {m['samples']} samples from {len(m['episodes'])} {m['task']} episodes "
           f"(train {m['counts']['train']}, val {m['counts']['val']})")
