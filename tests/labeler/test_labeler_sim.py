@@ -34,7 +34,8 @@ def test_pouring_rules_find_the_rotations_of_the_physics_truth(sim_ds):
     (row,) = sim_ds.catalog.episodes(task="pouring")
     rule = boundaries_from_labels(sim_ds.catalog.newest(row.id, "rule").labels, 4)
     truth = boundaries_from_labels(sim_ds.catalog.newest(row.id, "truth").labels, 4)
-    # the first -phi and the first +phi are where the physics says pouring starts and ends; "the first hold after
-    # rotating" is earlier than the flow's steady state whenever the demonstrator pauses mid-rotation
-    assert abs(rule[0] - truth[0]) <= 3 and abs(rule[2] - truth[2]) <= 3
-    assert rule[1] <= truth[1]
+    # first -phi: tilting starts; first hold after it: the operator sees beads flow and stops tilting; first +phi:
+    # the return. Each is within a few steps (the operator's reaction time) of the physics event.
+    assert all(abs(r - t) <= 4 for r, t in zip(rule, truth)), (rule, truth)
+    r = evaluate(sim_ds, "rule", "truth", [row.id])
+    assert r["accuracy"] >= 0.9
