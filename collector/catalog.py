@@ -162,9 +162,12 @@ class Catalog:
 
     # -- label revisions
     def add_revision(self, episode_id: str, labels, source: str, author: str, parent_id: int | None = None,
-                     info: dict | None = None, expect_newest: bool = False, created_at: str | None = None) -> Revision:
-        """Append a revision. With expect_newest, refuse (StaleRevision) unless parent_id is the episode's newest
-        revision: two annotators cannot silently overwrite each other."""
+                     info: dict | None = None, expect_newest: bool | int | None = False,
+                     created_at: str | None = None) -> Revision:
+        """Append a revision. `expect_newest` is the episode's newest revision id the edit was based on (True: the
+        parent); if another revision was saved since, refuse with StaleRevision, so that two annotators cannot
+        silently overwrite each other. The parent is the revision edited, which need not be the newest (a human
+        may correct the rule labels while a newer change-point revision exists)."""
         if source not in SOURCES:
             raise CatalogError(f"label source must be one of {', '.join(SOURCES)}, not {source!r}")
         ep = self.episode(episode_id)
@@ -176,11 +179,12 @@ class Catalog:
         created_at = created_at or now_iso()
         self.db.execute("BEGIN IMMEDIATE")
         try:
-            if expect_newest:
+            if expect_newest is not False:
+                seen = parent_id if expect_newest is True else expect_newest
                 newest = self.db.execute("SELECT MAX(id) FROM revisions WHERE episode_id=?", (episode_id,)).fetchone()[0]
-                if newest != parent_id:
-                    raise StaleRevision(f"episode {episode_id}: revision {newest} was saved after revision "
-                                        f"{parent_id} that these edits started from; reload and apply them again")
+                if newest != seen:
+                    raise StaleRevision(f"episode {episode_id}: revision {newest} was saved after these edits "
+                                        f"started (from revision {seen}); reload and apply them again")
             cur = self.db.execute(
                 "INSERT INTO revisions(episode_id, source, labels, author, created_at, parent_id, info)"
                 " VALUES (?,?,?,?,?,?,?)",

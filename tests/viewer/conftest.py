@@ -1,0 +1,33 @@
+"""A small real dataset for the viewer tests: two pouring episodes (truth + rule labels, one with a model analysis)
+and one peg-insertion episode (RGB, depth, tactile)."""
+import numpy as np
+import pytest
+
+from collector import Dataset, load_task
+from collector.analysis import write_analysis
+from collector.synthetic import make_episode
+
+N = 60
+
+
+def staged(n, num_stages, shift=0):
+    return [min(num_stages - 1, max(0, (k - shift) * num_stages // n)) for k in range(n)]
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    ds = Dataset(tmp_path / "ds", create=True)
+    pour = load_task("pouring")
+    ids = [a.id for a in pour.actions]
+    for j in range(2):
+        actions = [ids[(k // 6 + j) % len(ids)] for k in range(N)]
+        row = make_episode(ds, pour, actions, truth=staged(N, pour.num_stages), episode_id=f"pour-{j}", seed=j,
+                           params={"target_mass_g": "60"} if j else None)
+        ds.catalog.add_revision(row.id, staged(N, pour.num_stages, shift=3), "rule", "rules")
+    rng = np.random.default_rng(0)
+    write_analysis(ds.root, "pour-0", np.arange(N), pour.modalities, rng.dirichlet([1, 1, 1], N), pour.stages,
+                   np.eye(pour.num_stages)[staged(N, pour.num_stages)], model="test-model")
+    peg = load_task("peg_insertion")
+    make_episode(ds, peg, [a.id for a in peg.actions] * 5, truth=staged(35, peg.num_stages), episode_id="peg-0")
+    ds.close()
+    return tmp_path / "ds"

@@ -1,0 +1,194 @@
+"""The viewer driven through a real headless Chromium against a live server on loopback."""
+import re
+from pathlib import Path
+
+import pytest
+
+from collector import Dataset
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
+TIMEOUT = 20_000
+STREAM_IMG = "img[src^='blob:']"     # frames viser sends; the logo and icons are data: URLs
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian chromium is not installed")
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def viewer(dataset):
+    from viewer.app import Viewer, ViewerConfig
+    v = Viewer(dataset, ViewerConfig(host="127.0.0.1", port=0, annotator="alice"))
+    yield v
+    v.stop()
+
+
+def page_for(browser, viewer, annotator=None):
+    page = browser.new_context(viewport={"width": 1600, "height": 1000}).new_page()
+    page.set_default_timeout(TIMEOUT)
+    page.goto(viewer.url)
+    page.get_by_text("Episodes", exact=True).wait_for()
+    if annotator:
+        text_field(page, "Annotator").fill(annotator)
+    return page
+
+
+def text_field(page, label):
+    """Viser's text inputs carry no id for their label: take the input in the label's row."""
+    return page.locator("label", has_text=re.compile(f"^{label}$")).locator(
+        "xpath=ancestor::*[.//input][1]//input").first
+
+
+def choose(page, label, option):
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def open_episode(page, episode_id):
+    choose(page, "Episode", episode_id)
+    page.get_by_text(re.compile(r"step 0 / \d+")).first.wait_for()
+    page.locator(STREAM_IMG).first.wait_for()
+
+
+def image_sources(page):
+    return page.eval_on_selector_all(STREAM_IMG, "els => els.map(e => e.src)")
+
+
+def scrub(page, step):
+    box = page.locator("input.mantine-NumberInput-input").first
+    box.fill(str(step))
+    box.press("Enter")
+    page.get_by_text(re.compile(rf"step {step} / \d+")).first.wait_for()
+
+
+def wait_for(predicate, timeout=10.0):
+    import time
+    end = time.time() + timeout
+    while time.time() < end:
+        got = predicate()
+        if got:
+            return got
+        time.sleep(0.05)
+    raise AssertionError("condition not met in time")
+
+
+def human_revisions(dataset, episode_id):
+    with Dataset(dataset) as ds:
+        return ds.catalog.revisions(episode_id, "human")
+
+
+def newest_id(dataset, episode_id):
+    with Dataset(dataset) as ds:
+        return ds.catalog.revisions(episode_id)[-1].id
+
+
+def test_open_scrub_move_boundary_and_save(browser, viewer, dataset):
+    page = page_for(browser, viewer)
+    base = newest_id(dataset, "pour-0")
+    open_episode(page, "pour-0")
+    # every stream of the pouring task has an image: rgb, tactile and the audio spectrogram
+    wait_for(lambda: len(image_sources(page)) == 3)
+    before = image_sources(page)
+    scrub(page, 22)
+    after = wait_for(lambda: (s := image_sources(page)) != before and s)
+    assert all(a != b for a, b in zip(after, before)), "every image changes when the timeline moves"
+    page.get_by_role("button", name="Move boundary to current step").click()
+    page.get_by_text(re.compile(r"boundaries 22, ")).wait_for()
+    page.get_by_role("button", name="Save revision").click()
+    page.get_by_text(re.compile(r"Saved revision #\d+")).wait_for()
+    revs = human_revisions(dataset, "pour-0")
+    assert len(revs) == 1
+    rev = revs[0]
+    assert rev.author == "alice" and rev.parent_id == base
+    assert rev.labels.index(1) == 22 and rev.labels[:22] == [0] * 22
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "viewer-pour-0.png"))
+    page.context.close()
+
+
+def test_drag_boundary_then_undo_and_hotkeys(browser, viewer, dataset):
+    page = page_for(browser, viewer)
+    open_episode(page, "pour-0")
+    text = page.get_by_text(re.compile(r"boundaries \d+, \d+, \d+")).inner_text()
+    first = re.search(r"boundaries (\d+, \d+, \d+)", text).group(1)
+    thumb = page.locator(".multi-slider-thumb").nth(2)
+    box = thumb.bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 60, box["y"] + box["height"] / 2, steps=5)
+    page.mouse.up()
+    page.get_by_text("unsaved").first.wait_for()
+    dragged = re.search(r"boundaries (\d+, \d+, \d+)", page.get_by_text(re.compile("boundaries")).inner_text()).group(1)
+    assert dragged != first and dragged.split(", ")[:2] == first.split(", ")[:2]
+    page.get_by_role("button", name="Undo").click()
+    page.get_by_text(f"boundaries {first}", exact=False).wait_for()
+    # hotkeys: L steps forward, J back (focus on the page, not on an input)
+    page.locator("body").click(position={"x": 700, "y": 500})
+    page.keyboard.press("L")
+    page.keyboard.press("L")
+    page.get_by_text(re.compile(r"step 2 / ")).first.wait_for()
+    page.keyboard.press("J")
+    page.get_by_text(re.compile(r"step 1 / ")).first.wait_for()
+    page.context.close()
+
+
+def test_two_annotators_cannot_overwrite_each_other(browser, viewer, dataset):
+    alice = page_for(browser, viewer)
+    bob = page_for(browser, viewer, annotator="bob")
+    base = newest_id(dataset, "pour-1")
+    open_episode(alice, "pour-1")
+    open_episode(bob, "pour-1")
+    scrub(alice, 10)
+    alice.get_by_role("button", name="Move boundary to current step").click()
+    alice.get_by_role("button", name="Save revision").click()
+    alice.get_by_text(re.compile(r"Saved revision #\d+")).wait_for()
+    scrub(bob, 20)
+    bob.get_by_role("button", name="Move boundary to current step").click()
+    bob.get_by_role("button", name="Save revision").click()
+    bob.get_by_text("Not saved: the labels changed").wait_for()       # the modal offering to reload
+    revs = human_revisions(dataset, "pour-1")
+    assert [r.author for r in revs] == ["alice"] and revs[0].parent_id == base
+    bob.get_by_role("button", name="Reload newest labels").click()
+    bob.get_by_text(re.compile("Reloaded the newest labels")).wait_for()
+    bob.get_by_role("button", name="Undo").click()                    # bob's edit, re-applied on the new base
+    bob.get_by_role("button", name="Save revision").click()
+    bob.get_by_text(re.compile(r"Saved revision #\d+")).wait_for()
+    revs = human_revisions(dataset, "pour-1")
+    assert [r.author for r in revs] == ["alice", "bob"]
+    assert revs[1].parent_id == revs[0].id and revs[1].labels.index(1) == 20
+    ARTIFACTS.mkdir(exist_ok=True)
+    bob.screenshot(path=str(ARTIFACTS / "viewer-two-annotators.png"))
+    alice.context.close()
+    bob.context.close()
+
+
+def test_review_and_filters(browser, viewer, dataset):
+    page = page_for(browser, viewer)
+    open_episode(page, "peg-0")
+    wait_for(lambda: len(image_sources(page)) == 3)                 # rgb, depth (colour-mapped), tactile
+    text_field(page, "Note").fill("peg slipped")
+    page.get_by_role("button", name="Reject").click()
+    page.get_by_text("Status rejected: peg slipped").wait_for()
+    with Dataset(dataset) as ds:
+        row = ds.catalog.episode("peg-0")
+    assert (row.status, row.note) == ("rejected", "peg slipped")
+    choose(page, "Status", "rejected")
+    table = page.locator("table", has_text="parameters").first
+    wait_for(lambda: "pour-0" not in table.inner_text())
+    assert "peg-0" in table.inner_text()
+    choose(page, "Status", "all")
+    choose(page, "Task", "pouring")
+    wait_for(lambda: "peg-0" not in table.inner_text() and "pour-1" in table.inner_text())
+    page.context.close()

@@ -1,0 +1,566 @@
+"""The viewer: a Viser app to browse episodes, scrub their streams and correct stage labels.
+
+One `Session` per connected browser tab: each has its own episode, step, edit draft and annotator, so two annotators
+can work at once; the catalog (shared, behind one lock) refuses a save based on a revision that is no longer the
+newest. Frames are rendered by one worker thread per session that always draws the latest requested step, so a fast
+scrub never queues up stale frames.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from collector import Dataset, StaleRevision, UserError
+from collector.analysis import read_analysis
+from collector.catalog import STATUSES
+
+from .labels import Draft
+from .media import EpisodeMedia, MediaConfig
+from .timelines import MODALITY_COLOURS, STAGE_COLOURS, action_chart, colour, legend_html, score_chart, stage_chart
+
+ROW_SOURCES = ("human", "llm", "rule", "changepoint", "truth")   # stage-label rows, top to bottom
+SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+NO_EPISODE = "(no episode)"
+DRAG_MERGE_S = 1.0      # slider updates closer than this are one drag: one undo step
+
+
+@dataclass
+class ViewerConfig:
+    host: str = "127.0.0.1"
+    port: int = 8080
+    annotator: str = field(default_factory=lambda: os.environ.get("USER", ""))
+    media: MediaConfig = field(default_factory=MediaConfig)
+
+
+class Viewer:
+    def __init__(self, dataset: str | Path, config: ViewerConfig = ViewerConfig()):
+        import viser
+        self.config = config
+        self.ds = Dataset(dataset)
+        self.catalog_lock = threading.Lock()
+        self.sessions: dict[int, Session] = {}
+        self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = self.config.host if self.config.host not in ("0.0.0.0", "::") else os.uname().nodename
+        return f"http://{host}:{self.port}"
+
+    def _connect(self, client):
+        self.sessions[client.client_id] = Session(self, client)
+
+    def _disconnect(self, client):
+        s = self.sessions.pop(client.client_id, None)
+        if s:
+            s.close()
+
+    def catalog(self):
+        return self.ds.catalog
+
+    def episode_changed(self, episode_id: str, by: "Session", message: str):
+        """Tell the other sessions showing this episode that its labels or review changed."""
+        for s in list(self.sessions.values()):
+            s.refresh_browser()
+            if s is not by and s.episode_id == episode_id:
+                s.labels_changed_elsewhere(message)
+
+    def stop(self):
+        for s in list(self.sessions.values()):
+            s.close()
+        self.server.stop()
+        self.ds.close()
+
+
+class Session:
+    def __init__(self, viewer: Viewer, client):
+        self.viewer, self.client = viewer, client
+        self.lock = threading.RLock()
+        self.media: EpisodeMedia | None = None
+        self.episode_id: str | None = None
+        self.draft: Draft | None = None
+        self.rows: list[tuple[str, list[int]]] = []
+        self.step = 0
+        self.playing = False
+        self.alive = True
+        self._want: int | None = None
+        self._wake = threading.Condition()
+        self._images: dict[str, object] = {}
+        self._charts: dict[str, object] = {}
+        self._timeline_widgets: list = []
+        self._build()
+        threading.Thread(target=self._render_loop, daemon=True, name=f"render-{client.client_id}").start()
+        threading.Thread(target=self._play_loop, daemon=True, name=f"play-{client.client_id}").start()
+        self.refresh_browser()
+
+    # ---------------------------------------------------------------- layout
+    def _build(self):
+        g = self.client.gui
+        g.configure_theme(control_width="large", show_logo=False, show_share_button=False)
+        g.main_panel.dock_left()
+        g.main_panel.set_width(380)
+        with g.add_folder("Episodes"):
+            tasks = sorted({e.task for e in self._episodes()})
+            self.status_filter = g.add_dropdown("Status", ("all",) + STATUSES)
+            self.task_filter = g.add_dropdown("Task", ("all", *tasks))
+            self.episode_menu = g.add_dropdown("Episode", (NO_EPISODE,))
+            self.table = g.add_markdown("")
+        with g.add_folder("Playback"):
+            self.step_slider = g.add_slider("Step", 0, 1, 1, 0, disabled=True)
+            self.play_button = g.add_button("Play", hint="play / pause (K)")
+            self.speed = g.add_dropdown("Speed", SPEEDS, initial_value="1x")
+            self.prev_button = g.add_button("Step -1", hint="J")
+            self.next_button = g.add_button("Step +1", hint="L")
+            self.info = g.add_markdown("Open an episode.")
+        self._correction_folder = g.add_folder("Correction")
+        with self._correction_folder:
+            self.base_info = g.add_markdown("")
+            self.boundaries = g.add_multi_slider("Boundaries", 0, 1, 1, (0,), disabled=True,
+                                                 hint="drag a boundary: the first step of the next stage")
+            self.boundary_menu = g.add_dropdown("Boundary", ("-",))
+            self.move_button = g.add_button("Move boundary to current step", hint="B")
+            self.undo_button = g.add_button("Undo", hint="Z")
+            self.annotator = g.add_text("Annotator", self.viewer.config.annotator)
+            self.save_button = g.add_button("Save revision", color="green", hint="Ctrl+S")
+            self.save_info = g.add_markdown("")
+        with g.add_folder("Review"):
+            self.review_info = g.add_markdown("")
+            self.note = g.add_text("Note", "")
+            self.accept_button = g.add_button("Accept", color="teal")
+            self.reject_button = g.add_button("Reject", color="red")
+
+        self.streams_panel = g.add_panel()
+        self._streams_tab = self.streams_panel.add_tab("Streams")
+        with self._streams_tab:
+            self.action_info = g.add_markdown("")
+        self.timeline_panel = g.add_panel()
+        self._timeline_tab = self.timeline_panel.add_tab("Timelines")
+        self.streams_panel.dock_right()
+        self.streams_panel.set_width(480)
+        # the canvas between the docks has no 3D scene to show: the timelines float over it
+        self.timeline_panel.float(x=8, y=8, width=620, height=900)
+
+        self.status_filter.on_update(lambda _: self.refresh_browser())
+        self.task_filter.on_update(lambda _: self.refresh_browser())
+        self.episode_menu.on_update(lambda e: self._menu_opened(e.target.value))
+        self.step_slider.on_update(lambda e: self._on_step(int(e.target.value)))
+        self.play_button.on_click(lambda _: self.toggle_play())
+        self.prev_button.on_click(lambda _: self.nudge(-1))
+        self.next_button.on_click(lambda _: self.nudge(+1))
+        self.boundaries.on_update(lambda e: self._dragged(e.target.value))
+        self.move_button.on_click(lambda _: self.move_boundary_here())
+        self.undo_button.on_click(lambda _: self.undo())
+        self.save_button.on_click(lambda _: self.save())
+        self.accept_button.on_click(lambda _: self.review("accepted"))
+        self.reject_button.on_click(lambda _: self.review("rejected"))
+        for label, key, mod, fn in (("Play / pause", "K", None, self.toggle_play),
+                                    ("Previous step", "J", None, lambda: self.nudge(-1)),
+                                    ("Next step", "L", None, lambda: self.nudge(+1)),
+                                    ("Move boundary to current step", "B", None, self.move_boundary_here),
+                                    ("Undo label edit", "Z", None, self.undo),
+                                    ("Save label revision", "S", "cmd/ctrl", self.save)):
+            g.add_command(label, hotkey=key, modifier=mod).on_trigger(lambda _, fn=fn: fn())
+
+    # ---------------------------------------------------------------- episode browser
+    def _episodes(self):
+        with self.viewer.catalog_lock:
+            return self.viewer.catalog().episodes()
+
+    def refresh_browser(self):
+        status = None if self.status_filter.value == "all" else self.status_filter.value
+        task = None if self.task_filter.value == "all" else self.task_filter.value
+        with self.viewer.catalog_lock:
+            cat = self.viewer.catalog()
+            rows = cat.episodes(task=task, status=status)
+            sources = {e.id: cat.sources(e.id) for e in rows}
+        lines = ["| episode | task | parameters | s | labels | review |", "|---|---|---|---|---|---|"]
+        for e in rows:
+            params = ", ".join(f"{k}={v}" for k, v in e.parameters.items())
+            mark = "**" if e.id == self.episode_id else ""
+            lines.append(f"| {mark}{e.id}{mark} | {e.task} | {params} | {e.duration_s:.1f} | "
+                         f"{', '.join(sources[e.id]) or '-'} | {e.status} |")
+        self.table.content = "\n".join(lines) if rows else "No episodes match."
+        ids = tuple(e.id for e in rows)
+        keep = self.episode_id if self.episode_id in ids else None
+        self._menu_syncing = True
+        try:
+            self.episode_menu.options = (NO_EPISODE,) + ids if keep is None else ids
+            if keep is not None:
+                self.episode_menu.value = keep
+        finally:
+            self._menu_syncing = False
+
+    def _menu_opened(self, value: str):
+        if getattr(self, "_menu_syncing", False) or value == NO_EPISODE or value == self.episode_id:
+            return
+        self.open(value)
+
+    # ---------------------------------------------------------------- opening
+    def open(self, episode_id: str):
+        """Show an episode: read its index and labels, lay out its streams and charts, draw step 0."""
+        with self.lock:
+            self.playing = False
+            with self.viewer.catalog_lock:
+                cat = self.viewer.catalog()
+                row = cat.episode(episode_id)
+                path = self.viewer.ds.path_of(row)
+            try:
+                media = EpisodeMedia(path, self.viewer.config.media)
+            except UserError as e:
+                self.client.add_notification("Cannot open episode", str(e), color="red")
+                return
+            if self.media:
+                self.media.close()
+            self.media, self.episode_id = media, episode_id
+            self.step = 0
+            self.analysis = read_analysis(self.viewer.ds.root, episode_id)
+            self._load_labels(start_new_draft=True)
+            self._layout_streams()
+            self._layout_timelines()
+            n = max(media.n_steps - 1, 1)
+            self.step_slider.disabled = media.n_steps == 0
+            self.step_slider.max = n
+            if self.step_slider.value != 0:
+                self.step_slider.value = 0
+            self._sync_boundary_widgets()
+            self._show_review(row)
+            if self.episode_menu.value != episode_id:
+                self._menu_syncing = True
+                try:
+                    self.episode_menu.value = episode_id
+                finally:
+                    self._menu_syncing = False
+        self.refresh_browser()
+        self.request(0)
+
+    def _load_labels(self, start_new_draft: bool):
+        """Read every source's newest revision; optionally start a new draft from the preferred one."""
+        with self.viewer.catalog_lock:
+            cat = self.viewer.catalog()
+            revs = cat.revisions(self.episode_id)
+            current = cat.current(self.episode_id)
+        newest = revs[-1].id if revs else None
+        by_source = {}
+        for r in revs:
+            by_source[r.source] = r
+        self.revisions = [by_source[s] for s in ROW_SOURCES if s in by_source]
+        n, S = self.media.n_steps, self.media.spec.num_stages
+        if start_new_draft or self.draft is None:
+            self.draft = Draft.start(current.labels if current else None, n, S, newest, current.id if current else None)
+        self._newest_seen = newest
+        self._seed = current
+
+    def _layout_streams(self):
+        g = self.client.gui
+        for h in self._images.values():
+            h.remove()
+        self._images = {}
+        blank = np.zeros((3, 4, 3), np.uint8)
+        with self._streams_tab:
+            for s in self.media.visual:
+                self._images[s] = g.add_image(blank, label=s, format="jpeg", jpeg_quality=85)
+            for s in self.media.audio:
+                self._images[s] = g.add_image(blank, label=f"{s}: last {self.media.config.audio_window_s:g} s "
+                                                         "(spectrogram, low frequencies at the bottom)",
+                                              format="jpeg", jpeg_quality=85)
+
+    def _layout_timelines(self):
+        g = self.client.gui
+        for h in self._timeline_widgets:
+            h.remove()
+        self._timeline_widgets, self._charts = [], {}
+        spec = self.media.spec
+        with self._timeline_tab:
+            self._charts["actions"] = g.add_uplot(**action_chart(self.media.actions, [a.name for a in spec.actions], 0))
+            self._charts["stages"] = g.add_uplot(**stage_chart(self._stage_rows(), spec.stages, 0))
+            self._legend = g.add_html(legend_html(spec.stages, [name for name, _ in self._stage_rows()]))
+            self._timeline_widgets += [self._charts["actions"], self._charts["stages"], self._legend]
+            a = self.analysis
+            if a is None:
+                self._timeline_widgets.append(g.add_markdown(
+                    "*No model analysis for this episode* (a trained model writes `analysis/<episode>.npz`)."))
+            else:
+                self._charts["attention"] = g.add_uplot(**score_chart(
+                    self.media.n_steps, a.step, a.attention, a.modalities,
+                    lambda j, name: MODALITY_COLOURS.get(name, colour(STAGE_COLOURS, j)),
+                    f"attention per modality ({a.model or 'model'})", 0))
+                self._charts["gate"] = g.add_uplot(**score_chart(
+                    self.media.n_steps, a.step, a.gate, a.stages, lambda j, name: colour(STAGE_COLOURS, j),
+                    "stage scores (gate)", 0))
+                self._timeline_widgets += [self._charts["attention"], self._charts["gate"]]
+
+    def _stage_rows(self) -> list[tuple[str, list[int]]]:
+        rows = [("edit" + (" (unsaved)" if self.draft.dirty else ""), self.draft.labels)]
+        for r in self.revisions:
+            if len(r.labels) == self.media.n_steps:
+                rows.append((f"{r.source} #{r.id} {r.author}", r.labels))
+        return rows
+
+    # ---------------------------------------------------------------- playback
+    def _on_step(self, step: int):
+        self.step = step
+        self.request(step)
+
+    def request(self, step: int):
+        with self._wake:
+            self._want = step
+            self._wake.notify()
+
+    def _render_loop(self):
+        while self.alive:
+            with self._wake:
+                while self._want is None and self.alive:
+                    self._wake.wait(0.5)
+                step, self._want = self._want, None
+            if step is None:
+                continue
+            try:
+                self._show(step)
+                self._prefetch(step)
+            except Exception as e:   # a damaged frame must not kill the session
+                self.client.add_notification("Cannot show step", f"{type(e).__name__}: {e}", color="red",
+                                             auto_close_seconds=5)
+
+    def _show(self, step: int):
+        with self.lock:
+            m = self.media
+            if m is None:
+                return
+            views = {s: m.view(s, step) for s in self._images}
+            # the frames go out first, together and at once; the charts' step marker and the texts follow, so
+            # their redraw in the browser never delays the images
+            with self.client.atomic():
+                for s, img in views.items():
+                    self._images[s].image = img
+                self.action_info.content = f"**step {step}** · action **{m.action_name(step)}**"
+            self.client.flush()
+            if self._want is None:      # a newer step is already wanted: skip the marker, draw that first
+                self._mark_now(step)
+                self.info.content = self._step_text(step)
+
+    def _prefetch(self, step: int):
+        """While no newer step is wanted, warm the caches for the likely next steps (forward scrubbing, playback)."""
+        m = self.media
+        if m is None:
+            return
+        for nxt in (step + 1, step - 1):
+            if self._want is not None or not 0 <= nxt < m.n_steps:
+                return
+            for s in m.visual:
+                m.view(s, nxt)
+        m.prefetch_audio(step, stop=lambda: self._want is not None or not self.alive)
+
+    def _step_text(self, step: int) -> str:
+        m = self.media
+        t = (m.step_time(step) - m.ep.start_ns) / 1e9
+        stage = m.spec.stages[self.draft.labels[step]] if m.n_steps else "-"
+        return (f"step **{step}** / {m.n_steps - 1} · t = {t:.2f} s of {m.ep.duration_s:.1f} s · "
+                f"action **{m.action_name(step)}** · stage (edit) **{stage}**")
+
+    def _mark_now(self, step: int):
+        """Move the 'now' bar of every chart (the last series) to the current step."""
+        for chart in self._charts.values():
+            data = list(chart.data)
+            lo, hi = float(data[-1].min()), float(data[-1].max())
+            data[-1] = np.where(np.arange(len(data[0])) == step, hi, lo).astype(np.float64)
+            chart.data = tuple(data)
+
+    def toggle_play(self):
+        if self.media is None or self.media.n_steps == 0:
+            return
+        self.playing = not self.playing
+        if self.playing and self.step >= self.media.n_steps - 1:
+            self.step_slider.value = 0
+        self.play_button.label = "Pause" if self.playing else "Play"
+
+    def nudge(self, delta: int):
+        if self.media is None or self.media.n_steps == 0:
+            return
+        self.playing = False
+        self.play_button.label = "Play"
+        self.step_slider.value = min(max(self.step + delta, 0), self.media.n_steps - 1)
+
+    def _play_loop(self):
+        while self.alive:
+            if not self.playing or self.media is None:
+                time.sleep(0.05)
+                continue
+            speed = float(self.speed.value.rstrip("x"))
+            time.sleep(1.0 / (self.media.spec.control_hz * speed))
+            if not self.playing:
+                continue
+            if self.step >= self.media.n_steps - 1:
+                self.playing = False
+                self.play_button.label = "Play"
+                continue
+            self.step_slider.value = self.step + 1
+
+    # ---------------------------------------------------------------- correction
+    def _sync_boundary_widgets(self):
+        """Show the draft on the multi-slider and the charts (setting .value fires on_update: guarded)."""
+        d, spec = self.draft, self.media.spec
+        self._syncing = True
+        try:
+            self.boundaries.max = max(d.n_steps, 1)
+            self.boundaries.disabled = d.n_steps == 0 or not d.boundaries
+            if tuple(self.boundaries.value) != d.boundaries:
+                if len(self.boundaries.value) != len(d.boundaries):
+                    self._recreate_boundaries()
+                else:
+                    self.boundaries.value = d.boundaries
+            options = tuple(f"{k + 1}: {spec.stages[k]} > {spec.stages[k + 1]}" for k in range(len(d.boundaries)))
+            if tuple(self.boundary_menu.options) != (options or ("-",)):
+                self.boundary_menu.options = options or ("-",)
+        finally:
+            self._syncing = False
+        seed = self._seed
+        self.base_info.content = (
+            f"Editing from **{seed.source} #{seed.id}** by {seed.author}" if seed else "No labels yet: editing a guess"
+        ) + f" · boundaries {', '.join(map(str, d.boundaries))}" + (" · **unsaved**" if d.dirty else "")
+        if "stages" in self._charts:
+            rows = self._stage_rows()
+            chart, new = self._charts["stages"], stage_chart(rows, spec.stages, self.step)
+            if len(new["series"]) != len(chart.series):    # a source appeared: the rows change
+                chart.series, chart.scales, chart.height = new["series"], new["scales"], new["height"]
+            chart.data = new["data"]
+            self._legend.content = legend_html(spec.stages, [name for name, _ in rows])
+        if self.media.n_steps:
+            self.info.content = self._step_text(self.step)
+
+    def _recreate_boundaries(self):
+        g = self.client.gui
+        order = self.boundaries.order
+        self.boundaries.remove()
+        d = self.draft
+        with self._correction_folder:
+            self.boundaries = g.add_multi_slider("Boundaries", 0, max(d.n_steps, 1), 1, d.boundaries, order=order,
+                                                 hint="drag a boundary: the first step of the next stage")
+        self.boundaries.on_update(lambda e: self._dragged(e.target.value))
+
+    def _dragged(self, value):
+        if getattr(self, "_syncing", False) or self.draft is None:
+            return
+        with self.lock:
+            if self.draft.set(value, now=time.monotonic(), merge_s=DRAG_MERGE_S):
+                self._sync_boundary_widgets()
+
+    def move_boundary_here(self):
+        with self.lock:
+            if self.draft is None or not self.draft.boundaries:
+                return
+            label = self.boundary_menu.value
+            k = int(label.split(":")[0]) - 1 if label[:1].isdigit() else self.draft.nearest(self.step)
+            if self.draft.move(k, self.step):
+                self._sync_boundary_widgets()
+
+    def undo(self):
+        with self.lock:
+            if self.draft is not None and self.draft.undo():
+                self._sync_boundary_widgets()
+
+    def save(self):
+        with self.lock:
+            if self.draft is None:
+                return
+            author = self.annotator.value.strip()
+            if not author:
+                self._say("Not saved: enter your name in **Annotator** first.")
+                return
+            d = self.draft
+            info = {"tool": "msbot view", "boundaries": list(d.boundaries)}
+            try:
+                with self.viewer.catalog_lock:
+                    rev = self.viewer.catalog().add_revision(self.episode_id, d.labels, "human", author,
+                                                             parent_id=d.seed_id, info=info,
+                                                             expect_newest=d.base_id)
+            except StaleRevision as e:
+                self._offer_reload(str(e))
+                return
+            except UserError as e:
+                self._say(f"Not saved: {e}")
+                return
+            d.base_id = d.seed_id = rev.id
+            d.saved = d.boundaries
+            self._load_labels(start_new_draft=False)
+            self._sync_boundary_widgets()
+            self._say(f"Saved revision **#{rev.id}** (human, {author}).")
+        self.viewer.episode_changed(self.episode_id, self, f"{author} saved revision #{rev.id}")
+
+    def _offer_reload(self, why: str):
+        self._say(f"**Not saved**: {why}.")
+        g = self.client.gui
+        modal = g.add_modal("Not saved: the labels changed")
+        with modal:
+            g.add_markdown(f"{why}.\n\nReload the newest labels? Your edits stay one **Undo** away, "
+                           "so you can re-apply them and save again.")
+            reload = g.add_button("Reload newest labels")
+            keep = g.add_button("Keep my edits for now", color="gray")
+
+        def do_reload(_):
+            modal.close()
+            self.reload()
+
+        reload.on_click(do_reload)
+        keep.on_click(lambda _: modal.close())
+
+    def reload(self):
+        with self.lock:
+            with self.viewer.catalog_lock:
+                cat = self.viewer.catalog()
+                revs = cat.revisions(self.episode_id)
+                current = cat.current(self.episode_id)
+            self.draft.rebase(current.labels if current else None, revs[-1].id if revs else None,
+                              current.id if current else None)
+            self._load_labels(start_new_draft=False)
+            self._sync_boundary_widgets()
+            self._say("Reloaded the newest labels; **Undo** brings back your edits.")
+
+    def labels_changed_elsewhere(self, message: str):
+        self.client.add_notification("Labels changed", f"{message}. Reload before saving your edits.",
+                                     auto_close_seconds=10)
+        with self.lock:
+            if self.media is not None:
+                keep = self.draft
+                self._load_labels(start_new_draft=False)
+                self.draft = keep
+                self._sync_boundary_widgets()
+
+    def _say(self, text: str):
+        self.save_info.content = text
+
+    # ---------------------------------------------------------------- review
+    def _show_review(self, row):
+        self.review_info.content = f"Status **{row.status}**" + (f": {row.note}" if row.note else "")
+
+    def review(self, status: str):
+        if self.episode_id is None:
+            return
+        author = self.annotator.value.strip() or "unknown"
+        with self.viewer.catalog_lock:
+            cat = self.viewer.catalog()
+            cat.review(self.episode_id, status, author, self.note.value)
+            row = cat.episode(self.episode_id)
+        self._show_review(row)
+        self.viewer.episode_changed(self.episode_id, self, f"{author} marked it {status}")
+
+    def close(self):
+        self.alive = False
+        self.playing = False
+        with self._wake:
+            self._wake.notify()
+        with self.lock:
+            if self.media:
+                self.media.close()
+                self.media = None
+

@@ -1,0 +1,177 @@
+"""What every stream of an episode shows at a control step, decoded only when asked and kept in an LRU cache.
+
+Opening reads the MCAP summary and message indexes only; a frame is read (one indexed chunk) and decoded the first
+time a step needs it. The frame shown at step k is the stream's latest message at or before the moment action k was
+chosen: what the operator (and the policy) saw when deciding.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from threading import RLock
+
+import cv2
+import numpy as np
+
+from collector import Episode
+
+VISUAL = ("image", "depth")
+
+
+@dataclass(frozen=True)
+class MediaConfig:
+    max_width: int = 480            # frames are shown at most this wide
+    audio_window_s: float = 3.0     # the model's audio history
+    spectrogram_size: tuple[int, int] = (480, 160)   # width, height
+    n_fft: int = 1024
+    db_range: tuple[float, float] = (-100.0, -20.0)  # dB re full scale, fixed so colours compare across steps
+    cache_frames: int = 512
+
+
+class LRU:
+    def __init__(self, size: int):
+        self.size, self.items = size, OrderedDict()
+
+    def get(self, key, make):
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        value = self.items[key] = make()
+        if len(self.items) > self.size:
+            self.items.popitem(last=False)
+        return value
+
+
+class EpisodeMedia:
+    def __init__(self, path: str | Path, config: MediaConfig = MediaConfig()):
+        self.config = config
+        self.ep = Episode(path)
+        self.spec = self.ep.spec
+        self.meta = self.ep.meta
+        self.step_ns = self.ep.times("action") if "action" in self.ep.streams else np.zeros(0, np.uint64)
+        self.n_steps = len(self.step_ns)
+        self.actions = self.ep.actions() if self.n_steps else np.zeros(0, np.int64)
+        order = {m: i for i, m in enumerate(self.spec.modalities)}
+        by_order = sorted(self.ep.streams.values(), key=lambda s: (order.get(s.name, len(order)), s.name))
+        self.visual = [s.name for s in by_order if s.kind in VISUAL and s.count]
+        self.audio = [s.name for s in by_order if s.kind == "audio" and s.count]
+        self._cache = LRU(config.cache_frames)
+        self._audio: dict[str, dict[int, np.ndarray]] = {s: {} for s in self.audio}   # message index -> pcm
+        self._rate: dict[str, int] = {}
+        self._depth_range: dict[str, tuple[float, float]] = {}
+        self._lock = RLock()
+
+    def close(self):
+        self.ep.close()
+
+    @property
+    def streams(self) -> list[str]:
+        return self.visual + self.audio
+
+    def step_time(self, step: int) -> int:
+        return int(self.step_ns[min(max(step, 0), self.n_steps - 1)]) if self.n_steps else self.ep.start_ns
+
+    def action_name(self, step: int) -> str:
+        if not self.n_steps:
+            return "-"
+        return self.spec.action(int(self.actions[min(max(step, 0), self.n_steps - 1)])).name
+
+    def frame_index(self, stream: str, step: int) -> int | None:
+        t = self.ep.times(stream)
+        i = int(np.searchsorted(t, self.step_time(step), side="right")) - 1
+        return i if i >= 0 else (0 if len(t) else None)
+
+    def view(self, stream: str, step: int) -> np.ndarray:
+        """The H×W×3 uint8 picture of `stream` at `step` (frame, colour-mapped depth or spectrogram)."""
+        with self._lock:
+            if stream in self.audio:
+                return self._cache.get((stream, "spec", step), lambda: self._spectrogram(stream, step))
+            i = self.frame_index(stream, step)
+            if i is None:
+                return self._blank()
+            return self._cache.get((stream, i), lambda: self._frame(stream, i))
+
+    # -- rendering
+    def _blank(self):
+        w = self.config.max_width
+        return np.zeros((w * 3 // 4, w, 3), np.uint8)
+
+    def _frame(self, stream: str, i: int) -> np.ndarray:
+        t = int(self.ep.times(stream)[i])
+        got = self.ep.read(stream, t, t + 1)
+        if not got:
+            return self._blank()
+        value = got[-1].value
+        img = self._colour_depth(stream, value) if got[-1].kind == "depth" else value
+        return self._fit(img)
+
+    def _fit(self, img: np.ndarray) -> np.ndarray:
+        h, w = img.shape[:2]
+        if w > self.config.max_width:
+            img = cv2.resize(img, (self.config.max_width, round(h * self.config.max_width / w)),
+                             interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(img)
+
+    def _colour_depth(self, stream: str, mm: np.ndarray) -> np.ndarray:
+        """Depth in millimetres through a colour map whose range is fixed per episode (from the first frame seen),
+        so the same distance has the same colour at every step. 0 (no reading) is black."""
+        if stream not in self._depth_range:
+            valid = mm[mm > 0]
+            lo, hi = (np.percentile(valid, [2, 98]) if valid.size else (0, 1))
+            self._depth_range[stream] = (float(lo), float(max(hi, lo + 1)))
+        lo, hi = self._depth_range[stream]
+        scaled = np.clip((mm.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+        rgb = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+        rgb[mm == 0] = 0
+        return rgb
+
+    def audio_window(self, stream: str, step: int) -> tuple[np.ndarray, int]:
+        """The int16 samples in the window before the step (zero-padded before the episode start), and the rate."""
+        t = self.step_time(step)
+        chunks = self._audio_between(stream, t - int(self.config.audio_window_s * 1e9), t)
+        rate = self._rate.get(stream, 44100)
+        want = int(self.config.audio_window_s * rate)
+        pcm = np.concatenate(chunks)[-want:] if chunks else np.zeros(0, np.int16)
+        return np.concatenate([np.zeros(want - len(pcm), np.int16), pcm]), rate
+
+    def prefetch_audio(self, step: int, stop=lambda: False, piece_s: float = 0.5):
+        """Read the audio around a step ahead of need (an audio read decompresses whole mixed chunks), in short
+        pieces so that `stop()` (a newer step wanted) interrupts it quickly."""
+        t, w, piece = self.step_time(step), int(self.config.audio_window_s * 1e9), int(piece_s * 1e9)
+        for start in list(range(t, t + w, piece)) + list(range(t - piece, t - w - piece, -piece)):
+            if stop():
+                return
+            with self._lock:
+                for s in self.audio:
+                    self._audio_between(s, start, start + piece)
+
+    def _audio_between(self, stream: str, start_ns: int, end_ns: int) -> list[np.ndarray]:
+        """Audio messages with start <= t <= end, each read from the file once: scrubbing by a step reads only
+        the new 0.2 s, not the whole window again."""
+        times, have = self.ep.times(stream), self._audio[stream]
+        i0 = int(np.searchsorted(times, start_ns, side="left"))
+        i1 = int(np.searchsorted(times, end_ns, side="right"))
+        missing = [i for i in range(i0, i1) if i not in have]
+        if missing:
+            index = {int(times[i]): i for i in missing}
+            for sample in self.ep.read(stream, int(times[missing[0]]), int(times[missing[-1]]) + 1):
+                i = index.get(sample.t_ns)
+                if i is not None:
+                    have[i] = sample.value
+                    self._rate.setdefault(stream, int(sample.message.sample_rate))
+        return [have[i] for i in range(i0, i1) if i in have]
+
+    def _spectrogram(self, stream: str, step: int) -> np.ndarray:
+        pcm, _ = self.audio_window(stream, step)
+        n = self.config.n_fft
+        hop = n // 2
+        x = pcm.astype(np.float32) / 32768.0
+        frames = np.lib.stride_tricks.sliding_window_view(x, n)[::hop] * np.hanning(n).astype(np.float32)
+        power = np.abs(np.fft.rfft(frames, axis=1)) / (n / 4)
+        db = 20 * np.log10(power + 1e-9)
+        lo, hi = self.config.db_range
+        scaled = np.clip((db - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8).T[::-1]  # low freq at bottom
+        w, h = self.config.spectrogram_size
+        img = cv2.resize(np.ascontiguousarray(scaled), (w, h), interpolation=cv2.INTER_AREA)
+        return cv2.cvtColor(cv2.applyColorMap(img, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
