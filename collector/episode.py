@@ -425,15 +425,30 @@ class Episode:
         self._check(stream)
         return self._times[stream]
 
+    def _index_times(self, ci, cid: int) -> np.ndarray:
+        """The log times one chunk's message index lists for one channel."""
+        off = ci.message_index_offsets[cid]
+        head = os.pread(self._file.fileno(), 15, off)
+        n = int.from_bytes(head[11:15], "little") // 16
+        return np.frombuffer(os.pread(self._file.fileno(), 16 * n, off + 15), "<u8")[0::2]
+
     @cached_property
     def streams(self) -> dict[str, StreamInfo]:
+        """Per stream: counts from the statistics, first and last times from the first and last chunk holding it
+        (two small index reads per stream, whatever the length of the episode)."""
+        counts = self._summary.statistics.channel_message_counts
         out = {}
         for cid, topic in sorted(self._topic_of.items()):
             name = topic.lstrip("/")
-            t = self._times[name]
+            holding = [ci for ci in self._summary.chunk_indexes if cid in ci.message_index_offsets]
+            if holding:
+                first, last = self._index_times(holding[0], cid), self._index_times(holding[-1], cid)
+                t0, t1 = int(first.min()), int(last.max())
+            else:   # an unindexed file of another writer: fall back to the full index scan
+                t = self._times[name]
+                t0, t1 = (int(t[0]), int(t[-1])) if len(t) else (0, 0)
             schema = self._summary.schemas.get(self._summary.channels[cid].schema_id)
-            out[name] = StreamInfo(name, self._kind[name], schema.name if schema else "", len(t),
-                                   int(t[0]) if len(t) else 0, int(t[-1]) if len(t) else 0)
+            out[name] = StreamInfo(name, self._kind[name], schema.name if schema else "", counts.get(cid, 0), t0, t1)
         return out
 
     def kind(self, stream: str) -> str:
