@@ -50,6 +50,13 @@ def _register_core(sub):
     p.set_defaults(func=cmd_tasks)
 
 
+class Parser(argparse.ArgumentParser):
+    """Usage errors as one line (and exit code 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 _GROUPS: dict[str, argparse._SubParsersAction] = {}
 
 
@@ -63,7 +70,7 @@ def subgroup(sub, name: str, help: str):
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="msbot", description="Record, label, review and learn from multi-sensory robot demonstrations.")
     parser.add_argument("--version", action="version", version=f"msbot {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

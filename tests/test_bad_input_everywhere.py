@@ -1,0 +1,65 @@
+"""Every command answers bad input with one line naming the file and exit code 2, never a traceback."""
+import subprocess
+import sys
+
+import pytest
+
+MSBOT = [sys.executable, "-m", "collector.cli"]
+
+
+def run(*args):
+    return subprocess.run([*MSBOT, *map(str, args)], capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def bad(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bad")
+    (d / "empty.mcap").write_bytes(b"")
+    (d / "text.mcap").write_text("this is not an episode\n")
+    (d / "header-only.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(64))
+    (d / "not-a-dataset").mkdir()
+    (d / "not-a-dataset" / "readme.txt").write_text("hello")
+    return d
+
+
+EPISODE_COMMANDS = [
+    ["info", "{f}"],
+    ["recover", "{f}", "-o", "{d}/out.mcap"],
+    ["label", "prompt", "{f}"],
+    ["export", "rrd", "{f}", "{d}/out.rrd"],
+]
+DATASET_COMMANDS = [
+    ["info", "{ds}"],
+    ["catalog", "rebuild", "{ds}"],
+    ["review", "{ds}", "ep", "accepted"],
+    ["label", "rules", "{ds}"],
+    ["label", "changepoint", "{ds}"],
+    ["label", "eval", "{ds}", "--source", "rule", "--against", "truth"],
+    ["label", "llm", "{ds}", "--backend", "openai", "--model", "m", "--base-url", "http://127.0.0.1:9/v1"],
+    ["view", "{ds}", "--port", "0"],
+    ["trainset", "build", "{ds}", "{d}/ts"],
+    ["train", "{ds}", "{d}/run"],
+    ["eval", "{ds}", "--episodes", "1"],
+    ["export", "lerobot", "{ds}", "{d}/lerobot"],
+    ["export", "mcap", "{ds}", "{d}/mcap"],
+]
+
+
+def check(r, name):
+    assert r.returncode == 2, (r.args, r.stdout[-500:], r.stderr[-2000:])
+    assert "Traceback" not in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert name in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("cmd", EPISODE_COMMANDS, ids=lambda c: " ".join(c[:2]))
+@pytest.mark.parametrize("name", ["empty.mcap", "text.mcap", "header-only.mcap"])
+def test_bad_episode_files(bad, cmd, name):
+    f = bad / name
+    check(run(*[a.format(f=f, d=bad) for a in cmd]), name)
+
+
+@pytest.mark.parametrize("cmd", DATASET_COMMANDS, ids=lambda c: " ".join(c[:2]))
+def test_not_a_dataset(bad, cmd):
+    ds = bad / "not-a-dataset"
+    check(run(*[a.format(ds=ds, d=bad) for a in cmd]), "not-a-dataset")
+    assert sorted(p.name for p in ds.iterdir()) == ["readme.txt"]   # nothing was created in it
