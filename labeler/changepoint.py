@@ -1,19 +1,28 @@
-"""The change-point labeler, for tasks without rules: cut each episode into its known number of stages where the
-mix of actions and the sensor activity change.
+"""The change-point labeler, for tasks without rules: cut each episode into its known number of stages, in order,
+where the kind of motion changes.
 
-Why exact change-point search rather than a left-to-right HMM: the stages are contiguous, in a known order and of a
-known number, so "split the sequence into S pieces with the least within-piece variance" (ruptures' Dynp, exact
-dynamic programming, with the number of breakpoints fixed to S-1) already is the left-to-right constraint. An HMM
-would need per-stage emission models fitted from labelled episodes, which a task without rules does not have, plus
-transition probabilities to tune; the change-point cost has one scale (feature weights) and no training.
+Method: optimal partition of the action sequence into exactly S contiguous segments (dynamic programming, exact),
+each segment scored by the negative log-likelihood of its actions under its own categorical distribution (the
+segment's empirical frequencies, smoothed by a symmetric Dirichlet prior). That is a left-to-right HMM whose every
+stage has its own action distribution, fitted per episode, so it needs no labelled episodes and no transition
+probabilities to tune.
 
-Features per control step: the one-hot action, smoothed over a few steps (the policy's intent), and, from the
-episode's sensor streams, audio RMS and the mean frame-to-frame intensity change of each image/depth stream
-(z-scored, down-weighted; opt-in, for tasks whose actions alone do not show the stages).
+Why the likelihood is factorised by the kind of motion: a stage is one kind of motion -- hold, translate, or rotate
+one way about the tool axis (read from each action's step in the spec) -- while inside a stage an operator corrects
+the direction of a translation freely (peg insertion's alignment mixes x, y, overshoots back and descends in -z).
+Rotation is one degree of freedom, and reversing it is a new stage (pouring: tilt, then tilt back). The categorical
+NLL splits exactly into NLL(kind) + NLL(action | kind); down-weighting the second term makes a change of kind
+(translate -> rotate) cost more than a change of direction (x -> -z), which then only breaks ties. Unweighted, or
+with l2 on one-hot actions, peg's four action regimes (x/y, -z, +phi, -z) over three stages are ambiguous and the
+cut fell on the wrong change (35% against the physics truth; now ~97.6%, pouring ~99.2%, 12 sim demos each).
+
+Optional sensor features (--sensors): per-step audio RMS and mean frame-to-frame change of each image/depth
+stream, z-scored per episode, added as a Gaussian cost (within-segment squared error) with a small weight. On
+simulated demonstrations they add nothing (same accuracy at weight 0.1), so they are off by default.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -24,35 +33,42 @@ from .stages import labels_from_boundaries
 from .store import load_target, select_rows, store
 
 SENSOR_KINDS = ("audio", "image", "depth")
+MOTION_KINDS = ("hold", "translate", "rotate+", "rotate-")
 
 
 @dataclass(frozen=True)
 class ChangepointConfig:
-    smooth_steps: int = 5          # moving-average width over the one-hot actions
-    sensor_weight: float = 0.5     # scale of each z-scored sensor feature next to the action features
-    sensors: bool = False          # add the sensor features (off by default: on simulated demonstrations they
-                                   # lowered accuracy against truth, 99.6% -> 92.5% pouring; see bench/label_report.py)
+    within_weight: float = 0.1     # weight of NLL(action | kind of motion) next to NLL(kind); 1 = plain categorical
+    prior: float = 0.5             # symmetric Dirichlet pseudo-count per action
+    sensors: bool = False          # add the sensor features
+    sensor_weight: float = 0.1     # weight of the sensors' Gaussian cost (per z-scored feature and step)
     min_size: int = 2              # shortest stage, in steps
-    max_points: int = 400          # longer episodes are searched on a coarser grid (Dynp is quadratic)
+    max_points: int = 400          # longer episodes are cut on a coarser grid (the search is quadratic)
 
     @property
     def author(self) -> str:
-        return "changepoint:dynp-l2" + ("+sensors" if self.sensors else "")
+        return "changepoint:dp-categorical" + ("+sensors" if self.sensors else "")
 
 
-def smooth(x: np.ndarray, width: int) -> np.ndarray:
-    """Centred moving average along axis 0, edges padded with the end values."""
-    if width <= 1 or len(x) == 0:
-        return x.astype(float)
-    pad = width // 2
-    xp = np.pad(x.astype(float), ((pad, width - 1 - pad), (0, 0)), mode="edge")
-    c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), xp]), axis=0)
-    return (c[width:] - c[:-width]) / width
+def motion_kind(step) -> int:
+    """Index into MOTION_KINDS of an action's step (dx, dy, dz, dphi)."""
+    if step[3]:
+        return 2 if step[3] > 0 else 3
+    return 1 if any(step[:3]) else 0
 
 
-def action_features(actions: np.ndarray, num_actions: int, width: int) -> np.ndarray:
-    onehot = np.eye(num_actions)[np.asarray(actions, dtype=np.int64)]
-    return smooth(onehot, width)
+def motion_kinds(spec) -> np.ndarray:
+    """The kind of motion of each action id."""
+    kinds = np.zeros(spec.num_actions, dtype=np.int64)
+    for act in spec.actions:
+        kinds[act.id] = motion_kind(act.step)
+    return kinds
+
+
+def _nll(counts: np.ndarray, prior: float) -> np.ndarray:
+    """Negative log-likelihood of counts (..., K) under their own Dirichlet-smoothed frequencies."""
+    total = counts.sum(-1, keepdims=True)
+    return -(counts * np.log((counts + prior) / (total + prior * counts.shape[-1]))).sum(-1)
 
 
 def _per_step(t_ns: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -113,32 +129,70 @@ def zscore(x: np.ndarray) -> np.ndarray:
     return np.where(sd > 0, (x - x.mean(axis=0)) / np.where(sd > 0, sd, 1), 0.0)
 
 
-def segment(features: np.ndarray, num_stages: int, cfg: ChangepointConfig = ChangepointConfig()) -> list[int]:
-    """S-1 boundaries (first step of each later stage) minimising the within-stage squared error."""
-    import ruptures as rpt
-    n, k = len(features), num_stages - 1
-    if n < num_stages:   # fewer steps than stages: one step each, the rest empty at the end
-        return [min(i + 1, n) for i in range(k)]
-    min_size = cfg.min_size if n >= num_stages * cfg.min_size else 1
-    jump = max(1, -(-n // cfg.max_points))
-    try:
-        bkps = rpt.Dynp(model="l2", min_size=min_size, jump=jump).fit(features).predict(n_bkps=k)
-    except rpt.exceptions.BadSegmentationParameters:
-        bkps = rpt.Dynp(model="l2", min_size=1, jump=1).fit(features).predict(n_bkps=k)
-    return [int(b) for b in bkps[:-1]]
+def segment_costs(actions, spec, cfg: ChangepointConfig, grid: np.ndarray, sensors: np.ndarray | None = None):
+    """cost[a, b]: the cost of one stage spanning steps grid[a]..grid[b]-1 (inf where b <= a)."""
+    a = np.asarray(actions, dtype=np.int64)
+    prefix = np.vstack([np.zeros((1, spec.num_actions)), np.cumsum(np.eye(spec.num_actions)[a], 0)])[grid]
+    counts = np.maximum(prefix[None, :, :] - prefix[:, None, :], 0)            # [start, end, action]
+    kind = motion_kinds(spec)
+    cost = _nll(counts @ np.eye(len(MOTION_KINDS))[kind], cfg.prior)
+    for g in np.unique(kind):                                                  # NLL(action | kind)
+        cost += cfg.within_weight * _nll(counts[..., kind == g], cfg.prior)
+    if sensors is not None and sensors.shape[1]:
+        s1 = np.vstack([np.zeros((1, sensors.shape[1])), np.cumsum(sensors, 0)])[grid]
+        s2 = np.vstack([np.zeros((1, sensors.shape[1])), np.cumsum(sensors ** 2, 0)])[grid]
+        n = (grid[None, :] - grid[:, None]).astype(float)
+        d1, d2 = s1[None] - s1[:, None], s2[None] - s2[:, None]
+        sq = (d2 - d1 ** 2 / np.maximum(n, 1)[..., None]).sum(-1)               # within-segment squared error
+        cost += cfg.sensor_weight * 0.5 * sq
+    length = grid[None, :] - grid[:, None]
+    return np.where(length >= cfg.min_size, cost, np.inf)
+
+
+def optimal_partition(cost: np.ndarray, num_segments: int) -> list[int]:
+    """Grid indices of the num_segments-1 cuts minimising the summed segment costs (exact DP)."""
+    m = cost.shape[0] - 1
+    best = cost[0].copy()                          # best[j]: one segment covering 0..j
+    back = []
+    for _ in range(num_segments - 1):
+        total = best[:, None] + cost               # [last cut, end]
+        back.append(np.argmin(total, 0))
+        best = total[back[-1], np.arange(m + 1)]
+    cuts, j = [], m
+    for arg in reversed(back):
+        j = int(arg[j])
+        cuts.append(j)
+    return cuts[::-1]
+
+
+def segment(actions, spec, cfg: ChangepointConfig = ChangepointConfig(), sensors: np.ndarray | None = None) -> list[int]:
+    """S-1 boundaries (first step of each later stage). Holds before the first move and after the last belong to the
+    first and the last stage by definition (the task has not started / is over) and carry no evidence, so only the
+    span between the first and the last move is cut: idle steps at the start would otherwise pass for a stage."""
+    a = np.asarray(actions, dtype=np.int64)
+    n, s = len(a), spec.num_stages
+    moving = np.flatnonzero(motion_kinds(spec)[a] != 0)
+    lo, hi = (int(moving[0]), int(moving[-1]) + 1) if len(moving) >= s else (0, n)
+    if hi - lo < s:   # fewer steps than stages: one step each, the rest empty at the end
+        return [min(i + 1, n) for i in range(s - 1)]
+    if hi - lo < s * cfg.min_size:
+        cfg = replace(cfg, min_size=1)
+    jump = max(1, -(-(hi - lo) // cfg.max_points))
+    grid = np.unique(np.r_[np.arange(0, hi - lo, jump), hi - lo])
+    cost = segment_costs(a[lo:hi], spec, cfg, grid, None if sensors is None else sensors[lo:hi])
+    return [lo + int(grid[c]) for c in optimal_partition(cost, s)]
 
 
 def changepoint_labels(ep: Episode, spec, actions, cfg: ChangepointConfig = ChangepointConfig()):
-    feats = [action_features(actions, spec.num_actions, cfg.smooth_steps)]
-    names = ["actions"]
+    names, sens = ["actions"], None
     if cfg.sensors:
-        sens, sens_names = sensor_features(ep, spec)
-        if sens.shape[1] and len(sens) == len(actions):
-            feats.append(cfg.sensor_weight * zscore(sens))
-            names += sens_names
-    bounds = segment(np.hstack(feats), spec.num_stages, cfg)
-    info = {"method": "ruptures Dynp, l2 cost", "features": names, "boundaries": bounds,
-            "smooth_steps": cfg.smooth_steps, "sensor_weight": cfg.sensor_weight}
+        feats, sens_names = sensor_features(ep, spec)
+        if feats.shape[1] and len(feats) == len(actions):
+            sens, names = zscore(feats), names + sens_names
+    bounds = segment(actions, spec, cfg, sens)
+    info = {"method": "optimal partition, categorical cost factorised by kind of motion", "features": names,
+            "boundaries": bounds, "within_weight": cfg.within_weight, "prior": cfg.prior,
+            "sensor_weight": cfg.sensor_weight if sens is not None else 0.0, "min_size": cfg.min_size}
     return labels_from_boundaries(bounds, len(actions)), info
 
 

@@ -45,8 +45,10 @@ def register(sub):
     q.add_argument("dataset")
     q.add_argument("--sensors", action="store_true", help="add per-step sensor features (audio RMS, frame change) "
                                                           "to the actions")
-    q.add_argument("--smooth", type=int, default=5, help="moving-average width over actions, in steps (default 5)")
-    q.add_argument("--sensor-weight", type=float, default=0.5, help="weight of each sensor feature (default 0.5)")
+    q.add_argument("--within-weight", type=float, default=0.1,
+                   help="weight of the action within its kind of motion (hold/translate/rotate+/rotate-) next to the "
+                        "kind itself; 1 = plain categorical cost (default 0.1)")
+    q.add_argument("--sensor-weight", type=float, default=0.1, help="weight of the sensor features (default 0.1)")
     _common(q)
     q.set_defaults(func=cmd_changepoint)
 
@@ -157,9 +159,9 @@ def cmd_llm(args):
 
 def cmd_changepoint(args):
     from .changepoint import ChangepointConfig, label_dataset
-    if args.smooth < 1:
-        raise UserError("--smooth must be at least 1")
-    cfg = ChangepointConfig(smooth_steps=args.smooth, sensor_weight=args.sensor_weight, sensors=args.sensors)
+    if args.within_weight < 0 or args.sensor_weight < 0:
+        raise UserError("--within-weight and --sensor-weight must not be negative")
+    cfg = ChangepointConfig(within_weight=args.within_weight, sensor_weight=args.sensor_weight, sensors=args.sensors)
     with _open(args.dataset) as ds:
         bar, tick = _bar(_count(ds, args.episode), "change-point labels")
         with bar:

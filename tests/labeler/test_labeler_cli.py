@@ -8,7 +8,6 @@ from conftest import ids, seq
 from collector import Dataset, load_task
 from collector.cli import main
 from collector.synthetic import make_episode
-from labeler.changepoint import ChangepointConfig, action_features, segment
 
 
 def run(capsys, *argv):
@@ -76,7 +75,7 @@ def test_changepoint_segments_in_order_and_stores(dataset, capsys):
     code, out, _ = run(capsys, "changepoint", dataset.root)
     assert code == 0 and "3 new revisions" in out
     rev = dataset.catalog.newest("pour-0", "changepoint")
-    assert rev.author == "changepoint:dynp-l2" and len(rev.info["boundaries"]) == 3
+    assert rev.author == "changepoint:dp-categorical" and len(rev.info["boundaries"]) == 3
     assert np.all(np.diff(rev.labels) >= 0) and rev.labels[-1] == 3
     code, out, _ = run(capsys, "changepoint", dataset.root, "--sensors")
     assert code == 0
@@ -86,11 +85,3 @@ def test_changepoint_segments_in_order_and_stores(dataset, capsys):
     code, out, _ = run(capsys, "eval", dataset.root, "--source", "changepoint", "--against", "truth")
     assert code == 0 and "frame accuracy" in out
 
-
-def test_changepoint_finds_clean_action_regimes():
-    spec = load_task("peg_insertion")
-    actions = ids(spec, seq(("x+", 20), ("z-", 15), ("phi+", 25), ("z-", 20)))
-    # three stages over four regimes: the best 2 cuts must be two of the three regime changes
-    bounds = segment(action_features(actions, spec.num_actions, 3), 3, ChangepointConfig())
-    assert len(bounds) == 2 and set(bounds) <= {20, 35, 60} and bounds == sorted(bounds)
-    assert segment(action_features(actions[:2], spec.num_actions, 1), 3) == [1, 2]   # shorter than S

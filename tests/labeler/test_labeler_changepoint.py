@@ -1,0 +1,61 @@
+"""The change-point labeler: the exact partition search, the cost on hand-built action regimes, and accuracy
+against the simulator's physics truth on both tasks."""
+import itertools
+
+import numpy as np
+import pytest
+from conftest import ids, seq
+
+from collector import Dataset, load_task
+from labeler.changepoint import ChangepointConfig, label_dataset, optimal_partition, segment
+from labeler.evaluate import evaluate
+
+
+def test_optimal_partition_is_the_exhaustive_optimum():
+    rng = np.random.default_rng(0)
+    for m, s in [(6, 2), (7, 3), (8, 4)]:
+        cost = rng.random((m + 1, m + 1)) * 10
+        cost[np.tril_indices(m + 1)] = np.inf          # a segment must be non-empty
+        best = min(itertools.combinations(range(1, m), s - 1),
+                   key=lambda c: sum(cost[a, b] for a, b in zip((0, *c), (*c, m))))
+        assert optimal_partition(cost, s) == list(best)
+
+
+def test_peg_cuts_where_the_kind_of_motion_changes_not_the_direction():
+    spec = load_task("peg_insertion")
+    # alignment mixes x, y and the descent in -z; three stages over four action regimes
+    actions = ids(spec, seq(("x+", 12), ("y-", 8), ("z-", 15), ("phi+", 25), ("hold", 1), ("phi+", 4), ("z-", 6)))
+    assert segment(actions, spec) == [35, 65]
+    # the plain categorical cost (every action its own kind) cuts at the wrong change
+    assert segment(actions, spec, ChangepointConfig(within_weight=1.0)) != [35, 65]
+
+
+def test_direction_breaks_ties_and_idle_ends_join_the_first_and_last_stage():
+    spec = load_task("pouring")
+    actions = ids(spec, seq(("hold", 9), ("x-", 10), ("x+", 10), ("phi-", 10), ("phi+", 3), ("hold", 12)))
+    # translate, translate, rotate-, rotate+: the x-/x+ change only shows in the within-kind term
+    assert segment(actions, spec) == [19, 29, 39]
+
+
+def test_fewer_steps_than_stages():
+    spec = load_task("peg_insertion")
+    assert segment(ids(spec, ["x+", "z-"]), spec) == [1, 2]
+    assert segment(ids(spec, ["hold"] * 5), spec) == [1, 2]
+
+
+pytest.importorskip("sim", reason="the simulator package is not importable")
+from collector.record import record_scripted  # noqa: E402
+
+SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000}}
+
+
+@pytest.mark.parametrize("task", ["pouring", "peg_insertion"])
+def test_changepoint_agrees_with_physics_truth(tmp_path, task):
+    spec = load_task(task)
+    ds = Dataset(tmp_path / "ds", create=True)
+    for seed in (0, 3):
+        record_scripted(ds, spec, spec.resolve_params({}), seed=seed, sim_params=SMALL)
+    assert label_dataset(ds)["stored"] == 2
+    r = evaluate(ds, "changepoint", "truth")
+    assert r["episodes"] == 2 and r["accuracy"] >= 0.9 and r["worst_boundary_error"] <= 6, r
+    ds.close()
