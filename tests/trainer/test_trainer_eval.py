@@ -1,0 +1,123 @@
+"""Closed-loop evaluation: a tiny run trained on simulated demonstrations drives the simulator; results, recorded
+episodes and analysis files are checked, and a bad run path is one line of error."""
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from collector import Dataset, load_task
+from collector.analysis import read_analysis
+
+torch.set_num_threads(1)
+TINY_SENSORS = {"rgb_size": [80, 60], "tactile_size": [80, 60], "depth_size": [80, 60],
+                "rgb_hz": 10, "tactile_hz": 10, "depth_hz": 10}
+
+
+def tiny_run(ts, out, method):
+    from trainer.train import make_config, train
+    cfg = make_config(method, None, "small", model__dim=16, model__heads=2, model__small_width=4,
+                      model__param_dim=8, train__batch_size=8, train__threads=1, train__max_batches=2,
+                      train__epochs=1)
+    train(ts, out, cfg, quiet=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def pouring_trainset(tmp_path_factory):
+    """Two scripted pouring demonstrations in the simulator (small sensors), built into a training set with the
+    simulator's truth stages as labels."""
+    from collector.record import record_scripted
+    from trainer.trainset import BuildOptions, Preprocess, build
+    root = tmp_path_factory.mktemp("eval")
+    spec = load_task("pouring")
+    with Dataset(root / "demos", create=True) as ds:
+        for seed, target in ((0, "40"), (1, "60")):
+            record_scripted(ds, spec, spec.resolve_params({"target_mass_g": target}), seed,
+                            sim_params={"sensors": TINY_SENSORS}, max_seconds=12)
+    build(root / "demos", root / "ts", BuildOptions(split=None, labels=("truth",), pre=Preprocess(image_size=(70, 52), crop=(64, 48))))
+    return root
+
+
+def test_msbot_closed_loop_results_and_analysis(pouring_trainset):
+    from trainer.evaluate import EvalConfig, evaluate
+    run = tiny_run(pouring_trainset / "ts", pouring_trainset / "msbot", "msbot")
+    r = evaluate(run, EvalConfig(episodes=2, params={"initial_mass_g": "90", "target_mass_g": "60"},
+                                 max_seconds=4.0, test_range=True), quiet=True)
+    out = run / "eval" / "test-range-initial_mass_g90-target_mass_g60"
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["name"] == r["name"] == out.name
+    assert saved["task"] == "pouring" and saved["method"] == "msbot"
+    assert saved["sim_params"]["target_offset_range_m"] == [0.0, 0.06]
+    assert saved["sim_params"]["sensors"]["rgb_size"] == [80, 60]        # as the demonstrations were recorded
+    (setting,) = saved["settings"]
+    assert setting["parameters"] == {"initial_mass_g": 90, "target_mass_g": 60}
+    assert setting["episodes"] == 2 and 0.0 <= setting["success_rate"] <= 1.0
+    errors = [e["scores"]["error_g"] for e in saved["episodes"]]
+    assert setting["scores"]["error_g"]["mean"] == pytest.approx(np.mean(errors))
+    assert setting["scores"]["error_g"]["std"] == pytest.approx(np.std(errors))
+    assert [e["seed"] for e in saved["episodes"]] == [10_000, 10_001]
+    spec = load_task("pouring")
+    with Dataset(out / "dataset") as ds:
+        rows = ds.catalog.episodes()
+        assert {row.id for row in rows} == {e["episode_id"] for e in saved["episodes"]}
+        for e in saved["episodes"]:
+            assert e["steps"] > 0 and e["duration_s"] <= 4.0
+            assert e["ended"] in ("task", "time limit") and e["latency_ms"]["mean"] > 0
+            a = read_analysis(ds.root, e["episode_id"])
+            assert a is not None and len(a.step) == e["steps"]
+            assert a.modalities == ("rgb", "audio", "tactile") and a.stages == spec.stages
+            np.testing.assert_allclose(a.attention.sum(1), 1.0, atol=1e-4)
+            np.testing.assert_allclose(a.gate.sum(1), 1.0, atol=1e-4)
+            with ds.open(e["episode_id"]) as ep:   # the recorded episode: the policy's actions and every sense
+                assert len(ep.actions()) == e["steps"]
+                assert {"rgb", "audio", "tactile", "truth"} <= set(ep.streams)
+                assert ep.meta["sim_params"]["target_offset_range_m"] == [0.0, 0.06]
+    with pytest.raises(Exception, match="evaluated already"):
+        evaluate(run, EvalConfig(episodes=1, params={"initial_mass_g": "90", "target_mass_g": "60"},
+                                 max_seconds=1.0, test_range=True), quiet=True)
+
+
+def test_method_without_attention_or_gate_writes_no_analysis(pouring_trainset):
+    from trainer.evaluate import EvalConfig, evaluate
+    run = tiny_run(pouring_trainset / "ts", pouring_trainset / "concat", "concat")
+    r = evaluate(run, EvalConfig(episodes=1, params={"initial_mass_g": "120", "target_mass_g": "40"},
+                                 max_seconds=2.0, name="short", distractor="clutter"), quiet=True)
+    (ep,) = r["episodes"]
+    assert ep["analysis"] is None and r["method"] == "concat"
+    assert r["sim_params"]["distractor"] == "clutter" and r["name"] == "short"
+    assert read_analysis(r["dataset"], ep["episode_id"]) is None
+
+
+def msbot(argv, monkeypatch):
+    """`msbot ARGV` in process, with the eval command registered (as its entry point does)."""
+    import collector.cli as cli
+    from trainer.cli_eval import register
+    real = cli.build_parser
+
+    def build():
+        parser = real()
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        if "eval" not in sub.choices:
+            register(sub)
+        return parser
+    monkeypatch.setattr(cli, "build_parser", build)
+    return cli.main(argv)
+
+
+def test_bad_run_path_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
+    assert msbot(["eval", str(tmp_path / "missing"), "--episodes", "1"], monkeypatch) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("msbot: error: ") and "missing" in err[0]
+
+
+def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
+                 ["--episodes", "0"]):
+        assert msbot(["eval", str(run), *argv], monkeypatch) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("msbot: error: "), err

@@ -1,0 +1,53 @@
+"""`msbot eval RUN`: closed-loop evaluation of a trained run in the simulator (trainer/evaluate.py)."""
+from __future__ import annotations
+
+
+def register(sub):
+    p = sub.add_parser("eval", help="evaluate a trained run in closed loop in the simulator (scores, attention)")
+    p.add_argument("run", help="run directory written by 'msbot train'")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per setting of the task parameters (default 10)")
+    p.add_argument("--distractor", choices=["color", "clutter"], help="visual distractor in the scene")
+    p.add_argument("--seed", type=int, default=10_000,
+                   help="seed of each setting's first episode, then +1 (default 10000, away from demonstrations)")
+    p.add_argument("--params", nargs="+", action="extend", default=[], metavar="K=V",
+                   help="task parameters to hold (default: every allowed value of each, one setting per combination)")
+    p.add_argument("--test-range", action="store_true",
+                   help="the paper's test distribution of initial conditions (pouring: target 0-6 cm off, "
+                        "demonstrations 0-3 cm)")
+    p.add_argument("--sim", nargs="+", action="extend", default=[], metavar="K=V",
+                   help="simulator parameters (JSON values), over those the demonstrations were recorded with")
+    p.add_argument("--max-seconds", type=float, help="time limit per episode (default 1.5 x the longest demo)")
+    p.add_argument("--name", help="results go to RUN/eval/NAME (default: from the options, e.g. 'default')")
+    p.add_argument("--checkpoint", choices=["best", "last"], default="best", help="weights to load (default best)")
+    p.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_eval(args):
+    import json
+
+    from collector import UserError
+    from collector.record import parse_params
+
+    from .evaluate import EvalConfig, evaluate
+    if args.max_seconds is not None and args.max_seconds <= 0:
+        raise UserError("--max-seconds must be positive")
+    sim = {}
+    for k, v in parse_params(args.sim).items():
+        try:
+            sim[k] = json.loads(v)
+        except json.JSONDecodeError:
+            sim[k] = v   # a bare word, e.g. --sim distractor=clutter
+    cfg = EvalConfig(episodes=args.episodes, seed=args.seed, params=parse_params(args.params),
+                     distractor=args.distractor, test_range=args.test_range, sim_params=sim,
+                     max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device)
+    r = evaluate(args.run, cfg)
+    for s in r["settings"]:
+        setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"
+        scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in s["scores"].items())
+        print(f"{setting}: {scores}")
+    o = r["overall"]
+    if "success_rate" in o:
+        print(f"success {o['successes']}/{o['episodes']} ({100 * o['success_rate']:.0f}%)")
+    print(f"results: {r['run']}/eval/{r['name']}/results.json  |  episodes + analysis: msbot view {r['dataset']}")
+    return 0

@@ -1,0 +1,259 @@
+"""Closed-loop evaluation in the simulator: `msbot eval RUN`.
+
+For every setting of the task's parameters (their cartesian product, less those fixed with --params) the trained
+policy drives the simulator at the control rate for N episodes: at each step it receives the samples captured since
+the previous step, chooses an action, and the spec maps the action to the move (Action.move()) -- the same path the
+scripted expert takes when demonstrations are recorded. An episode ends when the simulator says the task is over
+(for pouring: the stream stopped and the beads settled; for the peg: it reached the bottom) or at the time limit.
+
+Everything lands in RUN/eval/<name>/:
+  results.json   per episode the simulator's final scores (pouring: error_g = |poured - target|, success; peg:
+                 success), per setting mean ± std of every score and the success rate, overall figures, latency
+  dataset/       a collector dataset: every evaluated episode recorded as an MCAP episode (the policy's actions,
+                 every sensor stream, the simulator's truth) and dataset/analysis/<episode>.npz with the per-step,
+                 per-modality attention and stage (gate) scores (collector/analysis.py), so `msbot view` shows both
+The simulator is configured as the run's demonstrations were recorded (their sim_params: sensors, step scale),
+unless overridden; --test-range widens the initial conditions to the paper's test distribution.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from collector import Dataset, UserError
+from collector.analysis import write_analysis
+from collector.atomic import write_text
+from collector.progress import progress
+
+FORMAT = "msbot-eval/1"
+# The paper's test distribution, by simulator parameter (a task whose simulator lacks one is unaffected):
+# pouring demonstrations place the target 0-3 cm off, evaluation 0-6 cm.
+TEST_DISTRIBUTION = {"target_offset_range_m": (0.0, 0.06)}
+DISTRACTORS = ("color", "clutter")
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 10                 # per setting
+    seed: int = 10_000                 # episode k of every setting uses seed + k (demonstrations use small seeds)
+    params: dict = field(default_factory=dict)      # task parameters to fix; the others take every allowed value
+    distractor: str | None = None      # color | clutter
+    test_range: bool = False           # initial conditions from TEST_DISTRIBUTION
+    sim_params: dict = field(default_factory=dict)  # overrides of the demonstrations' simulator configuration
+    max_seconds: float | None = None   # time limit; None: 1.5 x the longest demonstration (at least 20 s)
+    name: str | None = None            # RUN/eval/<name>; None: from the options
+    checkpoint: str = "best"           # best | last
+    device: str = "cpu"
+
+    def default_name(self) -> str:
+        parts = [self.distractor or "", "test-range" if self.test_range else "",
+                 "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
+        return "-".join(p for p in parts if p) or "default"
+
+
+def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
+    """Evaluate a run in closed loop; returns (and writes) the results document."""
+    from collector.devices.sim import SimRobot
+    from collector.recorder import Session
+
+    from .infer import Policy
+    run = Path(run)
+    if cfg.episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if cfg.distractor is not None and cfg.distractor not in DISTRACTORS:
+        raise UserError(f"--distractor {cfg.distractor!r}: choose one of {', '.join(DISTRACTORS)}")
+    from .train import check_device
+    check_device(cfg.device)
+    policy = Policy.load(run, cfg.checkpoint, cfg.device)
+    spec = policy.spec
+    run_cfg = json.loads((run / "config.json").read_text())
+    demo_sim, longest_s = demonstrations(run_cfg)
+    limit = cfg.max_seconds or (max(20.0, 1.5 * longest_s) if longest_s else 120.0)
+    sim_params = simulator_config(spec, demo_sim, cfg, limit)
+    settings = parameter_settings(spec, cfg.params)
+
+    name = cfg.name or cfg.default_name()
+    out = run / "eval" / name
+    if (out / "results.json").exists():
+        raise UserError(f"{out}: evaluated already (results.json); choose another --name")
+    if out.exists():   # an evaluation that was interrupted: kept aside, never deleted
+        out.rename(out.with_name(f"{name}.unfinished-{time.strftime('%Y%m%d-%H%M%S')}"))
+    out.mkdir(parents=True)
+
+    method = "-".join(x for x in (run_cfg["model"]["method"], run_cfg["model"].get("ablate")) if x)
+    model_name = f"{run.name} ({method})"
+    episodes = []
+    started = time.perf_counter()
+    with Dataset(out / "dataset", create=True) as ds, (progress() if not quiet else _NoBar()) as bar:
+        task = bar.add_task(f"evaluating {run.name}", total=len(settings) * cfg.episodes, status="")
+        for params in settings:
+            robot = SimRobot(spec, params, sim_params, realtime=False)
+            rate = next((int(s.rate_hz) for s in robot.sensors() if s.kind == "audio"), 44100)
+            with Session(ds, spec, params, robot, f"policy:{run.name}", "policy", max_seconds=limit,
+                         meta={"sim_params": sim_params, "policy": {"run": str(run.resolve()),
+                                                                     "checkpoint": cfg.checkpoint}},
+                         check_space=False) as session:
+                for k in range(cfg.episodes):
+                    ep = run_episode(session, robot, policy, spec, params, cfg.seed + k, rate, limit)
+                    ep["analysis"] = save_analysis(ds.root, ep["episode_id"], policy, spec, model_name)
+                    episodes.append(ep)
+                    bar.update(task, advance=1, status=_status(ep))
+    results = {"format": FORMAT, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               "run": str(run.resolve()), "name": name, "task": spec.name, "method": run_cfg["model"]["method"],
+               "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "sim_params": sim_params,
+               "time_limit_s": limit, "dataset": str((out / "dataset").resolve()),
+               "wall_s": time.perf_counter() - started,
+               "settings": summarise_settings(settings, episodes), "overall": summarise(episodes),
+               "episodes": episodes}
+    write_text(out / "results.json", json.dumps(results, indent=1, default=_json))
+    return results
+
+
+# ---------------------------------------------------------------- one episode
+
+def run_episode(session, robot, policy, spec, params: dict, seed: int, audio_rate: int, limit: float) -> dict:
+    take = session.begin(seed)
+    policy.reset(params, audio_rate=audio_rate)
+    try:
+        ended_by_task = False
+        while not take.done:
+            obs = robot.obs   # the samples the last step captured (after reset: the first frames), times in s
+            action = policy.act(obs["samples"], obs["t"])
+            ended_by_task = take.step(spec.action(action)).done
+        info = take.last_info
+        scores = final_scores(info, params)
+        row = take.save(result=scores)
+    except BaseException:
+        take.interrupted()   # keep what was recorded, marked
+        raise
+    lat = np.array([s.latency_ms for s in policy.analysis]) if policy.analysis else np.zeros(1)
+    return {"episode_id": row.id, "setting": params, "seed": seed, "steps": take.steps,
+            "duration_s": take.elapsed_s, "ended": "task" if ended_by_task and take.elapsed_s < limit else "time limit",
+            "scores": scores, "latency_ms": {"mean": float(lat.mean()), "p95": float(np.percentile(lat, 95))}}
+
+
+def final_scores(info: dict, params: dict) -> dict:
+    """The simulator's scalar scores at the end (success, error_g, ...), less the echoed task parameters."""
+    return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v)) for k, v in info.items()
+            if k != "truth" and k not in params and isinstance(v, (bool, int, float, np.bool_, np.floating))}
+
+
+def save_analysis(root, episode_id: str, policy, spec, model: str) -> str | None:
+    """The per-step attention per modality and gate scores, as the viewer reads them; None when the method has
+    neither (Concat, Du et al.). A method with only one of them gets zero columns for the other."""
+    steps = policy.analysis
+    has_attn = any(s.modality_attention is not None for s in steps)
+    has_gate = any(s.gate is not None for s in steps)
+    if not steps or not (has_attn or has_gate):
+        return None
+    mods = list(policy.kinds) if has_attn else []
+    stages = list(spec.stages) if has_gate else []
+    attention = [[s.modality_attention[m] for m in mods] for s in steps]
+    gate = [list(s.gate) if has_gate else [] for s in steps]
+    path = write_analysis(root, episode_id, [s.step for s in steps], mods,
+                          np.asarray(attention, np.float32).reshape(len(steps), len(mods)), stages,
+                          np.asarray(gate, np.float32).reshape(len(steps), len(stages)), model)
+    return str(path)
+
+
+# ---------------------------------------------------------------- configuration
+
+def demonstrations(run_cfg: dict) -> tuple[dict, float | None]:
+    """(simulator configuration the run's demonstrations were recorded with, longest demonstration in s), read
+    through the run's training set and its dataset; ({}, None) where they are no longer there."""
+    manifest = Path(run_cfg.get("trainset", "")) / "manifest.json"
+    if not manifest.is_file():
+        return {}, None
+    m = json.loads(manifest.read_text())
+    eps = m.get("episodes") or []
+    hz = float(m.get("info", {}).get("control_hz", 5.0))
+    longest = max((e["n_steps"] for e in eps), default=0) / hz or None
+    sim_params = {}
+    try:
+        with Dataset(m["dataset"]) as ds, ds.open(eps[0]["id"]) as ep:
+            sim_params = dict(ep.meta.get("sim_params") or {})
+    except (UserError, KeyError, IndexError, OSError):
+        pass
+    return sim_params, longest
+
+
+def simulator_config(spec, demo: dict, cfg: EvalConfig, limit: float) -> dict:
+    from collector.simenv import sim_parameters
+    known = sim_parameters(spec)
+    out = {k: v for k, v in demo.items() if k in known or k == "sensors"}
+    if "max_seconds" in known:   # one time limit: the simulator's own must not end an episode earlier
+        out["max_seconds"] = limit + 1.0
+    if cfg.distractor:
+        if "distractor" not in known:
+            raise UserError(f"--distractor: the {spec.sim or spec.name} simulator has no distractors")
+        out["distractor"] = cfg.distractor
+    if cfg.test_range:
+        out.update({k: list(v) for k, v in TEST_DISTRIBUTION.items() if k in known})
+    for k, v in cfg.sim_params.items():
+        if k not in known and k != "sensors":
+            raise UserError(f"--sim {k}: the {spec.sim or spec.name} simulator has no such parameter "
+                            f"(known: {', '.join(known)}, sensors)")
+        out[k] = v
+    return out
+
+
+def parameter_settings(spec, fixed: dict) -> list[dict]:
+    """Every combination of the task parameters' allowed values, with `fixed` ones held."""
+    for k in fixed:
+        if k not in spec.parameters:
+            raise UserError(f"--params {k}: task {spec.name} has no such parameter "
+                            f"(known: {', '.join(spec.parameters) or 'none'})")
+    names = list(spec.parameters)
+    choices = [[fixed[n]] if n in fixed else [str(v) for v in spec.parameters[n].values] for n in names]
+    return [spec.resolve_params({n: str(v) for n, v in zip(names, combo)}) for combo in itertools.product(*choices)]
+
+
+# ---------------------------------------------------------------- aggregation
+
+def summarise(episodes: list[dict]) -> dict:
+    """Mean ± std (population) of every score over the episodes, and the success rate."""
+    out = {"episodes": len(episodes), "scores": {}}
+    keys = sorted({k for e in episodes for k in e["scores"]})
+    for k in keys:
+        v = np.array([float(e["scores"][k]) for e in episodes if k in e["scores"]])
+        out["scores"][k] = {"mean": float(v.mean()), "std": float(v.std())}
+    if "success" in keys:
+        out["success_rate"] = out["scores"]["success"]["mean"]
+        out["successes"] = int(sum(bool(e["scores"].get("success")) for e in episodes))
+    out["timed_out"] = sum(e["ended"] == "time limit" for e in episodes)
+    return out
+
+
+def summarise_settings(settings: list[dict], episodes: list[dict]) -> list[dict]:
+    return [{"parameters": s, **summarise([e for e in episodes if e["setting"] == s])} for s in settings]
+
+
+def _status(ep: dict) -> str:
+    s = ep["scores"]
+    parts = [f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()]
+    return f"{ep['episode_id'][-10:]} {', '.join(parts)}"
+
+
+def _json(v):
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+class _NoBar:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def add_task(self, *a, **k):
+        return None
+
+    def update(self, *a, **k):
+        pass
