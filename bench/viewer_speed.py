@@ -1,6 +1,6 @@
 """Viewer speed, measured in a real browser: time to open a 60 s episode with the paper's sensor set (RGB and depth
 640×480 at 30 Hz, tactile 400×300 at 15 Hz, 44.1 kHz audio) and the latency from a key press on the timeline until
-every stream's image has been replaced and decoded (95th percentile).
+the streams' picture (one composite image of every stream) has been replaced and decoded (95th percentile).
 
     .venv/bin/python bench/viewer_speed.py            # 60 s episode, 100 scrubs
     .venv/bin/python bench/viewer_speed.py --quick    # 10 s episode, 20 scrubs (checks the bench works)
@@ -28,7 +28,8 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]
 
-# Arms a timer at every trusted key press or click; stops it when every stream image has a new, decoded source.
+# Arms a timer at every trusted key press or click; stops it when every stream image (`expect` of them) has a new,
+# decoded source.
 PROBE = """
 window.__msbot = {t0: null, before: null, expect: 0, lat: []};
 const frames = () => Array.from(document.querySelectorAll("img[src^='blob:']"));
@@ -79,18 +80,18 @@ def scrub(page, scrubs: int, seed: int = 0) -> list[float]:
     return page.evaluate("window.__msbot.lat")
 
 
-def bare_viser(browser, scrubs: int) -> list[float]:
-    """The same measurement on a bare Viser page that only swaps four images: the floor this machine allows."""
+def bare_viser(browser, scrubs: int, n_images: int, size=(480, 360)) -> list[float]:
+    """The same measurement on a bare Viser page that only swaps `n_images` images: the floor this machine allows."""
     import cv2
     import viser
 
     from collector.synthetic import SyntheticSource
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    pool = [cv2.resize(img, (480, 360)) for img in SyntheticSource().rgb]
+    pool = [cv2.resize(img, size) for img in SyntheticSource().rgb]
 
     def connect(client):
         slider = client.gui.add_slider("step", 0, 300, 1, 0)
-        images = [client.gui.add_image(pool[k]) for k in range(4)]
+        images = [client.gui.add_image(pool[k]) for k in range(n_images)]
         slider.on_update(lambda e: [setattr(im, "image", pool[(e.target.value + k) % 8])
                                     for k, im in enumerate(images)])
 
@@ -100,7 +101,7 @@ def bare_viser(browser, scrubs: int) -> list[float]:
         page.add_init_script(PROBE)
         page.goto(f"http://127.0.0.1:{server.get_port()}")
         page.locator("img[src^='blob:']").first.wait_for()
-        page.evaluate("window.__msbot.expect = 4")
+        page.evaluate(f"window.__msbot.expect = {n_images}")
         lat = scrub(page, scrubs)
         page.close()
         return lat
@@ -120,6 +121,8 @@ def main():
     ap.add_argument("--scrubs", type=int, default=100)
     ap.add_argument("--quick", action="store_true", help="10 s episode, 20 scrubs")
     ap.add_argument("--no-baseline", action="store_true", help="skip the bare-Viser floor measurement")
+    ap.add_argument("--baseline-images", type=int, default=1,
+                    help="images the bare-Viser page swaps (the viewer sends one composite picture)")
     args = ap.parse_args()
     if args.quick:
         args.seconds, args.scrubs = 10.0, 20
@@ -137,7 +140,7 @@ def main():
             page.add_init_script(PROBE)
             page.goto(viewer.url)
             page.get_by_text("Episodes", exact=True).wait_for()
-            page.evaluate("window.__msbot.expect = 4")          # rgb, depth, tactile, audio
+            page.evaluate("window.__msbot.expect = 1")          # one picture: rgb, depth, tactile, audio
             page.get_by_label("Episode", exact=True).click()
             page.get_by_role("option", name=eid).click()
             page.wait_for_function("window.__msbot.lat.length >= 1", timeout=30_000)
@@ -146,13 +149,15 @@ def main():
             page.close()
         finally:
             viewer.stop()
-        floor = None if args.no_baseline else bare_viser(browser, args.scrubs)
+        floor = None if args.no_baseline else bare_viser(browser, args.scrubs, args.baseline_images)
         browser.close()
-    print(f"episode: {args.seconds:.0f} s, {args.seconds * 5:.0f} steps, 4 image streams (rgb, depth, tactile, audio)")
+    print(f"episode: {args.seconds:.0f} s, {args.seconds * 5:.0f} steps, 4 image streams (rgb, depth, tactile, audio) "
+          "in one composite picture")
     print(f"open (click to every first frame decoded, in the browser): {open_ms:.0f} ms   [target <= 1000]")
     print(f"scrub -> every image updated: {summary(lat)}   [target p95 <= 100]")
     if floor:
-        print(f"floor on this machine (bare Viser page swapping 4 images): {summary(floor)}")
+        print(f"floor on this machine (bare Viser page swapping {args.baseline_images} 480×360 image(s)): "
+              f"{summary(floor)}")
 
 
 if __name__ == "__main__":

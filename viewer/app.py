@@ -3,7 +3,8 @@
 One `Session` per connected browser tab: each has its own episode, step, edit draft and annotator, so two annotators
 can work at once; the catalog (shared, behind one lock) refuses a save based on a revision that is no longer the
 newest. Frames are rendered by one worker thread per session that always draws the latest requested step, so a fast
-scrub never queues up stale frames.
+scrub never queues up stale frames; every stream of the step goes out as one composite picture (the browser's cost is
+per image), and the charts' step marker follows, coalesced, once the picture is out.
 """
 from __future__ import annotations
 
@@ -28,6 +29,8 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 NO_EPISODE = "(no episode)"
 DRAG_MERGE_S = 1.0      # slider updates closer than this are one drag: one undo step
+MARK_EVERY_S = 0.1      # the charts' "now" marker moves at most this often: each move redraws every chart
+MARK_AFTER_S = 0.03     # ... and this long after a new picture went out, so the browser decodes the picture first
 
 
 @dataclass
@@ -96,7 +99,10 @@ class Session:
         self.alive = True
         self._want: int | None = None
         self._wake = threading.Condition()
-        self._images: dict[str, object] = {}
+        self._frame = None             # the one image showing every stream of the current step
+        self._marked: int | None = None   # the step the charts' marker shows
+        self._marked_at = self._unmarked_since = 0.0
+        self._shown: int | None = None    # the step the picture shows
         self._charts: dict[str, object] = {}
         self._timeline_widgets: list = []
         self._build()
@@ -224,6 +230,7 @@ class Session:
                 self.media.close()
             self.media, self.episode_id = media, episode_id
             self.step = 0
+            self._shown = self._marked = None
             self.analysis = read_analysis(self.viewer.ds.root, episode_id)
             self._load_labels(start_new_draft=True)
             self._layout_streams()
@@ -263,17 +270,18 @@ class Session:
 
     def _layout_streams(self):
         g = self.client.gui
-        for h in self._images.values():
-            h.remove()
-        self._images = {}
-        blank = np.zeros((3, 4, 3), np.uint8)
+        if self._frame is not None:
+            self._frame.remove()
+            self._frame = None
+        m = self.media
+        if not m.streams:
+            return
+        label = " · ".join(m.streams) + "".join(
+            f"; {s}: spectrogram of the last {m.config.audio_window_s:g} s, low frequencies at the bottom"
+            for s in m.audio)
         with self._streams_tab:
-            for s in self.media.visual:
-                self._images[s] = g.add_image(blank, label=s, format="jpeg", jpeg_quality=85)
-            for s in self.media.audio:
-                self._images[s] = g.add_image(blank, label=f"{s}: last {self.media.config.audio_window_s:g} s "
-                                                         "(spectrogram, low frequencies at the bottom)",
-                                              format="jpeg", jpeg_quality=85)
+            self._frame = g.add_image(np.zeros((3, 4, 3), np.uint8), label=label, format="jpeg",
+                                      jpeg_quality=m.config.jpeg_quality)
 
     def _layout_timelines(self):
         g = self.client.gui
@@ -318,36 +326,58 @@ class Session:
             self._wake.notify()
 
     def _render_loop(self):
+        """Jobs by priority: show the newest wanted step; move the charts' marker when due; warm the caches."""
+        prefetched = None
         while self.alive:
             with self._wake:
-                while self._want is None and self.alive:
-                    self._wake.wait(0.5)
+                while True:
+                    if not self.alive:
+                        return
+                    due = self._marker_due()
+                    if self._want is not None:
+                        job = "show"
+                    elif due is not None and due <= 0:
+                        job = "mark"
+                    elif self._shown is not None and prefetched != self._shown:
+                        job = "prefetch"
+                    else:
+                        self._wake.wait(0.5 if due is None else due)
+                        continue
+                    break
                 step, self._want = self._want, None
-            if step is None:
-                continue
             try:
-                self._show(step)
-                self._prefetch(step)
+                if job == "show":
+                    self._show(step)
+                elif job == "mark":
+                    self._mark_now()
+                else:
+                    prefetched = self._shown
+                    self._prefetch(prefetched)
             except Exception as e:   # a damaged frame must not kill the session
                 self.client.add_notification("Cannot show step", f"{type(e).__name__}: {e}", color="red",
                                              auto_close_seconds=5)
 
     def _show(self, step: int):
+        """Send the step's picture and action text at once; the marker and step text follow (see _mark_now)."""
         with self.lock:
             m = self.media
             if m is None:
                 return
-            views = {s: m.view(s, step) for s in self._images}
-            # the frames go out first, together and at once; the charts' step marker and the texts follow, so
-            # their redraw in the browser never delays the images
+            img = m.composite(step) if self._frame is not None else None
             with self.client.atomic():
-                for s, img in views.items():
-                    self._images[s].image = img
+                if img is not None:
+                    self._frame.image = img
                 self.action_info.content = f"**step {step}** · action **{m.action_name(step)}**"
             self.client.flush()
-            if self._want is None:      # a newer step is already wanted: skip the marker, draw that first
-                self._mark_now(step)
-                self.info.content = self._step_text(step)
+            if self._shown == self._marked:
+                self._unmarked_since = time.monotonic()
+            self._shown = step
+
+    def _marker_due(self) -> float | None:
+        """Seconds until the charts' marker should move to the step shown (<= 0: now), None if it is there."""
+        if self._shown is None or self._shown == self._marked or self.media is None:
+            return None
+        return max(self._marked_at + MARK_EVERY_S, self._unmarked_since + MARK_AFTER_S) - time.monotonic()
 
     def _prefetch(self, step: int):
         """While no newer step is wanted, warm the caches for the likely next steps (forward scrubbing, playback)."""
@@ -357,9 +387,9 @@ class Session:
         for nxt in (step + 1, step - 1):
             if self._want is not None or not 0 <= nxt < m.n_steps:
                 return
-            for s in m.visual:
-                m.view(s, nxt)
-        m.prefetch_audio(step, stop=lambda: self._want is not None or not self.alive)
+            m.composite(nxt)
+        m.prefetch_audio(step, stop=lambda: self._want is not None or not self.alive
+                         or ((due := self._marker_due()) is not None and due <= 0))
 
     def _step_text(self, step: int) -> str:
         m = self.media
@@ -368,8 +398,18 @@ class Session:
         return (f"step **{step}** / {m.n_steps - 1} · t = {t:.2f} s of {m.ep.duration_s:.1f} s · "
                 f"action **{m.action_name(step)}** · stage (edit) **{stage}**")
 
-    def _mark_now(self, step: int):
-        """Move the 'now' bar of every chart (the last series) to the current step."""
+    def _mark_now(self):
+        """Move the 'now' bar of every chart (the last series) and the step text to the step shown. Every chart
+        redraws in the browser for this, so it runs after the picture went out and at most every MARK_EVERY_S."""
+        with self.lock:
+            if self.media is None:
+                return
+            step = self._marked = self._shown
+            self._marked_at = time.monotonic()
+            self._move_marker(step)
+            self.info.content = self._step_text(step)
+
+    def _move_marker(self, step: int):
         for chart in self._charts.values():
             data = list(chart.data)
             lo, hi = float(data[-1].min()), float(data[-1].max())

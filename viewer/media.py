@@ -2,7 +2,8 @@
 
 Opening reads the MCAP summary and message indexes only; a frame is read (one indexed chunk) and decoded the first
 time a step needs it. The frame shown at step k is the stream's latest message at or before the moment action k was
-chosen: what the operator (and the policy) saw when deciding.
+chosen: what the operator (and the policy) saw when deciding. The viewer shows a step as one composite picture of
+captioned tiles, one per stream, cached per step and built from the cached tiles.
 """
 from __future__ import annotations
 
@@ -27,6 +28,12 @@ class MediaConfig:
     n_fft: int = 1024
     db_range: tuple[float, float] = (-100.0, -20.0)  # dB re full scale, fixed so colours compare across steps
     cache_frames: int = 512
+    # the current step's streams go to the browser as ONE picture of captioned tiles: the browser's cost per
+    # scrub is per image (message, decode, React update), not per pixel
+    tile_size: tuple[int, int] = (240, 180)          # width, height of one stream's tile
+    columns: int = 2                                 # tiles per row: 2 × 240 = the streams panel's width
+    cache_composites: int = 64
+    jpeg_quality: int = 80
 
 
 class LRU:
@@ -57,6 +64,7 @@ class EpisodeMedia:
         self.visual = [s.name for s in by_order if s.kind in VISUAL and s.count]
         self.audio = [s.name for s in by_order if s.kind == "audio" and s.count]
         self._cache = LRU(config.cache_frames)
+        self._composites = LRU(config.cache_composites)
         self._audio: dict[str, dict[int, np.ndarray]] = {s: {} for s in self.audio}   # message index -> pcm
         self._rate: dict[str, int] = {}
         self._depth_range: dict[str, tuple[float, float]] = {}
@@ -82,36 +90,54 @@ class EpisodeMedia:
         i = int(np.searchsorted(t, self.step_time(step), side="right")) - 1
         return i if i >= 0 else (0 if len(t) else None)
 
-    def view(self, stream: str, step: int) -> np.ndarray:
-        """The H×W×3 uint8 picture of `stream` at `step` (frame, colour-mapped depth or spectrogram)."""
+    def view(self, stream: str, step: int, size: tuple[int, int] | None = None) -> np.ndarray:
+        """The H×W×3 uint8 picture of `stream` at `step` (frame, colour-mapped depth or spectrogram), at most
+        `max_width` wide, or fitted into `size` (width, height; a spectrogram fills it)."""
         with self._lock:
             if stream in self.audio:
-                return self._cache.get((stream, "spec", step), lambda: self._spectrogram(stream, step))
+                size = size or self.config.spectrogram_size
+                return self._cache.get((stream, "spec", step, size), lambda: self._spectrogram(stream, step, size))
             i = self.frame_index(stream, step)
             if i is None:
-                return self._blank()
-            return self._cache.get((stream, i), lambda: self._frame(stream, i))
+                return self._blank(size)
+            return self._cache.get((stream, i, size), lambda: self._frame(stream, i, size))
+
+    def composite(self, step: int) -> np.ndarray:
+        """Every stream at `step` in one picture: captioned tiles, `columns` per row; a lone last tile spans
+        the row. Only the frames of this step are decoded."""
+        with self._lock:
+            return self._composites.get(step, lambda: self._compose(step))
+
+    def caption(self, stream: str) -> str:
+        return f"{stream}: last {self.config.audio_window_s:g} s" if stream in self.audio else stream
 
     # -- rendering
-    def _blank(self):
-        w = self.config.max_width
-        return np.zeros((w * 3 // 4, w, 3), np.uint8)
+    def _compose(self, step: int) -> np.ndarray:
+        (tw, th), cols = self.config.tile_size, self.config.columns
+        streams = self.streams
+        rows = [streams[k:k + cols] for k in range(0, len(streams), cols)] or [[]]
+        out = np.zeros((th * len(rows), tw * cols, 3), np.uint8)
+        for r, row in enumerate(rows):
+            w = tw * cols // len(row) if row else 0
+            for c, s in enumerate(row):
+                tile = self.view(s, step, (w, th))
+                y, x = r * th + (th - tile.shape[0]) // 2, c * w + (w - tile.shape[1]) // 2
+                out[y:y + tile.shape[0], x:x + tile.shape[1]] = tile
+                _label(out, self.caption(s), c * w + 3, r * th + 3)
+        return out
 
-    def _frame(self, stream: str, i: int) -> np.ndarray:
+    def _blank(self, size: tuple[int, int] | None = None):
+        w, h = size or (self.config.max_width, self.config.max_width * 3 // 4)
+        return np.zeros((h, w, 3), np.uint8)
+
+    def _frame(self, stream: str, i: int, size: tuple[int, int] | None) -> np.ndarray:
         t = int(self.ep.times(stream)[i])
         got = self.ep.read(stream, t, t + 1)
         if not got:
-            return self._blank()
+            return self._blank(size)
         value = got[-1].value
         img = self._colour_depth(stream, value) if got[-1].kind == "depth" else value
-        return self._fit(img)
-
-    def _fit(self, img: np.ndarray) -> np.ndarray:
-        h, w = img.shape[:2]
-        if w > self.config.max_width:
-            img = cv2.resize(img, (self.config.max_width, round(h * self.config.max_width / w)),
-                             interpolation=cv2.INTER_AREA)
-        return np.ascontiguousarray(img)
+        return _fit(img, size, enlarge=True) if size else _fit(img, (self.config.max_width, 1 << 30))
 
     def _colour_depth(self, stream: str, mm: np.ndarray) -> np.ndarray:
         """Depth in millimetres through a colour map whose range is fixed per episode (from the first frame seen),
@@ -162,7 +188,7 @@ class EpisodeMedia:
                     self._rate.setdefault(stream, int(sample.message.sample_rate))
         return [have[i] for i in range(i0, i1) if i in have]
 
-    def _spectrogram(self, stream: str, step: int) -> np.ndarray:
+    def _spectrogram(self, stream: str, step: int, size: tuple[int, int]) -> np.ndarray:
         pcm, _ = self.audio_window(stream, step)
         n = self.config.n_fft
         hop = n // 2
@@ -172,6 +198,23 @@ class EpisodeMedia:
         db = 20 * np.log10(power + 1e-9)
         lo, hi = self.config.db_range
         scaled = np.clip((db - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8).T[::-1]  # low freq at bottom
-        w, h = self.config.spectrogram_size
+        w, h = size
         img = cv2.resize(np.ascontiguousarray(scaled), (w, h), interpolation=cv2.INTER_AREA)
         return cv2.cvtColor(cv2.applyColorMap(img, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+
+
+def _fit(img: np.ndarray, box: tuple[int, int], enlarge: bool = False) -> np.ndarray:
+    """Scale to fit in box (width, height), keeping the aspect ratio."""
+    h, w = img.shape[:2]
+    scale = min(box[0] / w, box[1] / h)
+    if scale < 1 or (enlarge and scale > 1):
+        img = cv2.resize(img, (max(1, round(w * scale)), max(1, round(h * scale))),
+                         interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(img)
+
+
+def _label(img: np.ndarray, text: str, x: int, y: int, scale: float = 0.4):
+    """A small caption, white on a dark box, drawn into img at its top-left corner (x, y)."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(img, (x, y), (x + w + 6, y + h + base + 4), (0, 0, 0), cv2.FILLED)
+    cv2.putText(img, text, (x + 3, y + h + 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)

@@ -98,8 +98,9 @@ def test_open_scrub_move_boundary_and_save(browser, viewer, dataset):
     page = page_for(browser, viewer)
     base = newest_id(dataset, "pour-0")
     open_episode(page, "pour-0")
-    # every stream of the pouring task has an image: rgb, tactile and the audio spectrogram
-    wait_for(lambda: len(image_sources(page)) == 3)
+    # every stream of the pouring task is in one picture: rgb, tactile and the audio spectrogram
+    wait_for(lambda: len(image_sources(page)) == 1)
+    page.get_by_text("rgb · tactile · audio", exact=False).first.wait_for()        # the picture's caption
     before = image_sources(page)
     scrub(page, 22)
     after = wait_for(lambda: (s := image_sources(page)) != before and s)
@@ -177,7 +178,7 @@ def test_two_annotators_cannot_overwrite_each_other(browser, viewer, dataset):
 def test_review_and_filters(browser, viewer, dataset):
     page = page_for(browser, viewer)
     open_episode(page, "peg-0")
-    wait_for(lambda: len(image_sources(page)) == 3)                 # rgb, depth (colour-mapped), tactile
+    wait_for(lambda: len(image_sources(page)) == 1)                 # one picture: rgb, depth (colour-mapped), tactile
     text_field(page, "Note").fill("peg slipped")
     page.get_by_role("button", name="Reject").click()
     page.get_by_text("Status rejected: peg slipped").wait_for()

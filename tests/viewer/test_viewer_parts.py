@@ -81,6 +81,26 @@ def test_frames_at_a_step_are_the_latest_before_the_action(dataset):
         m.close()
 
 
+def test_composite_tiles_every_stream_of_the_step_and_decodes_only_those(dataset):
+    with Dataset(dataset) as ds:
+        path = ds.path_of(ds.catalog.episode("peg-0"))
+    m = EpisodeMedia(path)
+    try:
+        (tw, th), cols = m.config.tile_size, m.config.columns
+        img = m.composite(10)
+        assert img.shape == (2 * th, cols * tw, 3) and img.dtype == np.uint8      # rgb, depth / tactile
+        decoded = {k for k in m._cache.items}
+        assert {(k[0], k[1]) for k in decoded} == {(s, m.frame_index(s, 10)) for s in ("rgb", "depth", "tactile")}
+        depth_tile = m.view("depth", 10, (tw, th))
+        assert np.array_equal(img[th // 2, tw + tw // 2], depth_tile[th // 2, tw // 2])   # the depth tile, top right
+        caption = img[3:15, 3:30]
+        assert caption.max() > 200 and caption.min() < 30                        # white text on a dark box
+        assert not np.array_equal(m.composite(30), img)
+        assert m.composite(10) is img                                            # cached
+    finally:
+        m.close()
+
+
 def test_analysis_round_trip_and_validation(tmp_path):
     write_analysis(tmp_path, "ep", [0, 1, 2], ["rgb", "audio"], np.full((3, 2), 0.5), ["a", "b", "c"],
                    np.eye(3), model="m1")
