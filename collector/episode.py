@@ -259,14 +259,15 @@ class Sample:
     kind: str
     t_ns: int        # capture time on the recorder's clock (log_time)
     stamp_ns: int    # the sensor's own stamp (publish_time)
-    data: bytes = field(repr=False)
+    data: bytes | memoryview = field(repr=False)
 
     @cached_property
     def message(self):
+        data = bytes(self.data)    # a window read hands out views into the chunk; copy only what is parsed
         if self.kind == "json":
-            return json.loads(self.data)
+            return json.loads(data)
         msg = PROTO[self.kind]()
-        msg.ParseFromString(self.data)
+        msg.ParseFromString(data)
         return msg
 
     @cached_property
@@ -484,10 +485,14 @@ class Episode:
                     out[name].append(Sample(name, self._kind[name], m.log_time, m.publish_time, m.data))
                 return out
             for records in _pool().map(self._chunk_records, chunks):
-                for cid, log_time, publish_time, data in _messages(records):
-                    if cid in wanted and start <= log_time < end:
-                        name = wanted[cid]
-                        out[name].append(Sample(name, self._kind[name], log_time, publish_time, data))
+                taken = [(wanted[cid], t, p, data) for cid, t, p, data in _messages(records)
+                         if cid in wanted and start <= t < end]
+                # Views into the chunk avoid copying ~20 MB per second of depth, but keep the whole chunk alive:
+                # copy instead when the samples taken are a small part of it (reading one stream of a long episode).
+                if 2 * sum(len(x[3]) for x in taken) < len(records):
+                    taken = [(n, t, p, bytes(d)) for n, t, p, d in taken]
+                for name, t, p, data in taken:
+                    out[name].append(Sample(name, self._kind[name], t, p, data))
         except (McapError, struct.error, ValueError, zstandard.ZstdError) as e:
             raise EpisodeError(f"{self.path}: damaged data ({type(e).__name__}: {e})") from None
         for v in out.values():
@@ -567,7 +572,7 @@ def _messages(records: bytes):
         body = pos + 9
         if opcode == 0x05:
             cid, _, log_time, publish_time = _MESSAGE_HEAD.unpack_from(records, body)
-            yield cid, log_time, publish_time, bytes(view[body + 22:body + length])
+            yield cid, log_time, publish_time, view[body + 22:body + length]   # zero-copy until parsed
         pos = body + length
 
 
