@@ -13,7 +13,7 @@ from collector.devices.base import Frame
 from collector.devices.synthetic import SyntheticRobot
 from collector.recorder import Session
 
-from conftest import MSBOT, RIGHT
+from record_testkit import MSBOT, RIGHT
 
 SYNTH = ("--robot", "synthetic", "--teleop", "keyboard", "--task", "pouring")
 

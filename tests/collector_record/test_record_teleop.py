@@ -2,7 +2,7 @@
 from collector import Dataset
 from collector.teleop import KeyParser
 
-from conftest import DOWN, LEFT, RIGHT
+from record_testkit import DOWN, LEFT, RIGHT
 
 
 def names(ds, row):

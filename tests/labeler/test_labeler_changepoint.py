@@ -4,7 +4,7 @@ import itertools
 
 import numpy as np
 import pytest
-from conftest import ids, seq
+from labeler_testkit import ids, seq
 
 from collector import Dataset, load_task
 from labeler.changepoint import ChangepointConfig, label_dataset, optimal_partition, segment

@@ -3,7 +3,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import ids, seq
+from labeler_testkit import ids, seq
 
 from collector import Dataset, load_task
 from collector.cli import main

@@ -1,5 +1,5 @@
 import numpy as np
-from conftest import PEG, PEG_TRUTH, POURING, POURING_TRUTH, ids, seq
+from labeler_testkit import PEG, PEG_TRUTH, POURING, POURING_TRUTH, ids, seq
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

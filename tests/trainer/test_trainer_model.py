@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import tiny
+from trainer_testkit import tiny
 
 from trainer.model import LossConfig, ResNet18, build_model, loss_fn, penalty_weights, prepare
 from trainer.trainset import TrainSet

@@ -5,7 +5,7 @@ import socket
 import numpy as np
 import pytest
 import torch
-from conftest import tiny
+from trainer_testkit import tiny
 
 from collector import Dataset
 from collector.cli import main as msbot

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL_IMAGES
+from trainer_testkit import SMALL_IMAGES
 
 from collector import Dataset, UserError, load_task
 from collector.synthetic import make_episode
