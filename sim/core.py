@@ -1,5 +1,5 @@
 """Shared env machinery: sensor configuration, the per-stream sample clock, and the step loop."""
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np

@@ -2,10 +2,7 @@
 import os
 import signal
 import subprocess
-import sys
-import threading
 import time
-from pathlib import Path
 
 from collector import Dataset, Episode, load_task
 from collector.dataset import checksum

@@ -8,7 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.signal import resample_poly
 
-from collector import Dataset, Episode
+from collector import Dataset
 
 PREFER = ("human", "llm", "rule")
 
