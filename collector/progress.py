@@ -2,7 +2,31 @@
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 
-def progress() -> Progress:
+class NoProgress:
+    """Stands in for the progress bar where none is wanted (quiet runs, non-main DDP ranks)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def add_task(self, *a, **k):
+        return None
+
+    def update(self, *a, **k):
+        pass
+
+    def advance(self, *a, **k):
+        pass
+
+    def remove_task(self, *a):
+        pass
+
+
+def progress(enabled: bool = True) -> "Progress | NoProgress":
+    if not enabled:
+        return NoProgress()
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TimeRemainingColumn(), TextColumn("{task.fields[status]}"), transient=False)
 

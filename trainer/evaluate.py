@@ -89,7 +89,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
     model_name = f"{run.name} ({method})"
     episodes = []
     started = time.perf_counter()
-    with Dataset(out / "dataset", create=True) as ds, (progress() if not quiet else _NoBar()) as bar:
+    with Dataset(out / "dataset", create=True) as ds, progress(enabled=not quiet) as bar:
         task = bar.add_task(f"evaluating {run.name}", total=len(settings) * cfg.episodes, status="")
         for params in settings:
             robot = SimRobot(spec, params, sim_params, realtime=False)
@@ -243,17 +243,3 @@ def _json(v):
     if hasattr(v, "tolist"):
         return v.tolist()
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-
-
-class _NoBar:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        pass
-
-    def add_task(self, *a, **k):
-        return None
-
-    def update(self, *a, **k):
-        pass

@@ -280,7 +280,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
         metrics = {}
-        with (progress() if dist.main and not quiet else _NoBar()) as bar:
+        with progress(enabled=dist.main and not quiet) as bar:
             task = bar.add_task("training", total=max(0, tc.epochs - start), status="")
             for epoch in range(start, tc.epochs):
                 gen = epoch_generator(tc.seed, epoch)
@@ -321,24 +321,6 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         return metrics
     finally:
         dist.close()
-
-
-class _NoBar:
-    """Stands in for the progress bar on non-main ranks and in quiet runs."""
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        pass
-
-    def add_task(self, *a, **k):
-        return None
-
-    def update(self, *a, **k):
-        pass
-
-    def remove_task(self, *a):
-        pass
 
 
 def _order(train_idx, gen, dist: Dist, seed: int, epoch: int) -> np.ndarray:
