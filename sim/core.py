@@ -43,6 +43,8 @@ class Env:
     substeps = int(PHYSICS_HZ / CONTROL_HZ)
 
     def __init__(self, cfg, sensors: SensorConfig):
+        if cfg.distractor not in (None, "color", "clutter"):
+            raise ValueError(f"unknown distractor {cfg.distractor!r}")
         self.cfg, self.sensors = cfg, sensors
         s = sensors
         senses = self.default_senses if s.enabled is None else tuple(s.enabled)

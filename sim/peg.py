@@ -38,8 +38,6 @@ class PegEnv(Env):
 
     def __init__(self, cfg, sensors):
         super().__init__(cfg, sensors)
-        if cfg.distractor not in (None, "color", "clutter"):
-            raise ValueError(f"unknown distractor {cfg.distractor!r}")
         s, xr = sensors, (-28.0, 28.0)
         self.cam = View(s.rgb_size, xr, -3.0, s.rgb_noise) if "rgb" in self.streams else None
         self.dcam = View(s.depth_size, xr, -3.0, s.depth_noise_mm, np.uint16, 1) if "depth" in self.streams else None

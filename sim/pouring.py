@@ -41,8 +41,6 @@ class PouringEnv(Env):
 
     def __init__(self, cfg, sensors):
         super().__init__(cfg, sensors)
-        if cfg.distractor not in (None, "color", "clutter"):
-            raise ValueError(f"unknown distractor {cfg.distractor!r}")
         s, xr = sensors, (-24.0, 24.0)
         self.cam = View(s.rgb_size, xr, -3.0, s.rgb_noise) if "rgb" in self.streams else None
         self.dcam = (View(s.depth_size, xr, -3.0, s.depth_noise_mm, np.uint16, 1)
