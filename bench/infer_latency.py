@@ -3,12 +3,16 @@
     .venv/bin/python bench/infer_latency.py            # both tasks, ResNet-18, 60 steps each
     .venv/bin/python bench/infer_latency.py --quick    # 20 steps, pouring only
 
-Pouring runs twice: with the paper's audio pieces (six pieces of the last 3 s, re-encoded every step) and with
-anchored pieces (one new 0.5 s piece per step, cached like frames; `msbot trainset build --audio anchored`).
+Each task runs three policies over the same episode, alternating so that machine load hits them alike:
+streaming in bf16 (the default where the CPU has native bf16), streaming in fp32, and the fp32 full re-encode of all
+T frames of every modality each step (the baseline; the issue quotes ~165 ms for it here). Pouring runs twice: with the
+paper's audio pieces (six pieces of the last 3 s, re-encoded every step) and with anchored pieces (one new piece per
+step, cached like frames; `msbot trainset build --audio anchored`).
 
-Target on the 2-core CPU: <= 35 ms per step with ResNet-18 (a full re-encode of 18 frames costs about 165 ms).
-The episode is synthetic (collector.synthetic) at the cameras' 640x480, so resizing is part of the measured step;
-the weights are random (latency does not depend on them). Both paths must choose the same actions.
+Target on the 2-core CPU: <= 35 ms per step with ResNet-18. The episode is synthetic (collector.synthetic) at the
+cameras' 640x480, so resizing is part of the measured step; the weights are random (latency does not depend on them).
+Streaming must choose the same actions as the full re-encode at the same precision; bf16's agreement with fp32 is
+printed too.
 """
 import argparse
 import sys
@@ -27,8 +31,11 @@ from trainer.infer import Policy, replay  # noqa: E402
 from trainer.model import ModelConfig, build_model  # noqa: E402
 from trainer.trainset import Preprocess, TaskInfo  # noqa: E402
 
+VARIANTS = {"streaming bf16": (True, "bf16"), "streaming fp32": (True, "fp32"),
+            "full bf16": (False, "bf16"), "full fp32": (False, "fp32")}
 
-def measure(task: str, steps: int, encoder: str, root: Path, audio_mode: str = "window") -> dict:
+
+def measure(task: str, steps: int, encoder: str, root: Path, audio_mode: str, repeats: int) -> dict:
     spec = load_task(task)
     rng = np.random.default_rng(0)
     with Dataset(root / f"{task}-{audio_mode}", create=True) as ds:
@@ -38,24 +45,29 @@ def measure(task: str, steps: int, encoder: str, root: Path, audio_mode: str = "
             info = TaskInfo.from_spec(spec, {m: ep.kind(m) for m in spec.modalities}, pre)
             torch.manual_seed(0)
             model = build_model(info, ModelConfig(encoder=encoder), pre.frames).eval()
-            out = {}
-            for cache in (True, False):
-                policy = Policy(model, info, pre, spec, cache=cache)
+            policies = {k: Policy(model, info, pre, spec, cache=c, precision=p) for k, (c, p) in VARIANTS.items()}
+            lat = {k: [] for k in VARIANTS}
+            actions = {}
+            for k, policy in policies.items():
                 replay(policy, ep)   # warm-up pass: allocator and oneDNN kernels
-                actions = replay(policy, ep)
-                lat = np.array([s.latency_ms for s in policy.analysis[pre.frames * 3:]])   # steady state
-                out["streaming" if cache else "full"] = {"median_ms": float(np.median(lat)),
-                                                         "p90_ms": float(np.percentile(lat, 90)),
-                                                         "encoded": int(policy.analysis[-1].encoded),
-                                                         "actions": actions}
-    same = out["streaming"].pop("actions") == out["full"].pop("actions")
-    return {"task": task, "same_actions": same, **out}
+            for _ in range(repeats):
+                for k, policy in policies.items():
+                    actions[k] = replay(policy, ep)
+                    lat[k] += [s.latency_ms for s in policy.analysis[pre.frames * 3:]]   # steady state
+            out = {k: {"median_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90)),
+                       "encoded": int(policies[k].analysis[-1].encoded)} for k, v in lat.items()}
+    agree = lambda a, b: float(np.mean(np.array(actions[a]) == np.array(actions[b])))  # noqa: E731
+    return {"task": task, "latency": out,
+            "same_actions_fp32": actions["streaming fp32"] == actions["full fp32"],
+            "same_actions_bf16": actions["streaming bf16"] == actions["full bf16"],
+            "bf16_vs_fp32_agreement": agree("streaming bf16", "full fp32")}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="20 steps, pouring only")
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--repeats", type=int, default=3, help="passes over the episode per policy (default 3)")
     ap.add_argument("--encoder", default="resnet18", choices=["resnet18", "small"])
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -66,13 +78,17 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for task, audio in runs:
             t0 = time.perf_counter()
-            r = measure(task, steps, args.encoder, Path(tmp), audio)
-            s, f = r["streaming"], r["full"]
+            r = measure(task, steps, args.encoder, Path(tmp), audio, 1 if args.quick else args.repeats)
             label = f"{task} ({audio} audio)" if task == "pouring" else task
-            print(f"{label:26s} {args.encoder}: streaming median {s['median_ms']:6.1f} ms (p90 {s['p90_ms']:6.1f}, "
-                  f"{s['encoded']} inputs encoded/step) | full re-encode median {f['median_ms']:6.1f} ms "
-                  f"(p90 {f['p90_ms']:6.1f}, {f['encoded']}/step) | speed-up {f['median_ms'] / s['median_ms']:.1f}x"
-                  f" | same actions: {r['same_actions']} | {time.perf_counter() - t0:.0f} s")
+            base = r["latency"]["full fp32"]["median_ms"]
+            print(f"{label} - {args.encoder}, median (p90) ms per step, inputs encoded per step, ratio to the "
+                  f"fp32 full re-encode:")
+            for k, v in r["latency"].items():
+                print(f"  {k:15s} {v['median_ms']:6.1f} ({v['p90_ms']:6.1f})  {v['encoded']:2d}/step  "
+                      f"{base / v['median_ms']:4.1f}x")
+            print(f"  same actions streaming vs full: fp32 {r['same_actions_fp32']}, bf16 {r['same_actions_bf16']}"
+                  f" | bf16 agrees with fp32 on {100 * r['bf16_vs_fp32_agreement']:.0f}% of steps"
+                  f" | {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":

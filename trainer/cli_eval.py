@@ -20,6 +20,8 @@ def register(sub):
     p.add_argument("--name", help="results go to RUN/eval/NAME (default: from the options, e.g. 'default')")
     p.add_argument("--checkpoint", choices=["best", "last"], default="best", help="weights to load (default best)")
     p.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
+                   help="encoders' arithmetic in the control loop (default auto: bf16 where the CPU/GPU has it)")
     p.set_defaults(func=cmd_eval)
 
 
@@ -40,7 +42,8 @@ def cmd_eval(args):
             sim[k] = v   # a bare word, e.g. --sim distractor=clutter
     cfg = EvalConfig(episodes=args.episodes, seed=args.seed, params=parse_params(args.params),
                      distractor=args.distractor, test_range=args.test_range, sim_params=sim,
-                     max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device)
+                     max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device,
+                     precision=args.precision)
     r = evaluate(args.run, cfg)
     for s in r["settings"]:
         setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"

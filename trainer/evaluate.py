@@ -49,6 +49,7 @@ class EvalConfig:
     name: str | None = None            # RUN/eval/<name>; None: from the options
     checkpoint: str = "best"           # best | last
     device: str = "cpu"
+    precision: str = "auto"            # encoders' arithmetic at inference: auto | fp32 | bf16 (trainer/infer.py)
 
     def default_name(self) -> str:
         parts = [self.distractor or "", "test-range" if self.test_range else "",
@@ -69,7 +70,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
         raise UserError(f"--distractor {cfg.distractor!r}: choose one of {', '.join(DISTRACTORS)}")
     from .train import check_device
     check_device(cfg.device)
-    policy = Policy.load(run, cfg.checkpoint, cfg.device)
+    policy = Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     spec = policy.spec
     run_cfg = json.loads((run / "config.json").read_text())
     demo_sim, longest_s = demonstrations(run_cfg)
@@ -105,7 +106,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
                     bar.update(task, advance=1, status=_status(ep))
     results = {"format": FORMAT, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                "run": str(run.resolve()), "name": name, "task": spec.name, "method": run_cfg["model"]["method"],
-               "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "sim_params": sim_params,
+               "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "precision": policy.precision, "sim_params": sim_params,
                "time_limit_s": limit, "dataset": str((out / "dataset").resolve()),
                "wall_s": time.perf_counter() - started,
                "settings": summarise_settings(settings, episodes), "overall": summarise(episodes),

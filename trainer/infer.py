@@ -15,6 +15,8 @@ cached under its timestamp, so a step encodes only the newest frame of each visu
 audio_mode "window" the T pieces move with the action time and are encoded every step (T small 64×48 spectrograms);
 with audio_mode "anchored" (trainer/trainset.py) a piece belongs to a step like a frame and is cached too.
 `cache=False` re-encodes every input of every stack each step (the reference the streaming path is tested against).
+precision: the encoders' arithmetic; "auto" is bf16 where the hardware has it natively (trainer/model.py
+resolve_precision), "fp32" reproduces the training-set forward pass to ~1e-6.
 """
 from __future__ import annotations
 
@@ -28,7 +30,7 @@ import torch
 
 from collector import UserError, parse_task
 
-from .model import FusionModel, modality_attention, prepare_frames
+from .model import FusionModel, InferenceEncoder, modality_attention, prepare_frames, resolve_precision
 from .trainset import Preprocess, TaskInfo, audio_piece, audio_pieces, resize_image
 
 
@@ -48,18 +50,24 @@ class StepAnalysis:
 
 class Policy:
     def __init__(self, model: FusionModel, info: TaskInfo, pre: Preprocess, spec=None, device="cpu",
-                 cache: bool = True):
+                 cache: bool = True, precision: str = "auto"):
         self.model = model.to(device).eval()
         self.info, self.pre, self.spec, self.device, self.cache = info, pre, spec, torch.device(device), cache
+        self.dtype = resolve_precision(precision, self.device)
+        self.precision = "bf16" if self.dtype == torch.bfloat16 else "fp32"
+        # the encoders run as frozen copies (BatchNorm folded, channels-last, bf16 where native): the model itself,
+        # possibly still training elsewhere, is never changed
+        self.encoders = {m: InferenceEncoder(e, self.dtype) for m, e in model.encoders.items()}
         self.kinds = {m: k for m, k, _ in info.modalities}
         self.span = (pre.frames - 1) * pre.stride(info.control_hz) + 1   # steps a stack reaches back
         self.reset()
 
     @classmethod
-    def load(cls, run: str | Path, which: str = "best", device: str = "cpu", cache: bool = True) -> "Policy":
+    def load(cls, run: str | Path, which: str = "best", device: str = "cpu", cache: bool = True,
+             precision: str = "auto") -> "Policy":
         from .train import load_run
         model, _, d, info, pre = load_run(run, which, device)
-        return cls(model, info, pre, parse_task(d["spec"], f"{run}/config.json#spec"), device, cache)
+        return cls(model, info, pre, parse_task(d["spec"], f"{run}/config.json#spec"), device, cache, precision)
 
     # ------------------------------------------------------------------ episode state
     def reset(self, params: dict | None = None, audio_rate: int = 44100):
@@ -108,12 +116,12 @@ class Policy:
                         f"({', '.join(self.kinds)})")
 
     # ------------------------------------------------------------------ one step
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, samples: dict, t: float) -> int:
         """Samples since the last call ({stream: [(t_seconds, value)]}) and the time now (seconds) -> action id."""
         return self.act_ns(samples, int(round(t * 1e9)), scale=1e9)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act_ns(self, samples: dict, t_ns: int, scale: float = 1.0) -> int:
         start = time.perf_counter()
         self._receive(samples, scale)
@@ -130,7 +138,7 @@ class Policy:
         for m, kind in self.kinds.items():
             if kind == "audio" and self.pre.audio_mode == "window":
                 pieces = torch.from_numpy(audio_pieces(self.audio, self.audio_rate, t_ns, self.pre))
-                tok.append(self.model.encode(m, prepare_frames(kind, pieces, self.info, self.pre).to(self.device)))
+                tok.append(self.encoders[m](prepare_frames(kind, pieces, self.info, self.pre).to(self.device)))
                 encoded += len(pieces)
                 continue
             if kind == "audio":   # anchored pieces: one per step, cached under the step's time like a frame
@@ -138,7 +146,7 @@ class Policy:
                 if not self.cache or (m, t_ns) not in self.tokens:
                     todo = keys if not self.cache else [t_ns]
                     x = torch.from_numpy(np.stack([self.pieces[tj] for tj in todo]))
-                    new = self.model.encode(m, prepare_frames(kind, x, self.info, self.pre).to(self.device))
+                    new = self.encoders[m](prepare_frames(kind, x, self.info, self.pre).to(self.device))
                     self.tokens.update({(m, tj): new[k] for k, tj in enumerate(todo)})
                     encoded += len(todo)
                 tok.append(torch.stack([self.tokens[(m, tj)] for tj in keys]))
@@ -167,7 +175,7 @@ class Policy:
         x = torch.from_numpy(np.stack([resize_image(np.asarray(f), self.pre) for f in frames]))
         if kind == "depth":
             x = x.to(torch.int32)
-        return self.model.encode(m, prepare_frames(kind, x.to(self.device), self.info, self.pre))
+        return self.encoders[m](prepare_frames(kind, x.to(self.device), self.info, self.pre))
 
     def _history(self) -> list[int]:
         h = self.actions[-self.pre.history:]
@@ -203,7 +211,7 @@ class Policy:
 
     def analysis_json(self) -> str:
         """Every step's analysis so far, as a JSON document (for evaluation files and the viewer)."""
-        return json.dumps({"modalities": list(self.kinds), "stages": list(self.spec.stages) if self.spec else None,
+        return json.dumps({"modalities": list(self.kinds), "precision": self.precision, "stages": list(self.spec.stages) if self.spec else None,
                            "actions": [a.name for a in self.spec.actions] if self.spec else None,
                            "steps": [asdict(s) for s in self.analysis]})
 

@@ -17,12 +17,14 @@ no_state (no history either: the query is a learned token).
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from collector import UserError
 
@@ -233,6 +235,55 @@ class Encoder(nn.Module):
 
     def forward(self, x):
         return self.proj(self.backbone(x))
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def resolve_precision(precision: str, device: torch.device) -> torch.dtype:
+    """auto: bfloat16 where the hardware computes it natively (CUDA, or a CPU with AVX512-BF16/AMX), else float32."""
+    if precision not in PRECISIONS:
+        raise UserError(f"--precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
+    if precision == "fp32":
+        return torch.float32
+    if precision == "bf16":
+        return torch.bfloat16
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
+    try:
+        native = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    except (AttributeError, RuntimeError):
+        native = False
+    return torch.bfloat16 if native else torch.float32
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """Eval-mode BatchNorm folded into the convolution registered just before it (every encoder here registers
+    each BatchNorm right after its convolution); the folded layer takes the conv's place, the BN becomes Identity."""
+    names = list(module._modules)
+    for a, b in zip(names, names[1:] + [None]):
+        conv, bn = module._modules[a], module._modules.get(b) if b else None
+        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and bn.num_features == conv.out_channels:
+            module._modules[a] = fuse_conv_bn_eval(conv, bn)
+            module._modules[b] = nn.Identity()
+        elif conv is not None and not isinstance(conv, nn.BatchNorm2d):
+            fold_batchnorm(conv)
+    return module
+
+
+class InferenceEncoder(nn.Module):
+    """A frozen copy of one Encoder for the control loop: BatchNorm folded, channels-last memory, `dtype` weights.
+    A batch-1 ResNet-18 at 128×96 is bound by reading its 45 MB of weights, so folding, channels-last and bf16
+    (half the bytes) cut its latency from ~11.5 ms to ~6 ms on this CPU (bench/infer_latency.py)."""
+
+    def __init__(self, encoder: Encoder, dtype: torch.dtype = torch.float32):
+        super().__init__()
+        net = copy.deepcopy(encoder).eval()
+        self.net = fold_batchnorm(net).to(dtype=dtype, memory_format=torch.channels_last).requires_grad_(False)
+        self.dtype = dtype
+
+    def forward(self, x):
+        return self.net(x.to(self.dtype).contiguous(memory_format=torch.channels_last)).float()
 
 
 def mlp(din, dim, dout):

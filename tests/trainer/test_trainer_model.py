@@ -105,3 +105,25 @@ def test_resnet18_loads_a_torchvision_state_dict(tmp_path):
     audio.load_torchvision(str(tmp_path / "resnet18.pth"))
     assert torch.equal(rgb.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
     assert torch.allclose(audio.conv1.weight, state["conv1.weight"].sum(1, keepdim=True))
+
+
+def test_inference_encoder_folds_batchnorm_and_leaves_the_model_alone():
+    from trainer.model import Encoder, InferenceEncoder, ModelConfig
+    torch.manual_seed(0)
+    enc = Encoder(3, ModelConfig(encoder="resnet18"))
+    for m in enc.modules():   # trained-looking statistics, so a wrong fold shows
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5), m.bias.data.uniform_(-0.2, 0.2)
+    enc.eval()
+    before = {k: v.clone() for k, v in enc.state_dict().items()}
+    x = torch.randn(2, 3, 96, 128)
+    with torch.no_grad():
+        ref = enc(x)
+        fp32, bf16 = InferenceEncoder(enc, torch.float32), InferenceEncoder(enc, torch.bfloat16)
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fp32.modules())
+        assert torch.allclose(fp32(x), ref, rtol=1e-4, atol=1e-4)
+        out = bf16(x)
+        assert out.dtype == torch.float32 and (out - ref).norm() / ref.norm() < 0.03
+    assert all(torch.equal(before[k], v) for k, v in enc.state_dict().items())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in enc.modules())

@@ -73,12 +73,16 @@ def test_streaming_gives_the_same_actions_as_full_reencoding(pouring_ts, tmp_pat
     runs = {}
     with Dataset(pouring_ts / "ds") as ds:
         for cache in (True, False):
-            policy = Policy.load(tmp_path / "run", cache=cache)
-            with ds.open(e["id"]) as ep:
-                runs[cache] = (replay(policy, ep), policy.analysis)
-    assert runs[True][0] == runs[False][0] == offline.argmax(1).tolist()
-    probs = torch.tensor([s.probs for s in runs[True][1]])
-    assert torch.allclose(probs, offline, atol=1e-5)
+            for precision in ("fp32", "bf16"):
+                policy = Policy.load(tmp_path / "run", cache=cache, precision=precision)
+                with ds.open(e["id"]) as ep:
+                    runs[cache, precision] = (replay(policy, ep), policy.analysis)
+    assert runs[True, "fp32"][0] == runs[False, "fp32"][0] == offline.argmax(1).tolist()
+    assert runs[True, "bf16"][0] == runs[False, "bf16"][0]
+    probs = {k: torch.tensor([s.probs for s in a]) for k, (_, a) in runs.items()}
+    assert torch.allclose(probs[True, "fp32"], offline, atol=1e-5)
+    assert torch.allclose(probs[True, "bf16"], probs[False, "bf16"], atol=1e-5)
+    runs = {cache: runs[cache, "fp32"] for cache in (True, False)}
     # streaming encodes only the newest frame of each visual modality (and the moving audio pieces)
     assert [s.encoded for s in runs[True][1][1:]] == [2 + new_audio] * (e["n_steps"] - 1)
     assert max(s.encoded for s in runs[False][1]) == 2 * 6 + 6
