@@ -82,6 +82,7 @@ class TaskSpec:
     parameters: dict[str, Parameter]
     description: str
     sim: str | None = None
+    test_sim: dict = field(default_factory=dict)   # simulator parameters of the test distribution (`eval --test-range`)
     source: str = field(default="", repr=False)   # the TOML text, stored in every episode
 
     @property
@@ -196,7 +197,7 @@ class _Parser:
 
     def task(self) -> TaskSpec:
         d = self.doc
-        known = {"name", "control_hz", "modalities", "stages", "default_rules", "sim", "description",
+        known = {"name", "control_hz", "modalities", "stages", "default_rules", "sim", "test_sim", "description",
                  "actions", "parameters", "rules"}
         for key in d:
             if key not in known:
@@ -226,7 +227,8 @@ class _Parser:
         return TaskSpec(name=name, path=self.path, control_hz=hz, modalities=modalities, stages=stages,
                         actions=actions, rules=rules, default_rules=default_rules, parameters=params,
                         description=self.get(d, "description", str, "").strip(),
-                        sim=self.get(d, "sim", str, "", None), source=self.text)
+                        sim=self.get(d, "sim", str, "", None), test_sim=self.get(d, "test_sim", dict, "", {}),
+                        source=self.text)
 
     def actions(self, items: list) -> tuple[Action, ...]:
         out, keys = [], {}

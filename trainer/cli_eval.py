@@ -12,8 +12,8 @@ def register(sub):
     p.add_argument("--params", nargs="+", action="extend", default=[], metavar="K=V",
                    help="task parameters to hold (default: every allowed value of each, one setting per combination)")
     p.add_argument("--test-range", action="store_true",
-                   help="the paper's test distribution of initial conditions (pouring: target 0-6 cm off, "
-                        "demonstrations 0-3 cm)")
+                   help="the test distribution of initial conditions, the spec's [test_sim] table (pouring: target "
+                        "0-6 cm off, demonstrations 0-3 cm)")
     p.add_argument("--sim", nargs="+", action="extend", default=[], metavar="K=V",
                    help="simulator parameters (JSON values), over those the demonstrations were recorded with")
     p.add_argument("--max-seconds", type=float, help="time limit per episode (default 1.5 x the longest demo)")

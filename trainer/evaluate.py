@@ -31,9 +31,6 @@ from collector.atomic import write_text
 from collector.progress import progress
 
 FORMAT = "msbot-eval/1"
-# The paper's test distribution, by simulator parameter (a task whose simulator lacks one is unaffected):
-# pouring demonstrations place the target 0-3 cm off, evaluation 0-6 cm.
-TEST_DISTRIBUTION = {"target_offset_range_m": (0.0, 0.06)}
 DISTRACTORS = ("color", "clutter")
 
 
@@ -43,7 +40,7 @@ class EvalConfig:
     seed: int = 10_000                 # episode k of every setting uses seed + k (demonstrations use small seeds)
     params: dict = field(default_factory=dict)      # task parameters to fix; the others take every allowed value
     distractor: str | None = None      # color | clutter
-    test_range: bool = False           # initial conditions from TEST_DISTRIBUTION
+    test_range: bool = False           # initial conditions from the spec's [test_sim] (the paper's test distribution)
     sim_params: dict = field(default_factory=dict)  # overrides of the demonstrations' simulator configuration
     max_seconds: float | None = None   # time limit; None: 1.5 x the longest demonstration (at least 20 s)
     name: str | None = None            # RUN/eval/<name>; None: from the options
@@ -193,8 +190,12 @@ def simulator_config(spec, demo: dict, cfg: EvalConfig, limit: float) -> dict:
         if "distractor" not in known:
             raise UserError(f"--distractor: the {spec.sim or spec.name} simulator has no distractors")
         out["distractor"] = cfg.distractor
-    if cfg.test_range:
-        out.update({k: list(v) for k, v in TEST_DISTRIBUTION.items() if k in known})
+    if cfg.test_range:   # a task without a test distribution is evaluated as it was demonstrated
+        for k, v in spec.test_sim.items():
+            if k not in known:
+                raise UserError(f"{spec.path}: field 'test_sim.{k}': the {spec.sim or spec.name} simulator has no "
+                                f"such parameter (known: {', '.join(known)})")
+            out[k] = v
     for k, v in cfg.sim_params.items():
         if k not in known and k != "sensors":
             raise UserError(f"--sim {k}: the {spec.sim or spec.name} simulator has no such parameter "

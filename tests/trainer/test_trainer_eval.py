@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from collector import Dataset, load_task
+from collector import Dataset, UserError, load_task
 from collector.analysis import read_analysis
 
 torch.set_num_threads(1)
@@ -121,3 +121,15 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
         assert msbot(["eval", str(run), *argv], monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
+
+
+def test_test_range_comes_from_the_spec(tmp_path):
+    from collector import parse_task
+    from trainer.evaluate import EvalConfig, simulator_config
+    spec = load_task("pouring")
+    cfg = simulator_config(spec, {}, EvalConfig(test_range=True), 30.0)
+    assert cfg["target_offset_range_m"] == [0.0, 0.06]
+    assert "target_offset_range_m" not in simulator_config(spec, {}, EvalConfig(), 30.0)
+    bad = parse_task(spec.source.replace("target_offset_range_m = [", "target_offset_cm = ["), "bad.toml")
+    with pytest.raises(UserError, match=r"bad.toml: field 'test_sim.target_offset_cm'"):
+        simulator_config(bad, {}, EvalConfig(test_range=True), 30.0)
