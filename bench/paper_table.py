@@ -270,8 +270,11 @@ def main(argv=None) -> int:
                 fn(out, plan)
                 done = True
             finally:   # an interrupted phase keeps the time it has spent; the next run adds to it
-                wall = time.perf_counter() - t0 + before.get("wall_s", 0.0)
-                phases[name] = {"wall_s": wall, "estimate_s": est[name], "done": done, "resumed": bool(before)}
+                spent = time.perf_counter() - t0
+                wall = spent + before.get("wall_s", 0.0)
+                # "resumed": the phase's work was split over several runs (a finished phase only checked again is not)
+                resumed = before.get("resumed", False) or (bool(before) and not before.get("done") and spent > 1.0)
+                phases[name] = {"wall_s": wall, "estimate_s": est[name], "done": done, "resumed": resumed}
                 write_text(phases_path, json.dumps(phases, indent=1))
             print(f"[{name}] {fmt_s(wall).strip()}", flush=True)
     except UserError as e:
