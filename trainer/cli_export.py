@@ -15,6 +15,10 @@ def register(sub):
                    help="codec of the RGB and tactile videos (depth is always lossless HEVC, 12-bit mm)")
     p.add_argument("--audio-window", type=float, metavar="SECONDS",
                    help="seconds of audio per frame at 16 kHz (default: one control period)")
+    p.add_argument("--data-file-mb", type=float, default=100.0, metavar="MB",
+                   help="start a new data parquet file at the first episode boundary past this size (default 100)")
+    p.add_argument("--video-file-mb", type=float, default=500.0, metavar="MB",
+                   help="start a new mp4 per stream at the first episode boundary past this size (default 500)")
     p.set_defaults(func=cmd_export_lerobot)
 
 
@@ -26,7 +30,11 @@ def cmd_export_lerobot(args):
         raise UserError(f"--fps {args.fps}: must be a positive number of frames per second")
     if args.audio_window is not None and args.audio_window <= 0:
         raise UserError(f"--audio-window {args.audio_window}: must be positive")
-    cfg = LeRobotExportConfig(fps=args.fps, vcodec=args.vcodec, audio_window_s=args.audio_window, **curation(args))
+    for flag, mb in (("--data-file-mb", args.data_file_mb), ("--video-file-mb", args.video_file_mb)):
+        if mb <= 0:
+            raise UserError(f"{flag} {mb}: must be positive")
+    cfg = LeRobotExportConfig(fps=args.fps, vcodec=args.vcodec, audio_window_s=args.audio_window,
+                              data_file_mb=args.data_file_mb, video_file_mb=args.video_file_mb, **curation(args))
     with Dataset(args.dataset) as ds:
         r = export_lerobot(ds, args.out, cfg)
     print(f"exported {r.episodes} episodes, {r.frames} frames at {r.fps} fps to {r.out} "

@@ -1,6 +1,8 @@
 """Export a curated dataset as a LeRobotDataset v3.0 directory.
 
-Layout (all episodes back to back in one file each; chunk 000, file 000):
+Layout (episodes back to back; a data or video file is closed at the first episode boundary after it reaches
+--data-file-mb (100) or --video-file-mb (500), LeRobot's sizes, and the next one is file-YYY+1, 1000 files to a
+chunk; every episode's row names its files):
   meta/info.json                     codebase_version "v3.0", fps, robot_type, features, totals, path templates,
                                      splits (train episodes first: {"train": "0:k", "validation": "k:n"}), and an
                                      "msbot" block describing everything below that LeRobot has no word for
@@ -14,8 +16,8 @@ Layout (all episodes back to back in one file each; chunk 000, file 000):
                                      msbot/parameters (JSON)
   meta/stats.json                    mean, std, min, max, count of every numeric feature over all frames; for
                                      videos per channel, from sampled frames, in [0, 1] (depth: mm / 4095)
-  data/chunk-000/file-000.parquet    one row per frame, one row group per episode
-  videos/observation.images.<stream>/chunk-000/file-000.mp4
+  data/chunk-XXX/file-YYY.parquet    one row per frame, one row group per episode
+  videos/observation.images.<stream>/chunk-XXX/file-YYY.mp4
 
 Frames. At the task's control rate (--fps 5) there is one frame per control step, at the step's action time.
 At any other rate (--fps 30) frames lie on a regular grid from the first action to the end of the last step
@@ -82,6 +84,8 @@ class LeRobotExportConfig:
     audio_rate: int = 16000
     audio_window_s: float | None = None    # None: one control period
     stats_frames: int = 20                 # video frames sampled per episode and stream for the stats
+    data_file_mb: float = 100.0            # a file is closed at the first episode boundary past this size
+    video_file_mb: float = 500.0
 
 
 @dataclass
@@ -134,14 +138,68 @@ class RunningStats:
 
 # ---------------------------------------------------------------- video
 
-class VideoFile:
-    """One mp4 holding every episode of one stream back to back; frame k has pts k (time base 1/fps)."""
+class FileIndex:
+    """LeRobot v3's file numbering: file-YYY within chunk-XXX, CHUNKS_SIZE files to a chunk."""
 
-    def __init__(self, path: Path, depth: bool, fps: int, cfg: LeRobotExportConfig):
-        self.path, self.depth, self.fps, self.cfg = path, depth, fps, cfg
+    def __init__(self):
+        self.chunk = self.file = 0
+
+    def advance(self):
+        self.file += 1
+        if self.file == CHUNKS_SIZE:
+            self.chunk, self.file = self.chunk + 1, 0
+
+
+class DataFiles:
+    """The frame rows: one row group per episode, a new parquet file once the current one reaches the limit."""
+
+    def __init__(self, root: Path, schema, limit_mb: float):
+        self.root, self.schema, self.limit = root, schema, limit_mb * 1e6
+        self.index, self.sink, self.writer = FileIndex(), None, None
+
+    def start_episode(self):
+        if self.writer is not None and self.sink.tell() >= self.limit:
+            self.close()
+            self.index.advance()
+        if self.writer is None:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+            path = self.root / DATA_PATH.format(chunk_index=self.index.chunk, file_index=self.index.file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.sink = pa.OSFile(str(path), "wb")
+            self.writer = pq.ParquetWriter(self.sink, self.schema)
+
+    def write(self, table):
+        self.writer.write_table(table.cast(self.schema))
+
+    def close(self):
+        if self.writer is not None:
+            self.writer.close()
+            self.sink.close()
+            self.writer = self.sink = None
+
+
+class VideoFile:
+    """One stream's episodes back to back in mp4 files (a new file once the current one reaches the limit); within a
+    file, frame k has pts k (time base 1/fps)."""
+
+    def __init__(self, root: Path, key: str, depth: bool, fps: int, cfg: LeRobotExportConfig):
+        self.root, self.key, self.depth, self.fps, self.cfg = root, key, depth, fps, cfg
+        self.index = FileIndex()
         self.container = self.stream = None
-        self.frames = 0
+        self.frames = 0   # in the current file
         self.shape = None
+
+    @property
+    def path(self) -> Path:
+        return self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=self.index.chunk,
+                                             file_index=self.index.file)
+
+    def start_episode(self):
+        if self.container is not None and self.path.stat().st_size >= self.cfg.video_file_mb * 1e6:
+            self.close()
+            self.index.advance()
+            self.frames = 0
 
     @property
     def codec(self) -> str:
@@ -170,11 +228,11 @@ class VideoFile:
 
     def add(self, image: np.ndarray, where: str):
         import av
-        if self.container is None:
-            self._open(image.shape, where)
-        elif tuple(image.shape) != self.shape:
+        if self.shape is not None and tuple(image.shape) != self.shape:
             raise UserError(f"{where}: frames of shape {image.shape}, other episodes' are {self.shape}; "
                             "one video needs one resolution")
+        if self.container is None:
+            self._open(image.shape, where)
         if self.depth:
             frame = av.VideoFrame.from_ndarray(np.minimum(image, DEPTH_MAX_MM).astype(np.uint16), format="gray12le")
         else:
@@ -189,6 +247,7 @@ class VideoFile:
             for packet in self.stream.encode():
                 self.container.mux(packet)
             self.container.close()
+            self.container = self.stream = None
 
     def feature(self) -> dict:
         h, w = self.shape[:2]
@@ -336,7 +395,6 @@ def _fixed(a: np.ndarray, dtype):
 
 def export_lerobot(ds: Dataset, out: str | Path, cfg: LeRobotExportConfig = LeRobotExportConfig()
                    ) -> LeRobotExportResult:
-    import pyarrow.parquet as pq
     from collector.progress import progress
 
     if cfg.vcodec not in VIDEO_CODECS:
@@ -349,12 +407,9 @@ def export_lerobot(ds: Dataset, out: str | Path, cfg: LeRobotExportConfig = LeRo
     spec, fps = layout.spec, layout.fps
     out, tmp = prepare_output(out)
     try:
-        videos = {m: VideoFile(tmp / VIDEO_PATH.format(video_key=f"observation.images.{m}", chunk_index=0,
-                                                       file_index=0),
-                               depth=kind == "depth", fps=fps, cfg=cfg) for m, kind in layout.video_streams.items()}
-        schema = _data_schema(layout.audio_n if layout.audio_stream else None)
-        (tmp / "data/chunk-000").mkdir(parents=True)
-        writer = pq.ParquetWriter(tmp / DATA_PATH.format(chunk_index=0, file_index=0), schema)
+        videos = {m: VideoFile(tmp, f"observation.images.{m}", depth=kind == "depth", fps=fps, cfg=cfg)
+                  for m, kind in layout.video_streams.items()}
+        data = DataFiles(tmp, _data_schema(layout.audio_n if layout.audio_stream else None), cfg.data_file_mb)
         tasks: dict[str, dict] = {}
         episodes, stats = [], {}
         index = 0
@@ -372,17 +427,19 @@ def export_lerobot(ds: Dataset, out: str | Path, cfg: LeRobotExportConfig = LeRo
                         tasks[text] = {"task_index": len(tasks), "task_name": spec.name,
                                        "parameters": json.dumps(s.episode.parameters, sort_keys=True),
                                        "description": spec.description}
+                    data.start_episode()
                     row, ep_stats, table = _episode(ep, s, layout, videos, cfg, e_index, index,
                                                     tasks[text]["task_index"], where,
                                                     lambda: bar.update(fr_task, advance=1))
-                writer.write_table(table.cast(schema))
+                row["data/chunk_index"], row["data/file_index"] = data.index.chunk, data.index.file
+                data.write(table)
                 row["tasks"] = [text]
                 episodes.append(row)
                 for k, st in ep_stats.items():
                     stats.setdefault(k, RunningStats()).merge(st)
                 index += row["length"]
                 bar.update(ep_task, advance=1, status=s.episode.id)
-        writer.close()
+        data.close()
         for v in videos.values():
             v.close()
         splits = _splits(chosen)
@@ -416,6 +473,7 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     stats = {}
 
     for m, video in videos.items():
+        video.start_episode()
         from_ts = video.frames / fps
         every = max(1, n // cfg.stats_frames)
         st = stats.setdefault(f"observation.images.{m}", RunningStats())
@@ -443,11 +501,10 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     arrays["language_persistent"] = pa.array([rows] * n, type=_language_type())
     table = pa.table(arrays)
 
-    row = {"episode_index": e_index, "length": n, "data/chunk_index": 0, "data/file_index": 0,
-           "dataset_from_index": index0, "dataset_to_index": index0 + n}
+    row = {"episode_index": e_index, "length": n, "dataset_from_index": index0, "dataset_to_index": index0 + n}
     for m, video in videos.items():
         key = f"videos/observation.images.{m}"
-        row.update({f"{key}/chunk_index": 0, f"{key}/file_index": 0,
+        row.update({f"{key}/chunk_index": video.index.chunk, f"{key}/file_index": video.index.file,
                     f"{key}/from_timestamp": (video.frames - n) / fps, f"{key}/to_timestamp": video.frames / fps})
     row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
                 "msbot/source_episode": s.episode.id, "msbot/label_revision": s.revision.id,
@@ -497,7 +554,8 @@ def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, sp
     info = {
         "codebase_version": "v3.0", "robot_type": "+".join(sorted(robots)),
         "total_episodes": len(episodes), "total_frames": total, "total_tasks": len(tasks),
-        "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": 100, "video_files_size_in_mb": 500,
+        "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": cfg.data_file_mb,
+        "video_files_size_in_mb": cfg.video_file_mb,
         "fps": fps, "splits": splits, "data_path": DATA_PATH,
         "video_path": VIDEO_PATH if videos else None, "features": features,
         "msbot": {

@@ -4,6 +4,7 @@ from fractions import Fraction
 
 import av
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from scipy.signal import resample_poly
@@ -33,9 +34,17 @@ def peg5(msbot, peg_ds, tmp_path_factory):
     return export(msbot, peg_ds, tmp_path_factory.mktemp("lr") / "peg5", "--split", "1/0")
 
 
+@pytest.fixture(scope="module")
+def pour5_files(msbot, pouring_ds, tmp_path_factory):
+    """The same export as pour5 with files so small that every episode starts new ones."""
+    return export(msbot, pouring_ds, tmp_path_factory.mktemp("lr") / "pour5f", "--split", "20/10",
+                  "--data-file-mb", "1e-6", "--video-file-mb", "1e-6")
+
+
 def read(out):
     info = json.loads((out / "meta/info.json").read_text())
-    data = pq.read_table(out / "data/chunk-000/file-000.parquet").to_pydict()
+    files = sorted((out / "data").rglob("*.parquet"))   # chunk-XXX/file-YYY: path order is file order
+    data = pa.concat_tables([pq.read_table(f) for f in files]).to_pydict()
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     tasks = pq.read_table(out / "meta/tasks.parquet").to_pylist()
     stats = json.loads((out / "meta/stats.json").read_text())
@@ -85,10 +94,13 @@ def check_layout(out, src_root, fps, video_keys):
         assert {e["msbot/split"] for e in episodes[a:b]} == {"train" if name == "train" else "val"}
     assert sum(int(r.split(":")[1]) - int(r.split(":")[0]) for r in info["splits"].values()) == len(episodes)
 
-    videos = {k: decode(out / info["video_path"].format(video_key=k, chunk_index=0, file_index=0))
-              for k in video_keys}
+    videos = {}   # (key, chunk, file) -> decoded frames
     with Dataset(src_root) as ds:
         for e in episodes:
+            # the episode's rows are in the data file its row names
+            own = pq.read_table(out / info["data_path"].format(chunk_index=e["data/chunk_index"],
+                                                               file_index=e["data/file_index"]))
+            assert e["episode_index"] in set(own.column("episode_index").to_pylist())
             lo, hi = e["dataset_from_index"], e["dataset_to_index"]
             assert hi - lo == e["length"] and (lo == 0 or lo == episodes[e["episode_index"] - 1]["dataset_to_index"])
             rows = slice(lo, hi)
@@ -120,9 +132,13 @@ def check_layout(out, src_root, fps, video_keys):
                     stream = k.removeprefix("observation.images.")
                     t0, t1 = e[f"videos/{k}/from_timestamp"], e[f"videos/{k}/to_timestamp"]
                     assert t1 - t0 == pytest.approx(e["length"] / fps)
+                    where = (k, e[f"videos/{k}/chunk_index"], e[f"videos/{k}/file_index"])
+                    if where not in videos:
+                        videos[where] = decode(out / info["video_path"].format(
+                            video_key=k, chunk_index=where[1], file_index=where[2]))
                     samples = ep.read(stream)
                     for j, t in enumerate(T):
-                        got = videos[k][Fraction(t0).limit_denominator(10**6) + Fraction(j, fps)]
+                        got = videos[where][Fraction(t0).limit_denominator(10**6) + Fraction(j, fps)]
                         src = before(samples, t).value
                         if src.ndim == 2:   # depth: lossless, millimetres
                             assert np.array_equal(got, src), (k, j)
@@ -185,8 +201,23 @@ def test_bad_input_exits_2_with_one_line(msbot, pour5, pouring_ds, tmp_path, cap
                  ["export", "lerobot", pouring_ds, tmp_path / "o", "--labels", "gut"],
                  ["export", "lerobot", pouring_ds, tmp_path / "o", "--split", "2-1"],
                  ["export", "lerobot", pouring_ds, tmp_path / "o", "--fps", "0"],
+                 ["export", "lerobot", pouring_ds, tmp_path / "o", "--video-file-mb", "0"],
                  ["export", "lerobot", pouring_ds, tmp_path / "o", "--task", "peg_insertion"]):
         assert msbot(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("msbot: error: ") and err.count("\n") == 1, err
     assert not (tmp_path / "o").exists() and not (tmp_path / "o.tmp").exists()
+
+
+def test_lerobot_starts_new_files_at_episode_boundaries(pour5, pour5_files, pouring_ds):
+    keys = ["observation.images.rgb", "observation.images.tactile"]
+    info, data, episodes = check_layout(pour5_files, pouring_ds, 5, keys)
+    n = len(episodes)
+    assert [(e["data/chunk_index"], e["data/file_index"]) for e in episodes] == [(0, i) for i in range(n)]
+    for k in keys:
+        assert [e[f"videos/{k}/file_index"] for e in episodes] == list(range(n))
+        assert all(e[f"videos/{k}/from_timestamp"] == 0 for e in episodes)
+        assert len(list((pour5_files / "videos" / k).rglob("*.mp4"))) == n
+    assert info["data_files_size_in_mb"] == 1e-6
+    _, whole, *_ = read(pour5)
+    assert whole == data   # the same frames, only split into more files
