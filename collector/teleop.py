@@ -253,8 +253,11 @@ def record_keyboard(ds, spec, params, args):
     session = Session(ds, spec, params, robot, args.operator, "keyboard", extra_sensors=sensors,
                       max_seconds=args.max_seconds, on_notice=lambda text: screen.say(f"\x1b[33m{text}\x1b[0m"))
     saved = []
-    # A hang-up (SSH dropped) or a polite kill finishes the take like Ctrl-C does.
+    # A hang-up (SSH dropped) or a polite kill finishes the take like Ctrl-C does. Ctrl-C itself is armed here too,
+    # as the status line promises "Ctrl-C keep+quit": a launcher may have left SIGINT ignored (a non-interactive
+    # shell's background job does), and an ignored disposition survives exec.
     previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGHUP, signal.SIGTERM)}
+    previous[signal.SIGINT] = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with session, KeyReader() as keys:
             screen.say(f"recording {spec.name} with {robot.name} into {ds.root}; streams: "
