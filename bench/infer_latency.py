@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/infer_latency.py            # both tasks, ResNet-18, 60 steps each
     .venv/bin/python bench/infer_latency.py --quick    # 20 steps, pouring only
+    .venv/bin/python bench/infer_latency.py --agreement runs/paper_table/runs/*   # trained runs: bf16 vs fp32
 
 Each task runs three policies over the same episode, alternating so that machine load hits them alike:
 streaming in bf16 (the default where the CPU has native bf16), streaming in fp32, and the fp32 full re-encode of all
@@ -12,7 +13,8 @@ step, cached like frames; `msbot trainset build --audio anchored`).
 Target on the 2-core CPU: <= 35 ms per step with ResNet-18. The episode is synthetic (collector.synthetic) at the
 cameras' 640x480, so resizing is part of the measured step; the weights are random (latency does not depend on them).
 Streaming must choose the same actions as the full re-encode at the same precision; bf16's agreement with fp32 is
-printed too.
+printed too. With --agreement, each trained run's policy replays its validation episodes in bf16 and in fp32, and
+the share of steps on which they choose the same action is printed (trained weights, real demonstrations).
 """
 import argparse
 import sys
@@ -63,6 +65,22 @@ def measure(task: str, steps: int, encoder: str, root: Path, audio_mode: str, re
             "bf16_vs_fp32_agreement": agree("streaming bf16", "full fp32")}
 
 
+def agreement(run: Path, episodes: int) -> tuple[int, int]:
+    """(steps where bf16 and fp32 choose the same action, steps) over the run's first validation episodes."""
+    import json
+    cfg = json.loads((run / "config.json").read_text())
+    manifest = json.loads((Path(cfg["trainset"]) / "manifest.json").read_text())
+    chosen = [e for e in manifest["episodes"] if e["split"] == "val"][:episodes]
+    policies = {p: Policy.load(run, precision=p) for p in ("bf16", "fp32")}
+    same = total = 0
+    with Dataset(manifest["dataset"]) as ds:
+        for e in chosen:
+            with ds.open(e["id"]) as ep:
+                a, b = (np.array(replay(policies[p], ep)) for p in ("bf16", "fp32"))
+            same, total = same + int((a == b).sum()), total + len(a)
+    return same, total
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="20 steps, pouring only")
@@ -70,8 +88,19 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="passes over the episode per policy (default 3)")
     ap.add_argument("--encoder", default="resnet18", choices=["resnet18", "small"])
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--agreement", nargs="+", type=Path, metavar="RUN",
+                    help="instead: bf16 vs fp32 action agreement of trained runs on their validation episodes")
+    ap.add_argument("--episodes", type=int, default=5, help="validation episodes per run for --agreement")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.agreement:
+        overall = [0, 0]
+        for run in args.agreement:
+            same, total = agreement(run, args.episodes)
+            overall = [overall[0] + same, overall[1] + total]
+            print(f"{run.name:28s} bf16 = fp32 on {same}/{total} steps ({100 * same / max(1, total):.1f}%)")
+        print(f"{'all':28s} bf16 = fp32 on {overall[0]}/{overall[1]} steps ({100 * overall[0] / max(1, overall[1]):.1f}%)")
+        return
     steps = 20 if args.quick else args.steps
     runs = [("pouring", "window")] if args.quick else \
         [("pouring", "window"), ("pouring", "anchored"), ("peg_insertion", "window")]
