@@ -16,7 +16,7 @@ audio_mode "window" the T pieces move with the action time and are encoded every
 with audio_mode "anchored" (trainer/trainset.py) a piece belongs to a step like a frame and is cached too.
 `cache=False` re-encodes every input of every stack each step (the reference the streaming path is tested against).
 precision: the encoders' arithmetic; "auto" is bf16 where the hardware has it natively (trainer/model.py
-resolve_precision), "fp32" reproduces the training-set forward pass to ~1e-6.
+resolve_precision), "fp32" reproduces the training-set forward pass (probabilities to 1e-5, tested).
 """
 from __future__ import annotations
 
