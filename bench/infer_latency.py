@@ -99,7 +99,8 @@ def main():
             same, total = agreement(run, args.episodes)
             overall = [overall[0] + same, overall[1] + total]
             print(f"{run.name:28s} bf16 = fp32 on {same}/{total} steps ({100 * same / max(1, total):.1f}%)")
-        print(f"{'all':28s} bf16 = fp32 on {overall[0]}/{overall[1]} steps ({100 * overall[0] / max(1, overall[1]):.1f}%)")
+        same, total = overall
+        print(f"{'all':28s} bf16 = fp32 on {same}/{total} steps ({100 * same / max(1, total):.1f}%)")
         return
     steps = 20 if args.quick else args.steps
     runs = [("pouring", "window")] if args.quick else \

@@ -103,7 +103,8 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
                     bar.update(task, advance=1, status=_status(ep))
     results = {"format": FORMAT, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                "run": str(run.resolve()), "name": name, "task": spec.name, "method": run_cfg["model"]["method"],
-               "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "precision": policy.precision, "sim_params": sim_params,
+               "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "precision": policy.precision,
+               "sim_params": sim_params,
                "time_limit_s": limit, "dataset": str((out / "dataset").resolve()),
                "wall_s": time.perf_counter() - started,
                "settings": summarise_settings(settings, episodes), "overall": summarise(episodes),
