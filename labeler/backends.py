@@ -11,6 +11,7 @@ import json
 import os
 import re
 import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +63,26 @@ def make_backend(cfg: BackendConfig):
     raise UserError(f"--backend {cfg.backend!r}: expected openai, anthropic or local")
 
 
+@contextmanager
+def sdk_errors(sdk, name: str, timeout_s: float):
+    """The openai and anthropic SDKs' errors (the two name their classes alike) as ours: what the user must fix
+    (key, model) is a UserError, what a retry may cure is a BackendError."""
+    try:
+        yield
+    except (sdk.AuthenticationError, sdk.PermissionDeniedError) as e:
+        raise UserError(f"backend {name}: the API key was refused ({_short(e)})") from None
+    except sdk.NotFoundError as e:
+        raise UserError(f"backend {name}: model or endpoint not found ({_short(e)})") from None
+    except sdk.APITimeoutError:
+        raise BackendError(f"no answer within {timeout_s:g} s") from None
+    except sdk.APIConnectionError as e:
+        raise BackendError(f"connection failed ({_short(e)})") from None
+    except sdk.APIStatusError as e:
+        raise BackendError(f"server error {e.status_code}") from None
+    except ValueError as e:   # an unparseable response body
+        raise BackendError(f"unreadable response ({_short(e)})") from None
+
+
 class OpenAIBackend:
     """OpenAI or any server speaking its chat API (vLLM, Ollama, llama.cpp's server)."""
 
@@ -88,27 +109,16 @@ class OpenAIBackend:
 
     def complete(self, messages: list[dict], schema: dict) -> Reply:
         o = self._openai
-        try:
-            r = self.client.chat.completions.create(model=self.model, messages=messages, temperature=0,
-                                                    max_tokens=self.cfg.max_tokens,
-                                                    response_format=self._response_format(schema))
-        except o.BadRequestError as e:
-            if self.format == "json_schema" and self.cfg.response_format == "auto":
-                self.format = "json_object"      # a server without json_schema: fall back once, gracefully
-                return self.complete(messages, schema)
-            raise BackendError(f"request rejected: {_short(e)}") from None
-        except (o.AuthenticationError, o.PermissionDeniedError) as e:
-            raise UserError(f"backend {self.name}: the API key was refused ({_short(e)})") from None
-        except o.NotFoundError as e:
-            raise UserError(f"backend {self.name}: model or endpoint not found ({_short(e)})") from None
-        except o.APITimeoutError:
-            raise BackendError(f"no answer within {self.cfg.timeout_s:g} s") from None
-        except o.APIConnectionError as e:
-            raise BackendError(f"connection failed ({_short(e)})") from None
-        except o.APIStatusError as e:
-            raise BackendError(f"server error {e.status_code}") from None
-        except ValueError as e:   # an unparseable response body
-            raise BackendError(f"unreadable response ({_short(e)})") from None
+        with sdk_errors(o, self.name, self.cfg.timeout_s):
+            try:
+                r = self.client.chat.completions.create(model=self.model, messages=messages, temperature=0,
+                                                        max_tokens=self.cfg.max_tokens,
+                                                        response_format=self._response_format(schema))
+            except o.BadRequestError as e:
+                if self.format == "json_schema" and self.cfg.response_format == "auto":
+                    self.format = "json_object"      # a server without json_schema: fall back once, gracefully
+                    return self.complete(messages, schema)
+                raise BackendError(f"request rejected: {_short(e)}") from None
         if not r.choices:
             raise BackendError("the response has no choices")
         msg = r.choices[0].message
@@ -133,25 +143,14 @@ class AnthropicBackend:
         self.name = f"anthropic:{cfg.model}"
 
     def complete(self, messages: list[dict], schema: dict) -> Reply:
-        a = self._anthropic
         system = "\n\n".join(m["content"] for m in messages if m["role"] == "system")
         chat = [m for m in messages if m["role"] != "system"]
         tool = {"name": "stage_boundaries", "description": "Report the stage division of the target demonstration.",
                 "input_schema": schema}
-        try:
+        with sdk_errors(self._anthropic, self.name, self.cfg.timeout_s):
             r = self.client.messages.create(model=self.model, max_tokens=self.cfg.max_tokens, system=system,
                                             messages=chat, tools=[tool],
                                             tool_choice={"type": "tool", "name": "stage_boundaries"})
-        except (a.AuthenticationError, a.PermissionDeniedError) as e:
-            raise UserError(f"backend {self.name}: the API key was refused ({_short(e)})") from None
-        except a.NotFoundError as e:
-            raise UserError(f"backend {self.name}: model or endpoint not found ({_short(e)})") from None
-        except a.APITimeoutError:
-            raise BackendError(f"no answer within {self.cfg.timeout_s:g} s") from None
-        except a.APIConnectionError as e:
-            raise BackendError(f"connection failed ({_short(e)})") from None
-        except a.APIStatusError as e:
-            raise BackendError(f"server error {e.status_code}") from None
         usage = (r.usage.input_tokens or 0, r.usage.output_tokens or 0) if r.usage else (0, 0)
         for block in r.content:
             if block.type == "tool_use":

@@ -6,6 +6,7 @@ Backends import their hardware packages lazily, so `import collector.devices` ne
 """
 from __future__ import annotations
 
+import queue
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -36,6 +37,14 @@ class Frame:
     stamp_ns: int | None = None   # the device's own stamp (defaults to t_ns)
     seq: int | None = None     # the device's frame counter: gaps are frames the device dropped
     end: bool = False          # end-of-episode marker (simulated sensors): nothing more for this episode
+
+
+def next_frame(frames: "queue.Queue", silent: str, timeout_s: float = 2.0) -> Frame:
+    """The next frame a device callback queued, or a DeviceError naming what fell silent."""
+    try:
+        return frames.get(timeout=timeout_s)
+    except queue.Empty:
+        raise DeviceError(f"{silent} for {timeout_s:g} s") from None
 
 
 def end_marker(start_ns: int) -> Frame:

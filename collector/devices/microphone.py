@@ -4,7 +4,7 @@ from __future__ import annotations
 import queue
 
 from ..clock import Clock
-from .base import DeviceError, Frame, require
+from .base import DeviceError, Frame, next_frame, require
 
 
 class Microphone:
@@ -38,10 +38,7 @@ class Microphone:
             pass
 
     def read(self) -> Frame:
-        try:
-            return self._chunks.get(timeout=2.0)
-        except queue.Empty:
-            raise DeviceError("microphone: no audio for 2 s") from None
+        return next_frame(self._chunks, "microphone: no audio")
 
     def disconnect(self):
         if self.stream is not None:

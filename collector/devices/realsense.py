@@ -9,7 +9,7 @@ import queue
 import numpy as np
 
 from ..clock import Clock
-from .base import DeviceError, Frame, require
+from .base import DeviceError, Frame, next_frame, require
 
 
 class RealSense:
@@ -64,11 +64,7 @@ class RealSense:
         return Frame(np.asanyarray(c.get_data()).copy(), t, int(c.get_timestamp() * 1e6), c.get_frame_number())
 
     def read_depth(self) -> Frame:
-        while True:
-            try:
-                return self._depth_frames.get(timeout=2.0)
-            except queue.Empty:
-                raise DeviceError("RealSense: no depth frame for 2 s") from None
+        return next_frame(self._depth_frames, "RealSense: no depth frame")
 
     def stop(self):
         if self.pipeline is not None:
