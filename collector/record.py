@@ -13,7 +13,6 @@ import time
 import numpy as np
 
 from .dataset import Dataset
-from .episode import encode_audio, encode_depth, encode_image, encode_pose
 from .errors import UserError
 from .spec import TaskSpec, load_task
 
@@ -110,34 +109,6 @@ def episode_meta(spec: TaskSpec, params: dict, episode_id: str, operator: str, r
     return {"episode_id": episode_id, "task": spec.name, "parameters": params, "operator": operator,
             "robot": robot, "sensors": sensors, "control_hz": spec.control_hz,
             "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "spec": spec.source, **extra}
-
-
-class SampleEncoder:
-    """Encodes sensor samples into episode messages, by stream kind."""
-
-    def __init__(self, kinds: dict[str, str]):
-        self.kinds = kinds
-
-    def __call__(self, stream: str, value, stamp_ns: int, sample_rate: int = 44100) -> bytes:
-        kind = self.kinds[stream]
-        if kind == "image":
-            return encode_image(value, stamp_ns, stream)
-        if kind == "depth":
-            return encode_depth(value, stamp_ns, stream)
-        if kind == "audio":
-            return encode_audio(value, stamp_ns, sample_rate)
-        if kind == "pose":
-            return encode_pose(value, stamp_ns)
-        raise ValueError(f"no encoder for stream {stream!r} of kind {kind!r}")
-
-
-def sim_streams(env) -> tuple[dict, dict]:
-    """The simulator's streams as (episode stream kinds, sensor configuration for the metadata)."""
-    kinds, sensors = {}, {}
-    for name, info in env.streams.items():
-        kinds[name] = {"rgb": "image", "tactile": "image"}.get(name, info.kind)
-        sensors[name] = {"rate_hz": info.rate_hz, "shape": list(info.shape), "dtype": str(info.dtype)}
-    return kinds, sensors
 
 
 def record_scripted(ds: Dataset, spec: TaskSpec, params: dict, seed: int, operator: str = "scripted",

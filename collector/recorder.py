@@ -484,7 +484,6 @@ class Take:
         self.episode_id, self.start_ns = episode_id, start_ns
         self.steps = 0
         self.last_t_ns = start_ns
-        self.last_action = None
         self.last_info: dict = {}
         self.done = False
 
@@ -512,7 +511,7 @@ class Take:
                 "events": [list(e) for e in truth.get("events", [])],
                 "state": {k: jsonable(v) for k, v in truth.items() if k not in ("stage", "events")}}, stamp)
         self.steps += 1
-        self.last_t_ns, self.last_action, self.last_info = result.t_ns, action, result.info
+        self.last_t_ns, self.last_info = result.t_ns, result.info
         self.done = result.done or self.elapsed_s >= self.session.max_seconds
         return result
 

@@ -107,7 +107,6 @@ class PouringEnv(Env):
         self.t_exit = None
         self._state_tick = -1
         self._refresh()
-        self.n_src0 = int(self.in_src.sum())
         self._background()
 
     def _sound(self, arb, space, surface):
