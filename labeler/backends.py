@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,36 +171,49 @@ def smollm2_path() -> Path:
     return files[0]
 
 
-class LocalBackend:
-    """A GGUF model in this process through llama-cpp-python (SmolLM2-135M-Instruct by default)."""
+class ModelCrashed(BackendError):
+    """The model process died mid-request. No retry: the same prompt would crash it again, so the episode falls
+    back to the rules and the next episode gets a fresh process."""
 
-    _lock = threading.Lock()   # one llama context is not safe to share between threads
+
+class LocalBackend:
+    """A GGUF model (SmolLM2-135M-Instruct by default) through llama-cpp-python, in a worker process of its own."""
 
     def __init__(self, cfg: BackendConfig, n_ctx: int = 4096, n_threads: int = 2):
-        try:
-            import llama_cpp
-        except ImportError:
-            raise UserError("--backend local needs llama-cpp-python (pip install 'msbot-toolkit[local-llm]')") from None
+        import importlib.util
+        if importlib.util.find_spec("llama_cpp") is None:
+            raise UserError("--backend local needs llama-cpp-python (pip install 'msbot-toolkit[local-llm]')")
+        from .local_worker import LocalWorker
         path = Path(cfg.model) if cfg.model else smollm2_path()
         if not path.is_file():
             raise UserError(f"{path}: no such model file")
         self.cfg, self.model, self.name = cfg, path.stem, f"local:{path.stem}"
         self.n_ctx = n_ctx
-        self.llm = llama_cpp.Llama(model_path=str(path), n_ctx=n_ctx, n_threads=n_threads, verbose=False)
+        self.worker = LocalWorker(path, n_ctx, n_threads)
+
+    def _call(self, op: str, **payload):
+        from .local_worker import WorkerCrashed, WorkerFailed
+        try:
+            return self.worker.request(op, **payload)
+        except WorkerCrashed as e:
+            raise ModelCrashed(f"local model crashed ({e.how})" + (" while loading" if e.loading else "")) from None
+        except WorkerFailed as e:
+            if e.kind == "load":
+                raise UserError(str(e)) from None
+            raise BackendError(f"local model: {str(e)[:200]}") from None
 
     def count_tokens(self, messages: list[dict]) -> int:
-        return len(self.llm.tokenize("\n".join(m["content"] for m in messages).encode(), add_bos=False))
+        return self._call("count_tokens", text="\n".join(m["content"] for m in messages))
 
     def complete(self, messages: list[dict], schema: dict) -> Reply:
-        with self._lock:
-            try:
-                r = self.llm.create_chat_completion(messages=messages, temperature=0, max_tokens=self.cfg.max_tokens,
-                                                    response_format={"type": "json_object", "schema": schema})
-            except ValueError as e:   # e.g. the prompt does not fit the context
-                raise BackendError(f"local model: {_short(e)}") from None
+        r = self._call("complete", messages=messages, max_tokens=self.cfg.max_tokens,
+                       response_format={"type": "json_object", "schema": schema})
         usage = r.get("usage") or {}
         return Reply(r["choices"][0]["message"].get("content"), usage.get("prompt_tokens", 0),
                      usage.get("completion_tokens", 0))
+
+    def close(self):
+        self.worker.close()
 
 
 def _short(e: Exception) -> str:

@@ -147,14 +147,30 @@ def cmd_llm(args):
         n = _count(ds, args.episode)
         backend = make_backend(bcfg)
         bar, tick = _bar(n, f"llm labels ({backend.name})")
-        with bar:
-            s = label_dataset(ds, bcfg, cfg, args.episode, args.example, backend=backend, on_progress=tick)
+
+        def landed(row, out):
+            if out.info.get("crashed"):   # said at once, above the bar: the run goes on with a fresh model process
+                _say(bar, f"{out.info['crashed']} on episode {row.id}; its rule labels stand in, flagged as a fallback")
+            tick(row, out)
+        try:
+            with bar:
+                s = label_dataset(ds, bcfg, cfg, args.episode, args.example, backend=backend, on_progress=landed)
+        finally:
+            getattr(backend, "close", lambda: None)()
     print(f"llm labels: {s['episodes']} episodes, {s['stored']} new revisions, {s['unchanged']} unchanged, "
           f"{len(s['fallback'])} rule fallbacks; {s['calls']} calls ({s['cached_calls']} cached), "
           f"{s['prompt_tokens']} prompt + {s['completion_tokens']} completion tokens, ${s['cost_usd']:.4f}")
     for f in s["fallback"]:
         print(f"  {f['episode']}: fell back to rules after: {'; '.join(f['errors'])[:300]}")
     return 0
+
+
+def _say(bar, line: str):
+    console = getattr(bar, "console", None)
+    if console is not None:
+        console.print(line, markup=False, highlight=False, soft_wrap=True)   # one line, however narrow
+    else:
+        print(line, flush=True)
 
 
 def cmd_changepoint(args):

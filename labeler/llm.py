@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import threading
-from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -18,7 +18,7 @@ import numpy as np
 from collector import Episode, UserError
 from collector.atomic import write_text
 
-from .backends import BackendConfig, BackendError, Reply, make_backend, price_of
+from .backends import BackendConfig, BackendError, ModelCrashed, Reply, make_backend, price_of
 from .prompt import (Example, InvalidAnswer, Prompt, PromptConfig, build_prompt, example_usable, parse_answer,
                      retry_messages)
 from .rules import rule_labels
@@ -88,6 +88,10 @@ def ask(prompt: Prompt, backend, cache: ReplyCache, retries: int) -> tuple[list[
         if reply is None:
             try:
                 reply = backend.complete(messages, prompt.schema)
+            except ModelCrashed as e:   # asking again would crash again: this episode falls back to the rules
+                errors.append(f"attempt {attempt + 1}: {e}")
+                return None, {"attempts": attempt + 1, "errors": errors, "usage": usage, "prompt_sha256": first_key,
+                              "crashed": str(e)}
             except BackendError as e:
                 errors.append(f"attempt {attempt + 1}: {e}")
                 continue   # same messages again: nothing was said that could be corrected
@@ -210,7 +214,7 @@ def label_dataset(ds, backend_cfg: BackendConfig, cfg: LLMConfig = LLMConfig(), 
         futures = {pool.submit(label_target, t, ex, backend, cfg, cache): t for t, ex in jobs}
         pending = set(futures)
         while pending:
-            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)   # stored as each lands
             for f in sorted(done, key=lambda f: f.exception() is not None):   # store finished work first
                 if f.exception() is not None:
                     for p in pending:
@@ -220,7 +224,8 @@ def label_dataset(ds, backend_cfg: BackendConfig, cfg: LLMConfig = LLMConfig(), 
                 rev = store(ds, target.row.id, out.labels, "llm", author, out.info)
                 summary["stored" if rev else "unchanged"] += 1
                 if out.fallback:
-                    summary["fallback"].append({"episode": target.row.id, "errors": out.info["errors"]})
+                    summary["fallback"].append({"episode": target.row.id, "errors": out.info["errors"],
+                                                "crashed": out.info.get("crashed")})
                 for k in ("prompt_tokens", "completion_tokens", "calls", "cached_calls"):
                     summary[k] += out.info["usage"][k]
                 summary["cost_usd"] += out.info["cost_usd"]

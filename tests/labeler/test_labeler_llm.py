@@ -1,14 +1,21 @@
 """The LLM labeler against real HTTP servers on loopback that speak the OpenAI and Anthropic APIs, and against
-SmolLM2 in process."""
+SmolLM2 in its worker process (killed by real signals mid-request)."""
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from labeler.backends import BackendConfig, price_of
+from collector import Dataset
+
+from labeler.backends import BackendConfig, make_backend, price_of
 from labeler.llm import CACHE_DIR, ExamplePicker, LLMConfig, label_dataset
 from labeler.prompt import PromptConfig, build_prompt
 from labeler.rules import label_dataset as rule_label_dataset
@@ -238,3 +245,104 @@ def test_local_smollm2_end_to_end(labelled):
     if rev.info["fallback"]:   # a 135M model may fail; then the rules stand in, flagged
         assert rev.labels == labelled.catalog.newest("pour-1", "rule").labels and rev.info["errors"]
     assert_catalog_valid(labelled)
+
+
+def cpu_ticks(pid: int) -> int:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])   # utime + stime
+
+
+def kill_when_busy(find_pid, sig, timeout_s: float = 120.0) -> dict:
+    """In a thread: wait for a model worker that is computing (its CPU time rises while it loads or holds a
+    request; an idle one waits on its pipe), and send it `sig`. Returns a dict that gets 'pid' once it has killed."""
+    done = {}
+
+    def watch():
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            pid = find_pid()
+            try:
+                if pid:
+                    t0 = cpu_ticks(pid)
+                    time.sleep(0.05)
+                    if cpu_ticks(pid) - t0 >= 2:   # two ticks (20 ms of CPU) in 50 ms: decoding
+                        os.kill(pid, sig)
+                        done["pid"] = pid
+                        return
+                    continue
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.02)
+    threading.Thread(target=watch, daemon=True).start()
+    return done
+
+
+@pytest.mark.parametrize("sig", [signal.SIGSEGV, signal.SIGABRT, signal.SIGKILL])
+def test_local_model_crash_is_one_episode_fallback_and_the_worker_restarts(labelled, sig):
+    """The model process dies by a real signal mid-request on the second episode: that episode gets the rule
+    labels flagged as a crash fallback, a fresh worker labels the third, and what was stored stays."""
+    pytest.importorskip("llama_cpp", reason="llama-cpp-python is not installed")
+    backend = make_backend(BackendConfig("local"))
+    landed = []
+    # one job: the episodes are asked in order; the watcher starts once the first (which loads the model) has landed
+    killed = {}
+
+    def on_progress(row, out):
+        landed.append((row.id, out))
+        if len(landed) == 1:
+            killed.update(watcher=kill_when_busy(lambda: backend.worker.pid, sig))
+    try:
+        s = label_dataset(labelled, BackendConfig("local"), LLMConfig(jobs=1, retries=0, use_cache=False),
+                          episodes=["pour-0", "pour-1", "pour-2"], backend=backend, on_progress=on_progress)
+    finally:
+        backend.close()
+    assert killed["watcher"].get("pid"), "the watcher never saw the worker busy"
+    assert sorted(e for e, _ in landed) == ["pour-0", "pour-1", "pour-2"] and s["stored"] == 3
+    crashed = {e: out.info.get("crashed") for e, out in landed}
+    assert crashed["pour-0"] is None and crashed["pour-2"] is None
+    assert crashed["pour-1"] == f"local model crashed (signal {sig.value}, {sig.name})"
+    assert backend.worker.starts == 2   # restarted for the episode after the crash
+    rev = labelled.catalog.newest("pour-1", "llm")
+    assert rev.info["fallback"] and rev.info["crashed"] and rev.labels == labelled.catalog.newest("pour-1", "rule").labels
+    for e in ("pour-0", "pour-2"):   # labelled by the model (an answer, or a fallback after an invalid one)
+        r = labelled.catalog.newest(e, "llm")
+        assert r is not None and r.info["usage"]["calls"] == 1 and not r.info.get("crashed")
+    assert len(labelled.catalog.revisions(source="rule")) == 3   # nothing earlier was lost
+    assert_catalog_valid(labelled)
+
+
+def worker_pid_of(parent: int):
+    """The pid of the model worker started by `parent` (a grandchild of this test, found through /proc)."""
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                if int(stat[1]) == parent and b"labeler.local_worker" in (d / "cmdline").read_bytes():
+                    return int(d.name)
+            except OSError:
+                continue
+    return None
+
+
+def test_cli_reports_a_segfault_as_one_line_and_exits_0(labelled, tmp_path):
+    """`msbot label llm --backend local` as a user runs it; its model worker segfaults on one episode."""
+    pytest.importorskip("llama_cpp", reason="llama-cpp-python is not installed")
+    root = labelled.root
+    labelled.close()
+    msbot = Path(sys.executable).with_name("msbot")
+    proc = subprocess.Popen([str(msbot), "label", "llm", str(root), "--backend", "local", "--jobs", "1",
+                             "--retries", "0", "--no-cache"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={k: v for k, v in os.environ.items() if k != "MSBOT_DEBUG"})
+    # the first busy moment: loading the model or answering the first episode
+    watcher = kill_when_busy(lambda: worker_pid_of(proc.pid), signal.SIGSEGV)
+    out, err = proc.communicate(timeout=300)
+    assert watcher.get("pid")
+    assert proc.returncode == 0, err
+    lines = [ln for ln in (out + err).splitlines() if "local model crashed" in ln and "on episode" in ln]
+    assert len(lines) == 1 and "signal 11, SIGSEGV" in lines[0], out + err
+    assert "Traceback" not in out + err and "Fatal Python error" not in out + err
+    with Dataset(root) as ds:
+        revs = {e: ds.catalog.newest(e, "llm") for e in ("pour-0", "pour-1", "pour-2")}
+    assert all(r is not None for r in revs.values())
+    assert sum(bool(r.info.get("crashed")) for r in revs.values()) == 1
