@@ -13,8 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from collector.episode import Episode, EpisodeWriter
-from collector.synthetic import SyntheticSource, write_synthetic
+from collector.format.episode import Episode, EpisodeWriter
+from collector.record.synthetic import SyntheticSource, write_synthetic
 
 
 def main():

@@ -28,7 +28,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from collector import Dataset, load_task  # noqa: E402
-from collector.synthetic import make_episode  # noqa: E402
+from collector.record.synthetic import make_episode  # noqa: E402
 from trainer.infer import Policy, replay  # noqa: E402
 from trainer.model import ModelConfig, build_model  # noqa: E402
 from trainer.trainset import Preprocess, TaskInfo  # noqa: E402

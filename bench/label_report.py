@@ -51,7 +51,7 @@ def private_copy(src: Path, dst: Path) -> Dataset:
 
 
 def record(dst: Path, tasks, n: int) -> Dataset:
-    from collector.record import record_scripted
+    from collector.record.scripted import record_scripted
     from collector.progress import progress
     ds = Dataset(dst, create=True)
     with progress() as p:

@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from collector import Dataset, UserError, load_task  # noqa: E402
-from collector.atomic import write_text  # noqa: E402
+from collector.format.atomic import write_text  # noqa: E402
 from collector.progress import progress  # noqa: E402
 
 TASKS = ("pouring", "peg_insertion")
@@ -100,7 +100,7 @@ def fmt_s(s: float) -> str:
 # ---------------------------------------------------------------- phases
 
 def collect(out: Path, plan: Plan):
-    from collector.record import record_scripted
+    from collector.record.scripted import record_scripted
     for task in TASKS:
         spec = load_task(task)
         with Dataset(out / "data" / task, create=True) as ds:

@@ -17,8 +17,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from collector import Dataset, Episode, load_task  # noqa: E402
-from collector.devices.synthetic import SyntheticRobot  # noqa: E402
-from collector.recorder import Session  # noqa: E402
+from collector.record.devices.synthetic import SyntheticRobot  # noqa: E402
+from collector.record.recorder import Session  # noqa: E402
 
 PAPER = ("rgb", "depth", "tactile", "audio")
 

@@ -20,9 +20,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from collector import Dataset, load_task  # noqa: E402
-from collector.episode import EpisodeWriter  # noqa: E402
-from collector.record import episode_meta  # noqa: E402
-from collector.synthetic import PAPER_SENSORS, write_synthetic  # noqa: E402
+from collector.format.episode import EpisodeWriter  # noqa: E402
+from collector.record.scripted import episode_meta  # noqa: E402
+from collector.record.synthetic import PAPER_SENSORS, write_synthetic  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -85,7 +85,7 @@ def bare_viser(browser, scrubs: int, n_images: int, size=(480, 360)) -> list[flo
     import cv2
     import viser
 
-    from collector.synthetic import SyntheticSource
+    from collector.record.synthetic import SyntheticSource
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     pool = [cv2.resize(img, size) for img in SyntheticSource().rgb]
 

@@ -231,7 +231,7 @@ def _row_for(ds, eid, ep):
         for r in ds.catalog.episodes():
             if r.id == eid:
                 return r
-    from collector.catalog import EpisodeRow
+    from collector.format.catalog import EpisodeRow
     return EpisodeRow(eid, ep.spec.name, ep.meta.get("parameters", {}), ep.duration_s, len(ep.actions()),
                       ep.spec.num_stages, str(ep.path), "", None, None, None, None)
 

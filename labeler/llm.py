@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from collector import Episode, UserError
-from collector.atomic import write_text
+from collector.format.atomic import write_text
 
 from .backends import BackendConfig, BackendError, ModelCrashed, Reply, make_backend, price_of
 from .prompt import (Example, InvalidAnswer, Prompt, PromptConfig, build_prompt, example_usable, parse_answer,

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from collector import Dataset, Episode, UserError, load_task
-from collector.catalog import EpisodeRow, Revision
+from collector.format.catalog import EpisodeRow, Revision
 
 
 @dataclass

@@ -6,7 +6,7 @@ import json
 
 def register(sub):
     """Add this package's subcommands to the msbot parser."""
-    from collector.curation import add_curation_args
+    from collector.format.curation import add_curation_args
     p = sub.add_parser("trainset", help="build a preprocessed, memory-mapped training set from curated episodes")
     tsub = p.add_subparsers(dest="trainset_action", required=True, metavar="ACTION")
     q = tsub.add_parser("build", help="preprocess the selected episodes once (images, log-mel audio, history)")
@@ -41,7 +41,7 @@ def register(sub):
 
 
 def cmd_trainset_build(args):
-    from collector.curation import curation
+    from collector.format.curation import curation
 
     from .trainset import BuildOptions, Preprocess, build
     c = curation(args)

@@ -3,7 +3,7 @@
 
 def register(sub):
     from collector.cli import subgroup
-    from collector.curation import add_curation_args
+    from collector.format.curation import add_curation_args
     g = subgroup(sub, "export", "export curated data: lerobot, mcap, rrd")
     p = g.add_parser("lerobot", help="write a LeRobotDataset v3.0 directory (videos, parquet, stage labels)")
     p.add_argument("dataset", help="source dataset directory")
@@ -24,8 +24,8 @@ def register(sub):
 
 def cmd_export_lerobot(args):
     from collector import Dataset, UserError
-    from collector.curation import curation
-    from .export_lerobot import LeRobotExportConfig, export_lerobot
+    from collector.format.curation import curation
+    from collector.interchange.lerobot import LeRobotExportConfig, export_lerobot
     if args.fps is not None and args.fps <= 0:
         raise UserError(f"--fps {args.fps}: must be a positive number of frames per second")
     if args.audio_window is not None and args.audio_window <= 0:

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from collector import Dataset, UserError
-from collector.analysis import write_analysis
-from collector.atomic import write_text
+from collector.format.analysis import write_analysis
+from collector.format.atomic import write_text
 from collector.progress import progress
 
 FORMAT = "msbot-eval/1"
@@ -56,8 +56,8 @@ class EvalConfig:
 
 def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
     """Evaluate a run in closed loop; returns (and writes) the results document."""
-    from collector.devices.sim import SimRobot
-    from collector.recorder import Session
+    from collector.record.devices.sim import SimRobot
+    from collector.record.recorder import Session
 
     from .infer import Policy
     run = Path(run)
@@ -182,7 +182,7 @@ def demonstrations(run_cfg: dict) -> tuple[dict, float | None]:
 
 
 def simulator_config(spec, demo: dict, cfg: EvalConfig, limit: float) -> dict:
-    from collector.simenv import sim_parameters
+    from collector.record.simenv import sim_parameters
     known = sim_parameters(spec)
     out = {k: v for k, v in demo.items() if k in known or k == "sensors"}
     if "max_seconds" in known:   # one time limit: the simulator's own must not end an episode earlier

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from collector import UserError
-from collector.atomic import write_bytes, write_text
+from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
 from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare

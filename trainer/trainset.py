@@ -43,8 +43,8 @@ import cv2
 import numpy as np
 
 from collector import Dataset, UserError, parse_task
-from collector.atomic import write_text
-from collector.catalog import DEFAULT_PREFERENCE
+from collector.format.atomic import write_text
+from collector.format.catalog import DEFAULT_PREFERENCE
 from collector.progress import progress
 
 FORMAT = "msbot-trainset/1"

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from collector import Dataset, StaleRevision, UserError
-from collector.analysis import read_analysis
-from collector.catalog import STATUSES
+from collector.format.analysis import read_analysis
+from collector.format.catalog import STATUSES
 
 from .labels import Draft
 from .media import EpisodeMedia, MediaConfig

@@ -50,7 +50,7 @@ def cmd_view(args):
 
 def cmd_export_rrd(args):
     from collector import Dataset, Episode
-    from collector.analysis import read_analysis
+    from collector.format.analysis import read_analysis
     from collector.progress import progress
 
     from .rrd import export_rrd

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from collector import Episode
-from collector.analysis import Analysis
+from collector.format.analysis import Analysis
 
 from .timelines import ACTION_COLOURS, MODALITY_COLOURS, STAGE_COLOURS, colour
 

@@ -10,7 +10,7 @@ import pytest
 
 from collector import Dataset, StaleRevision, load_task, parse_task
 from collector.errors import CatalogError, SpecError
-from collector.synthetic import make_episode
+from collector.record.synthetic import make_episode
 
 ROOT = Path(__file__).resolve().parents[2]
 MSBOT = [sys.executable, "-m", "collector.cli"]

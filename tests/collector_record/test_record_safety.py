@@ -5,10 +5,10 @@ import subprocess
 import time
 
 from collector import Dataset, Episode, load_task
-from collector.dataset import checksum
-from collector.devices.base import Frame
-from collector.devices.synthetic import SyntheticRobot
-from collector.recorder import Session
+from collector.format.dataset import checksum
+from collector.record.devices.base import Frame
+from collector.record.devices.synthetic import SyntheticRobot
+from collector.record.recorder import Session
 
 from record_testkit import MSBOT, RIGHT
 

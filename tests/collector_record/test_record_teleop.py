@@ -1,6 +1,6 @@
 """Keyboard teleoperation through a real pseudo-terminal, against the simulator at wall-clock pace."""
 from collector import Dataset
-from collector.teleop import KeyParser
+from collector.record.teleop import KeyParser
 
 from record_testkit import DOWN, LEFT, RIGHT
 
@@ -71,8 +71,8 @@ def test_refuses_to_start_without_room_for_one_episode(tmp_path, monkeypatch):
     import shutil
     import pytest
     from collector import load_task
-    from collector.devices.synthetic import SyntheticRobot
-    from collector.recorder import DiskError, Session, bytes_per_second
+    from collector.record.devices.synthetic import SyntheticRobot
+    from collector.record.recorder import DiskError, Session, bytes_per_second
     spec = load_task("peg_insertion")
     robot = SyntheticRobot(spec)
     rate = sum(bytes_per_second(s) for s in robot.sensors())

@@ -4,7 +4,7 @@ import argparse
 import pytest
 
 from collector import Dataset, load_task
-from collector.synthetic import make_episode
+from collector.record.synthetic import make_episode
 
 
 def rule_like(n, num_stages, shift=0):
@@ -51,9 +51,9 @@ def msbot():
 
 
 def run_msbot(argv) -> int:
-    """collector.cli.main with the export formats present even before they are wired into the entry points."""
-    from collector import cli
-    from collector.cli_export import register_export
+    """collector.cli.app with the export formats present even before they are wired into the entry points."""
+    import collector.cli.app as cli
+    from collector.cli.export import register_export
     from trainer.cli_export import register
 
     original = cli.build_parser

@@ -2,7 +2,7 @@
 import pytest
 
 from collector import Dataset, load_task
-from collector.synthetic import make_episode
+from collector.record.synthetic import make_episode
 
 
 def ids(spec, names):

@@ -44,7 +44,7 @@ def test_fewer_steps_than_stages():
 
 
 pytest.importorskip("sim", reason="the simulator package is not importable")
-from collector.record import record_scripted  # noqa: E402
+from collector.record.scripted import record_scripted  # noqa: E402
 
 SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000}}
 

@@ -7,7 +7,7 @@ from labeler_testkit import ids, seq
 
 from collector import Dataset, load_task
 from collector.cli import main
-from collector.synthetic import make_episode
+from collector.record.synthetic import make_episode
 
 
 def run(capsys, *argv):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from collector import Dataset, UserError, load_task
-from collector.analysis import read_analysis
+from collector.format.analysis import read_analysis
 
 torch.set_num_threads(1)
 TINY_SENSORS = {"rgb_size": [80, 60], "tactile_size": [80, 60], "depth_size": [80, 60],
@@ -28,7 +28,7 @@ def tiny_run(ts, out, method):
 def pouring_trainset(tmp_path_factory):
     """Two scripted pouring demonstrations in the simulator (small sensors), built into a training set with the
     simulator's truth stages as labels."""
-    from collector.record import record_scripted
+    from collector.record.scripted import record_scripted
     from trainer.trainset import BuildOptions, Preprocess, build
     root = tmp_path_factory.mktemp("eval")
     spec = load_task("pouring")
@@ -92,7 +92,7 @@ def test_method_without_attention_or_gate_writes_no_analysis(pouring_trainset):
 
 def msbot(argv, monkeypatch):
     """`msbot ARGV` in process, with the eval command registered (as its entry point does)."""
-    import collector.cli as cli
+    import collector.cli.app as cli
     from trainer.cli_eval import register
     real = cli.build_parser
 

@@ -9,7 +9,7 @@ import torch
 from trainer_testkit import SMALL_IMAGES
 
 from collector import Dataset, UserError, load_task
-from collector.synthetic import make_episode
+from collector.record.synthetic import make_episode
 from trainer.trainset import BuildOptions, Preprocess, TrainSet, build, log_mel, mel_filterbank
 
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from collector import Dataset, load_task
-from collector.synthetic import make_episode
+from collector.record.synthetic import make_episode
 
 torch.set_num_threads(1)
 

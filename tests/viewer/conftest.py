@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from collector import Dataset, load_task
-from collector.analysis import write_analysis
-from collector.synthetic import make_episode
+from collector.format.analysis import write_analysis
+from collector.record.synthetic import make_episode
 
 N = 60
 

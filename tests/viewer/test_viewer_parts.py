@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from collector import Dataset, UserError
-from collector.analysis import read_analysis, write_analysis
+from collector.format.analysis import read_analysis, write_analysis
 from viewer.labels import Draft, boundaries_of, disagreements, labels_of
 from viewer.media import EpisodeMedia
 

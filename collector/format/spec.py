@@ -10,9 +10,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import SpecError
+from ..errors import SpecError
 
-TASKS_DIR = Path(__file__).parent / "tasks"
+TASKS_DIR = Path(__file__).parent.parent / "tasks"
 MODALITIES = ("rgb", "depth", "tactile", "audio")
 STEP_FIELDS = ("dx_mm", "dy_mm", "dz_mm", "dphi_deg")
 # Keys that control the recording session; no motion binding may reuse them.

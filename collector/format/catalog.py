@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import CatalogError, StaleRevision
+from ..errors import CatalogError, StaleRevision
 
 SOURCES = ("rule", "llm", "human", "truth", "changepoint")
 DEFAULT_PREFERENCE = ("human", "llm", "rule", "changepoint", "truth")

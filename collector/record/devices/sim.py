@@ -65,7 +65,7 @@ class SimRobot:
         try:
             self.env = sim.make(spec.sim or spec.name, **params, **self.sim_params)
         except (TypeError, ValueError) as e:
-            from ..errors import UserError
+            from ...errors import UserError
             raise UserError(f"simulator: {e}") from None
         self._sensors = {name: SimSensor(name, info, spec.control_hz, realtime) for name, info in self.env.streams.items()}
         self.start_ns = 0

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from .errors import UserError
+from ..errors import UserError
 
 
 def sim_parameters(spec) -> dict:

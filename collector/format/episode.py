@@ -40,8 +40,8 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from . import __version__
-from .errors import EpisodeError
+from .. import __version__
+from ..errors import EpisodeError
 
 
 

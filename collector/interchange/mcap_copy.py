@@ -24,11 +24,11 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from . import __version__
-from .catalog import DEFAULT_PREFERENCE
-from .dataset import Dataset, Selected
-from .episode import JSON_SCHEMAS, Episode, _fsync_dir
-from .errors import UserError
+from .. import __version__
+from ..format.catalog import DEFAULT_PREFERENCE
+from ..format.dataset import Dataset, Selected
+from ..format.episode import JSON_SCHEMAS, Episode, _fsync_dir
+from ..errors import UserError
 
 STAGE_TOPIC = "/stage"
 
@@ -78,7 +78,7 @@ def select(ds: Dataset, cfg) -> list[Selected]:
 
 
 def export_mcap(ds: Dataset, out: str | Path, cfg: McapExportConfig = McapExportConfig()) -> McapExportResult:
-    from .progress import progress
+    from ..progress import progress
     chosen = select(ds, cfg)
     out, tmp = prepare_output(out)
     n_stage = 0

@@ -4,11 +4,11 @@ The group itself is shared: the trainer adds `msbot export lerobot` to it throug
 """
 from __future__ import annotations
 
-from .curation import add_curation_args, curation
+from ..format.curation import add_curation_args, curation
 
 
 def register_export(sub):
-    from .cli import subgroup
+    from .app import subgroup
     g = subgroup(sub, "export", "export curated data: lerobot, mcap, rrd")
     p = g.add_parser("mcap", help="copy episodes with their current stage labels as a /stage topic "
                                   "(Foxglove, Rerun), into a new dataset")
@@ -19,8 +19,8 @@ def register_export(sub):
 
 
 def cmd_export_mcap(args):
-    from .dataset import Dataset
-    from .export_mcap import McapExportConfig, export_mcap
+    from ..format.dataset import Dataset
+    from ..interchange.mcap_copy import McapExportConfig, export_mcap
     cfg = McapExportConfig(**curation(args))
     with Dataset(args.dataset) as ds:
         r = export_mcap(ds, args.out, cfg)

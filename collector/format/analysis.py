@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_bytes
-from .errors import UserError
+from ..errors import UserError
 
 ANALYSIS_DIR = "analysis"
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 from ..clock import Clock
-from ..errors import UserError
+from ...errors import UserError
 
 HARDWARE_EXTRA = "pip install .[hardware]"
 

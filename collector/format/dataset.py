@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .catalog import DEFAULT_PREFERENCE, Catalog, EpisodeRow, Revision
 from .episode import PARTIAL, Episode
-from .errors import CatalogError, UserError
+from ..errors import CatalogError, UserError
 
 CATALOG = "catalog.sqlite"
 HUMAN_LOG = "labels/human.jsonl"

@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 
-from .dataset import Dataset
-from .errors import UserError
-from .spec import TaskSpec, load_task
+from ..format.dataset import Dataset
+from ..errors import UserError
+from ..format.spec import TaskSpec, load_task
 
 from .recorder import MAX_EPISODE_S
 
@@ -69,7 +69,7 @@ def cmd_collect(args):
             if args.robot != "sim":
                 raise UserError(f"--teleop scripted drives the simulator only; use --teleop keyboard with "
                                 f"--robot {args.robot}")
-            from .progress import progress
+            from ..progress import progress
             with progress() as bar:
                 task = bar.add_task(f"recording {spec.name}", total=args.episodes, status="")
                 for k in range(args.episodes):
@@ -87,7 +87,7 @@ def cmd_collect(args):
 
 
 def _handle_unfinished(ds: Dataset, auto: bool):
-    from .episode import recover
+    from ..format.episode import recover
     files = ds.unfinished()
     if not files:
         return

@@ -9,7 +9,7 @@ import sys
 from importlib.metadata import entry_points
 from pathlib import Path
 
-from .errors import UserError
+from ..errors import UserError
 
 
 def _register_core(sub):
@@ -69,16 +69,16 @@ def subgroup(sub, name: str, help: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from .. import __version__
     parser = Parser(
         prog="msbot", description="Record, label, review and learn from multi-sensory robot demonstrations.")
     parser.add_argument("--version", action="version", version=f"msbot {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _GROUPS.clear()
     _register_core(sub)
-    from .record import register as register_collect
+    from ..record.scripted import register as register_collect
     register_collect(sub)
-    from .cli_export import register_export
+    from .export import register_export
     register_export(sub)
     for ep in sorted(entry_points(group="msbot.commands"), key=lambda e: e.name):
         ep.load()(sub)
@@ -120,8 +120,8 @@ def episode_info(ep) -> dict:
 
 
 def cmd_info(args):
-    from .dataset import Dataset
-    from .episode import Episode
+    from ..format.dataset import Dataset
+    from ..format.episode import Episode
     path = Path(args.path)
     if path.is_dir():
         with Dataset(path) as ds:
@@ -182,7 +182,7 @@ def _print_dataset(info: dict):
 
 
 def cmd_recover(args):
-    from .episode import recover
+    from ..format.episode import recover
     src = Path(args.file)
     if not src.exists():
         raise UserError(f"{src}: no such file")
@@ -193,8 +193,8 @@ def cmd_recover(args):
 
 
 def cmd_catalog_rebuild(args):
-    from .dataset import Dataset
-    from .progress import track
+    from ..format.dataset import Dataset
+    from ..progress import track
     with Dataset(args.dataset) as ds:
         r = ds.rebuild(progress=lambda xs: track(xs, "registering"))
     print(f"catalog rebuilt: {r['episodes']} episodes, {r['human_revisions']} human revisions restored"
@@ -205,8 +205,8 @@ def cmd_catalog_rebuild(args):
 
 
 def cmd_catalog_export(args):
-    from .atomic import write_text
-    from .dataset import Dataset
+    from ..format.atomic import write_text
+    from ..format.dataset import Dataset
     with Dataset(args.dataset) as ds:
         items = ds.catalog.export_human()
     write_text(args.out, json.dumps({"human_revisions": items}, indent=1))
@@ -215,7 +215,7 @@ def cmd_catalog_export(args):
 
 
 def cmd_catalog_import(args):
-    from .dataset import Dataset
+    from ..format.dataset import Dataset
     path = Path(args.file)
     try:
         doc = json.loads(path.read_text())
@@ -233,7 +233,7 @@ def cmd_catalog_import(args):
 
 
 def cmd_review(args):
-    from .dataset import Dataset
+    from ..format.dataset import Dataset
     with Dataset(args.dataset) as ds:
         ds.catalog.review(args.episode, args.status, args.author, args.note)
     print(f"{args.episode}: {args.status}")
@@ -241,7 +241,7 @@ def cmd_review(args):
 
 
 def cmd_tasks(args):
-    from .spec import available_tasks, load_task
+    from ..format.spec import available_tasks, load_task
     names = [args.spec] if args.spec else available_tasks()
     for n in names:
         s = load_task(n)
@@ -251,5 +251,3 @@ def cmd_tasks(args):
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())

@@ -24,7 +24,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-from .errors import UserError
+from ..errors import UserError
 from .recorder import Session, human_bytes
 
 ESCAPE_TIMEOUT_S = 0.05        # a lone Esc: no further byte of a sequence within this time

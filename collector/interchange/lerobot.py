@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from collector import DEFAULT_PREFERENCE, Dataset, Episode, UserError
-from collector.export_mcap import finish_output, prepare_output, select
+from collector.interchange.mcap_copy import finish_output, prepare_output, select
 
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -534,7 +534,7 @@ def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, sp
     import pyarrow as pa
     import pyarrow.parquet as pq
     from collector import __version__
-    from collector.atomic import write_text
+    from collector.format.atomic import write_text
 
     features = {"timestamp": {"dtype": "float32", "shape": [1], "names": None},
                 "frame_index": {"dtype": "int64", "shape": [1], "names": None},

@@ -1,0 +1,3 @@
+"""The `msbot` command line: a thin layer of argument parsing over the format, the recorder and the interchange
+formats."""
+from .app import build_parser, main, subgroup  # noqa: F401
