@@ -10,7 +10,7 @@ T frames of every modality each step (the baseline; the issue quotes ~165 ms for
 paper's audio pieces (six pieces of the last 3 s, re-encoded every step) and with anchored pieces (one new piece per
 step, cached like frames; `msbot trainset build --audio anchored`).
 
-Target on the 2-core CPU: <= 35 ms per step with ResNet-18. The episode is synthetic (collector.synthetic) at the
+Target on the 2-core CPU: <= 35 ms per step with ResNet-18. The episode is synthetic (collector.record.synthetic) at the
 cameras' 640x480, so resizing is part of the measured step; the weights are random (latency does not depend on them).
 Streaming must choose the same actions as the full re-encode at the same precision; bf16's agreement with fp32 is
 printed too. With --agreement, each trained run's policy replays its validation episodes in bf16 and in fp32, and

@@ -188,6 +188,7 @@ def cmd_changepoint(args):
 
 def cmd_prompt(args):
     from collector import Dataset, Episode
+
     from .llm import ExamplePicker, example_from_file
     from .prompt import build_prompt
     from .store import Target, load_target

@@ -19,8 +19,16 @@ from collector import Episode, UserError
 from collector.format.atomic import write_text
 
 from .backends import BackendConfig, BackendError, ModelCrashed, Reply, make_backend, price_of
-from .prompt import (Example, InvalidAnswer, Prompt, PromptConfig, build_prompt, example_usable, parse_answer,
-                     retry_messages)
+from .prompt import (
+    Example,
+    InvalidAnswer,
+    Prompt,
+    PromptConfig,
+    build_prompt,
+    example_usable,
+    parse_answer,
+    retry_messages,
+)
 from .rules import rule_labels
 from .stages import labels_from_boundaries
 from .store import Target, load_target, select_rows, store

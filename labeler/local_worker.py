@@ -181,7 +181,8 @@ def _serve(model_path: str, n_ctx: int, n_threads: int):
                 result = len(llm.tokenize(req["text"].encode(), add_bos=False))
             elif req["op"] == "complete":
                 result = llm.create_chat_completion(messages=req["messages"], temperature=0,
-                                                    max_tokens=req["max_tokens"], response_format=req["response_format"])
+                                                    max_tokens=req["max_tokens"],
+                                                    response_format=req["response_format"])
             else:
                 raise ValueError(f"unknown request {req['op']!r}")
             say({"result": result})

@@ -29,7 +29,7 @@ def cmd_eval(args):
     import json
 
     from collector import UserError
-    from collector.record.scripted import parse_params
+    from collector.cli.parsing import parse_params
 
     from .evaluate import EvalConfig, evaluate
     if args.max_seconds is not None and args.max_seconds <= 0:

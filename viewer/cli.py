@@ -20,7 +20,7 @@ def register(sub):
                    help="name saved with your label revisions (default $USER; editable in the page)")
     p.set_defaults(func=cmd_view)
 
-    from collector.cli import subgroup
+    from collector.cli.parsing import subgroup
     g = subgroup(sub, "export", "export curated data: lerobot, mcap, rrd")
     p = g.add_parser("rrd", help="one episode as a Rerun recording (.rrd) with a blueprint")
     p.add_argument("episode", help="an episode .mcap file, or a dataset directory with --episode")

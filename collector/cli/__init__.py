@@ -1,3 +1,4 @@
 """The `msbot` command line: a thin layer of argument parsing over the format, the recorder and the interchange
 formats."""
-from .app import build_parser, main, subgroup  # noqa: F401
+from .app import build_parser, main  # noqa: F401
+from .parsing import subgroup  # noqa: F401

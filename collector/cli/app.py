@@ -3,83 +3,24 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from importlib.metadata import entry_points
-from pathlib import Path
 
 from ..errors import UserError
-
-
-def _register_core(sub):
-    p = sub.add_parser("info", help="describe a dataset or one episode file")
-    p.add_argument("path", help="dataset directory or episode .mcap file")
-    p.add_argument("--json", action="store_true", help="print JSON (keys documented in the README)")
-    p.set_defaults(func=cmd_info)
-
-    p = sub.add_parser("recover", help="make a valid indexed copy of an episode whose writer died")
-    p.add_argument("file", help="the damaged .mcap or .mcap.partial file (never modified)")
-    p.add_argument("-o", "--output", help="where to write the copy (default: beside it)")
-    p.set_defaults(func=cmd_recover)
-
-    p = sub.add_parser("catalog", help="rebuild the catalog; export or import annotators' label revisions")
-    csub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-    q = csub.add_parser("rebuild", help="recreate catalog.sqlite from the episode files (old one kept as backup)")
-    q.add_argument("dataset")
-    q.set_defaults(func=cmd_catalog_rebuild)
-    q = csub.add_parser("export-labels", help="write every human label revision to a JSON file")
-    q.add_argument("dataset")
-    q.add_argument("out", help="JSON file to write")
-    q.set_defaults(func=cmd_catalog_export)
-    q = csub.add_parser("import-labels", help="add human label revisions from a JSON file (duplicates skipped)")
-    q.add_argument("dataset")
-    q.add_argument("file", help="JSON file written by export-labels")
-    q.set_defaults(func=cmd_catalog_import)
-
-    p = sub.add_parser("review", help="mark an episode accepted or rejected, with a note")
-    p.add_argument("dataset")
-    p.add_argument("episode")
-    p.add_argument("status", choices=["accepted", "rejected", "unreviewed"])
-    p.add_argument("--note", default="")
-    p.add_argument("--author", default=os.environ.get("USER", "unknown"))
-    p.set_defaults(func=cmd_review)
-
-    p = sub.add_parser("tasks", help="list the task specs, or validate a spec file")
-    p.add_argument("spec", nargs="?", help="a task name or .toml file to validate and describe")
-    p.set_defaults(func=cmd_tasks)
-
-
-class Parser(argparse.ArgumentParser):
-    """Usage errors as one line (and exit code 2), like every other bad input."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
-
-
-_GROUPS: dict[str, argparse._SubParsersAction] = {}
-
-
-def subgroup(sub, name: str, help: str):
-    """The sub-subcommands of a group shared by several packages (e.g. `msbot export lerobot|mcap|rrd`)."""
-    if name not in _GROUPS:
-        p = sub.add_parser(name, help=help)
-        _GROUPS[name] = p.add_subparsers(dest=f"{name}_format", required=True, metavar="FORMAT")
-    return _GROUPS[name]
+from ..version import __version__
+from . import collect, dataset, export
+from .parsing import GROUPS, Parser
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .. import __version__
     parser = Parser(
         prog="msbot", description="Record, label, review and learn from multi-sensory robot demonstrations.")
     parser.add_argument("--version", action="version", version=f"msbot {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    _GROUPS.clear()
-    _register_core(sub)
-    from ..record.scripted import register as register_collect
-    register_collect(sub)
-    from .export import register_export
-    register_export(sub)
+    GROUPS.clear()
+    for own in (dataset, collect, export):
+        own.register(sub)
     for ep in sorted(entry_points(group="msbot.commands"), key=lambda e: e.name):
         ep.load()(sub)
     # help lines sorted so `msbot --help` reads as a list
@@ -106,148 +47,3 @@ def main(argv=None) -> int:
         print(f"msbot: internal error: {type(e).__name__}: {e} (rerun with MSBOT_DEBUG=1 for details)",
               file=sys.stderr)
         return 1
-
-
-# ---------------------------------------------------------------- core commands
-
-def episode_info(ep) -> dict:
-    meta = ep.meta
-    return {"path": str(ep.path), "episode_id": meta.get("episode_id"), "task": meta.get("task"),
-            "parameters": meta.get("parameters", {}), "operator": meta.get("operator"), "robot": meta.get("robot"),
-            "duration_s": round(ep.duration_s, 3), "recording": ep.recording,
-            "streams": {s.name: {"kind": s.kind, "schema": s.schema, "count": s.count, "rate_hz": round(s.rate_hz, 3)}
-                        for s in ep.streams.values()}}
-
-
-def cmd_info(args):
-    from ..format.dataset import Dataset
-    from ..format.episode import Episode
-    path = Path(args.path)
-    if path.is_dir():
-        with Dataset(path) as ds:
-            rows = []
-            for e in ds.catalog.episodes():
-                row = {"id": e.id, "task": e.task, "parameters": e.parameters, "duration_s": round(e.duration_s, 3),
-                       "n_steps": e.n_steps, "path": e.path, "status": e.status, "note": e.note,
-                       "recording_status": e.recording_status, "label_sources": ds.catalog.sources(e.id)}
-                try:
-                    with Episode(ds.path_of(e)) as ep:
-                        row["streams"] = episode_info(ep)["streams"]
-                except UserError as err:
-                    row["error"] = str(err)
-                rows.append(row)
-            info = {"path": str(path), "episodes": rows, "count": len(rows),
-                    "duration_s": round(sum(r["duration_s"] for r in rows), 3),
-                    "unfinished": [str(p) for p in ds.unfinished()]}
-        if args.json:
-            print(json.dumps(info, indent=2))
-        else:
-            _print_dataset(info)
-        return 0
-    if not path.exists():
-        raise UserError(f"{path}: no such file or directory")
-    with Episode(path) as ep:
-        info = episode_info(ep)
-    if args.json:
-        print(json.dumps(info, indent=2))
-    else:
-        _print_episode(info)
-    return 0
-
-
-def _print_episode(info: dict):
-    from rich.console import Console
-    from rich.table import Table
-    c = Console()
-    c.print(f"[bold]{info['path']}[/]  task {info['task']}  {info['duration_s']:.1f} s  "
-            f"params {json.dumps(info['parameters'])}  status {info['recording'].get('status', '?')}")
-    t = Table("stream", "kind", "messages", "rate (Hz)")
-    for name, s in info["streams"].items():
-        t.add_row(name, s["kind"], str(s["count"]), f"{s['rate_hz']:.2f}")
-    c.print(t)
-
-
-def _print_dataset(info: dict):
-    from rich.console import Console
-    from rich.table import Table
-    c = Console()
-    c.print(f"[bold]{info['path']}[/]: {info['count']} episodes, {info['duration_s'] / 60:.1f} min")
-    t = Table("episode", "task", "parameters", "s", "steps", "labels", "review")
-    for r in info["episodes"]:
-        t.add_row(r["id"], r["task"], " ".join(f"{k}={v}" for k, v in r["parameters"].items()),
-                  f"{r['duration_s']:.1f}", str(r["n_steps"]), ",".join(r["label_sources"]), r["status"])
-    c.print(t)
-    for p in info["unfinished"]:
-        c.print(f"[yellow]unfinished[/] {p}: run msbot recover {p}")
-
-
-def cmd_recover(args):
-    from ..format.episode import recover
-    src = Path(args.file)
-    if not src.exists():
-        raise UserError(f"{src}: no such file")
-    r = recover(src, args.output)
-    tail = "; the incomplete tail was dropped" if r.damaged_tail else ""
-    print(f"recovered {r.messages} messages in {r.chunks} chunks on {r.channels} channels into {r.output}{tail}")
-    return 0
-
-
-def cmd_catalog_rebuild(args):
-    from ..format.dataset import Dataset
-    from ..progress import track
-    with Dataset(args.dataset) as ds:
-        r = ds.rebuild(progress=lambda xs: track(xs, "registering"))
-    print(f"catalog rebuilt: {r['episodes']} episodes, {r['human_revisions']} human revisions restored"
-          + (f"; old catalog kept as {r['backup']}" if r["backup"] else ""))
-    for s in r["skipped"]:
-        print(f"skipped: {s}", file=sys.stderr)
-    return 0
-
-
-def cmd_catalog_export(args):
-    from ..format.atomic import write_text
-    from ..format.dataset import Dataset
-    with Dataset(args.dataset) as ds:
-        items = ds.catalog.export_human()
-    write_text(args.out, json.dumps({"human_revisions": items}, indent=1))
-    print(f"wrote {len(items)} human revisions to {args.out}")
-    return 0
-
-
-def cmd_catalog_import(args):
-    from ..format.dataset import Dataset
-    path = Path(args.file)
-    try:
-        doc = json.loads(path.read_text())
-        items = doc["human_revisions"] if isinstance(doc, dict) else doc
-        if not isinstance(items, list):
-            raise TypeError
-    except OSError as e:
-        raise UserError(f"{path}: cannot read ({e.strerror})") from None
-    except (json.JSONDecodeError, KeyError, TypeError):
-        raise UserError(f"{path}: not a label export (expected {{\"human_revisions\": [...]}})") from None
-    with Dataset(args.dataset) as ds:
-        n = ds.catalog.import_human(items)
-    print(f"imported {n} human revisions ({len(items) - n} already present or for unknown episodes)")
-    return 0
-
-
-def cmd_review(args):
-    from ..format.dataset import Dataset
-    with Dataset(args.dataset) as ds:
-        ds.catalog.review(args.episode, args.status, args.author, args.note)
-    print(f"{args.episode}: {args.status}")
-    return 0
-
-
-def cmd_tasks(args):
-    from ..format.spec import available_tasks, load_task
-    names = [args.spec] if args.spec else available_tasks()
-    for n in names:
-        s = load_task(n)
-        keys = ", ".join(f"{a.name}={a.key or '(none)'}" for a in s.actions)
-        print(f"{s.name}: stages {' > '.join(s.stages)}; modalities {', '.join(s.modalities)}; actions {keys}; "
-              f"rules {', '.join(s.rules)} (default {s.default_rules})")
-    return 0
-
-

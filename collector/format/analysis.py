@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_bytes
 from ..errors import UserError
+from .atomic import write_bytes
 
 ANALYSIS_DIR = "analysis"
 

@@ -13,9 +13,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..errors import CatalogError, UserError
 from .catalog import DEFAULT_PREFERENCE, Catalog, EpisodeRow, Revision
 from .episode import PARTIAL, Episode
-from ..errors import CatalogError, UserError
 
 CATALOG = "catalog.sqlite"
 HUMAN_LOG = "labels/human.jsonl"

@@ -7,10 +7,10 @@ Streams (topic "/<name>"):
   pose   foxglove.PoseInFrame                 pose (x, y, z in metres; phi as a rotation about z)
   json   JSON with a named JSON schema        action, truth, stage
   log    foxglove.Log                         log (sensor stalls, errors)
-Every message's log_time is its capture time on the recorder's one monotonic clock (collector.clock); the sensor's own
-stamp is publish_time and the message's `timestamp`. Metadata record "msbot.episode" describes the episode (task,
-parameters, operator, robot, sensors, software version, the task spec's text); "msbot.recording" is written when the
-recording ends (status, steps, dropped frames, stalled sensors). The writer writes "<name>.mcap.partial" and renames
+Every message's log_time is its capture time on the recorder's one monotonic clock (collector.record.clock); the
+sensor's own stamp is publish_time and the message's `timestamp`. Metadata record "msbot.episode" (episode_meta)
+describes the episode (task, parameters, operator, robot, sensors, software version, the task spec's text);
+"msbot.recording" is written when the recording ends (status, steps, dropped frames, stalled sensors). The writer writes "<name>.mcap.partial" and renames
 it when the file is complete, so a finished name always means a complete, indexed file.
 """
 from __future__ import annotations
@@ -22,6 +22,7 @@ import math
 import os
 import struct
 import threading
+import time
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -40,9 +41,8 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from .. import __version__
 from ..errors import EpisodeError
-
+from ..version import __version__
 
 
 class _Zstd1:
@@ -144,6 +144,14 @@ def encode_json(obj: dict) -> bytes:
 
 
 # ---------------------------------------------------------------- writing
+
+def episode_meta(spec, params: dict, episode_id: str, operator: str, robot: str, sensors: dict,
+                 **extra) -> dict:
+    """The "msbot.episode" metadata record of a new episode; `spec` is its TaskSpec, stored whole."""
+    return {"episode_id": episode_id, "task": spec.name, "parameters": params, "operator": operator,
+            "robot": robot, "sensors": sensors, "control_hz": spec.control_hz,
+            "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "spec": spec.source, **extra}
+
 
 class EpisodeWriter:
     """Writes one episode. Not thread-safe: the recorder gives it to one writer thread.

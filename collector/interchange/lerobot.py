@@ -533,8 +533,10 @@ def _splits(chosen) -> dict:
 def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, splits, robots, ds, cfg, total):
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from collector import __version__
+
     from collector.format.atomic import write_text
+
+    from ..version import __version__
 
     features = {"timestamp": {"dtype": "float32", "shape": [1], "names": None},
                 "frame_index": {"dtype": "int64", "shape": [1], "names": None},

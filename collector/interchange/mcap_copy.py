@@ -24,11 +24,11 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from .. import __version__
+from ..errors import UserError
 from ..format.catalog import DEFAULT_PREFERENCE
 from ..format.dataset import Dataset, Selected
 from ..format.episode import JSON_SCHEMAS, Episode, _fsync_dir
-from ..errors import UserError
+from ..version import __version__
 
 STAGE_TOPIC = "/stage"
 

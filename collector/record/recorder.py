@@ -24,11 +24,19 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import UserError
+from ..format.episode import (
+    EpisodeWriter,
+    encode_audio,
+    encode_depth,
+    encode_image,
+    encode_json,
+    encode_log,
+    encode_pose,
+    episode_meta,
+)
 from .clock import Clock
 from .devices.base import Frame, Robot, Sensor, StepResult
-from ..format.episode import (EpisodeWriter, encode_audio, encode_depth, encode_image, encode_json, encode_log,
-                      encode_pose)
-from ..errors import UserError
 
 MAX_EPISODE_S = 600.0
 LOG_WARNING, LOG_ERROR, LOG_INFO = 3, 4, 2   # foxglove.Log levels
@@ -443,7 +451,6 @@ class Session:
         return {s.name: {"kind": s.kind, **s.describe()} for s in self.sensors}
 
     def begin(self, seed: int = 0, **meta) -> "Take":
-        from .scripted import episode_meta
         episode_id, path = self.ds.new_episode_path(self.spec.name)
         info = {"teleop": self.teleop, "seed": seed, "robot_info": self.robot.describe(), **self.meta, **meta}
         try:

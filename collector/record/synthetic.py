@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..format.episode import EpisodeWriter, encode_audio, encode_depth, encode_image, encode_pose
+from ..format.episode import EpisodeWriter, encode_audio, encode_depth, encode_image, encode_pose, episode_meta
 
 PAPER_SENSORS = {"rgb": (30.0, 640, 480), "depth": (30.0, 640, 480), "tactile": (15.0, 400, 300)}
 AUDIO_RATE, AUDIO_CHUNK = 44100, 2205          # 50 ms chunks
@@ -87,7 +87,6 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
     Streams follow the spec's modalities (plus pose, action, truth) at reduced resolution, so tests and tools get a
     real episode file in milliseconds. Returns the catalog row.
     """
-    from .scripted import episode_meta
     rng = np.random.default_rng(seed)
     params = spec.resolve_params(params or {})
     rates = {"rgb": 30.0, "depth": 30.0, "tactile": 15.0, "audio": 20.0, **(rates or {})}

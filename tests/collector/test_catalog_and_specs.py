@@ -203,3 +203,63 @@ def test_help_lists_subcommands():
     assert r.returncode == 0
     for cmd in ("collect", "info", "recover", "catalog", "review", "tasks"):
         assert cmd in r.stdout
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the modules of ours it imports, at any depth in the file (function-level imports included).
+    `from pkg import name` counts as importing the module pkg.name where that is a module, else pkg itself; the
+    implicit run of a parent package's __init__ is not an edge (a package face only hands names on)."""
+    files = {}
+    for pkg in ALLOWED:
+        for f in (ROOT / pkg).rglob("*.py"):
+            parts = list(f.relative_to(ROOT).with_suffix("").parts)
+            is_pkg = parts[-1] == "__init__"
+            files[".".join(parts[:-1] if is_pkg else parts)] = (f, is_pkg)
+    graph = {}
+    for mod, (f, is_pkg) in files.items():
+        here = mod.split(".") if is_pkg else mod.split(".")[:-1]
+        edges = set()
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = here[:len(here) - node.level + 1] if node.level else []
+                base = ".".join(base + ([node.module] if node.module else []))
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base for a in node.names]
+            else:
+                continue
+            edges |= {t for t in targets if t in files and t != mod}
+        graph[mod] = edges
+    return graph
+
+
+def test_no_import_cycles():
+    graph = import_graph()
+    assert "collector.format.episode" in graph and "collector.version" in graph["collector.format.episode"]
+    # Tarjan's strongly connected components: any with more than one module is a cycle
+    index, low, stack, on, cycles = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert not cycles, f"import cycles: {cycles}"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from collector import Episode, EpisodeError, EpisodeWriter, recover
-from collector.format.episode import (PARTIAL, encode_audio, encode_depth, encode_image, encode_log, encode_pose)
+from collector.format.episode import PARTIAL, encode_audio, encode_depth, encode_image, encode_log, encode_pose
 from collector.record.synthetic import SyntheticSource, write_synthetic
 
 MSBOT = [sys.executable, "-m", "collector.cli"]

@@ -4,13 +4,13 @@ import signal
 import subprocess
 import time
 
+from record_testkit import MSBOT, RIGHT
+
 from collector import Dataset, Episode, load_task
 from collector.format.dataset import checksum
 from collector.record.devices.base import Frame
 from collector.record.devices.synthetic import SyntheticRobot
 from collector.record.recorder import Session
-
-from record_testkit import MSBOT, RIGHT
 
 SYNTH = ("--robot", "synthetic", "--teleop", "keyboard", "--task", "pouring")
 

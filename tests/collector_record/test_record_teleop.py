@@ -1,8 +1,8 @@
 """Keyboard teleoperation through a real pseudo-terminal, against the simulator at wall-clock pace."""
+from record_testkit import DOWN, LEFT, RIGHT
+
 from collector import Dataset
 from collector.record.teleop import KeyParser
-
-from record_testkit import DOWN, LEFT, RIGHT
 
 
 def names(ds, row):
@@ -69,7 +69,9 @@ def test_ctrl_c_finishes_and_registers_the_take(tmp_path, terminal):
 
 def test_refuses_to_start_without_room_for_one_episode(tmp_path, monkeypatch):
     import shutil
+
     import pytest
+
     from collector import load_task
     from collector.record.devices.synthetic import SyntheticRobot
     from collector.record.recorder import DiskError, Session, bytes_per_second

@@ -1,6 +1,4 @@
-"""Small real datasets for the export tests, and `msbot` run in process with the export formats registered."""
-import argparse
-
+"""Small real datasets for the export tests, and `msbot` run in process."""
 import pytest
 
 from collector import Dataset, load_task
@@ -51,25 +49,5 @@ def msbot():
 
 
 def run_msbot(argv) -> int:
-    """collector.cli.app with the export formats present even before they are wired into the entry points."""
-    import collector.cli.app as cli
-    from collector.cli.export import register_export
-    from trainer.cli_export import register
-
-    original = cli.build_parser
-
-    def build_parser():
-        parser = original()
-        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-        group = cli._GROUPS.get("export")
-        if group is None or "mcap" not in group.choices:
-            register_export(sub)
-        if "lerobot" not in cli._GROUPS["export"].choices:
-            register(sub)
-        return parser
-
-    cli.build_parser = build_parser
-    try:
-        return cli.main([str(a) for a in argv])
-    finally:
-        cli.build_parser = original
+    from collector.cli import main
+    return main([str(a) for a in argv])

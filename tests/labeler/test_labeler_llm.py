@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from collector import Dataset
-
 from labeler.backends import BackendConfig, make_backend, price_of
 from labeler.llm import CACHE_DIR, ExamplePicker, LLMConfig, label_dataset
 from labeler.prompt import PromptConfig, build_prompt
@@ -303,7 +302,8 @@ def test_local_model_crash_is_one_episode_fallback_and_the_worker_restarts(label
     assert crashed["pour-1"] == f"local model crashed (signal {sig.value}, {sig.name})"
     assert backend.worker.starts == 2   # restarted for the episode after the crash
     rev = labelled.catalog.newest("pour-1", "llm")
-    assert rev.info["fallback"] and rev.info["crashed"] and rev.labels == labelled.catalog.newest("pour-1", "rule").labels
+    assert rev.info["fallback"] and rev.info["crashed"]
+    assert rev.labels == labelled.catalog.newest("pour-1", "rule").labels
     for e in ("pour-0", "pour-2"):   # labelled by the model (an answer, or a fallback after an invalid one)
         r = labelled.catalog.newest(e, "llm")
         assert r is not None and r.info["usage"]["calls"] == 1 and not r.info.get("crashed")

@@ -1,4 +1,4 @@
-"""Recording backends behind the Robot/Sensor protocols of collector.devices.base: the simulator, a synthetic
+"""Recording backends behind the Robot/Sensor protocols of collector.record.devices.base: the simulator, a synthetic
 source (benchmarks, dry runs of the recording pipeline) and the real setup's hardware (optional extra)."""
 from .base import DeviceError, Frame, Robot, Sensor, StepResult, end_marker
 

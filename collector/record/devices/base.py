@@ -2,7 +2,7 @@
 
 A Sensor yields Frames: a value (numpy array) stamped on the recorder's one Clock. A Robot takes relative Cartesian
 moves at the control rate and may bring sensors of its own (the simulator brings all of them; the xArm its pose).
-Backends import their hardware packages lazily, so `import collector.devices` never needs them.
+Backends import their hardware packages lazily, so `import collector.record.devices` never needs them.
 """
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import queue
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
-from ..clock import Clock
 from ...errors import UserError
+from ..clock import Clock
 
 HARDWARE_EXTRA = "pip install .[hardware]"
 

@@ -1,4 +1,4 @@
-"""A synthetic robot and sensors: the paper's sensor set from collector.synthetic's pre-rendered pool.
+"""A synthetic robot and sensors: the paper's sensor set from collector.record.synthetic's pre-rendered pool.
 
 For the recorder benchmark and for dry runs of the recording pipeline (`msbot collect --robot synthetic`): no
 physics, but real frame sizes, rates and content, so encoding and writing cost what they cost with the real setup.

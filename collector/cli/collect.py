@@ -1,0 +1,87 @@
+"""`msbot collect`: record demonstrations into a dataset, by the simulator's expert or by keyboard."""
+from __future__ import annotations
+
+import os
+import sys
+
+from ..errors import UserError
+from ..format.dataset import Dataset
+from ..format.spec import load_task
+from ..record.recorder import MAX_EPISODE_S
+from .parsing import parse_params
+
+
+def register(sub):
+    p = sub.add_parser("collect", help="record demonstrations (simulator by default) into a dataset")
+    p.add_argument("dataset", help="dataset directory (created if missing)")
+    p.add_argument("--task", default="pouring", help="task name or spec file (default: pouring)")
+    p.add_argument("--robot", choices=["sim", "xarm", "synthetic"], default="sim",
+                   help="sim: the simulator; xarm: the real setup (pip install .[hardware]); synthetic: the paper's "
+                        "sensor set from synthetic frames, a dry run of the recording pipeline")
+    p.add_argument("--teleop", choices=["keyboard", "scripted"], default="scripted",
+                   help="keyboard: drive it from this terminal (works over SSH); keys from the task spec, no key = "
+                        "hold; Enter/n save + next, Backspace/r discard + redo, q/Esc save (if it has steps) + stop; "
+                        "Ctrl-C keeps the current take marked 'interrupted'")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to record (keyboard: the session's goal)")
+    p.add_argument("--max-seconds", type=float, default=MAX_EPISODE_S,
+                   help=f"longest episode; a take that reaches it is saved (default {MAX_EPISODE_S:.0f})")
+    p.add_argument("--operator", default=os.environ.get("USER", "unknown"))
+    p.add_argument("--param", action="append", metavar="KEY=VALUE", help="task parameter (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="first episode's seed (simulator)")
+    p.add_argument("--recover", action="store_true", help="recover unfinished episode files found at start")
+    hw = p.add_argument_group("hardware (--robot xarm)")
+    hw.add_argument("--xarm-ip", default=os.environ.get("MSBOT_XARM_IP"), help="the arm's address ($MSBOT_XARM_IP)")
+    hw.add_argument("--camera", default=None, help="RealSense serial number (default: the only one connected)")
+    hw.add_argument("--tactile-device", default="0", help="GelSight Mini: video device index or path (default 0)")
+    hw.add_argument("--mic-device", default=None, help="microphone: sounddevice name or index (default: system)")
+    p.set_defaults(func=cmd_collect)
+
+
+def cmd_collect(args):
+    spec = load_task(args.task)
+    params = spec.resolve_params(parse_params(args.param))
+    if args.episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if args.max_seconds <= 0:
+        raise UserError("--max-seconds must be positive")
+    ds = Dataset(args.dataset, create=True)
+    try:
+        _handle_unfinished(ds, args.recover)
+        if args.teleop == "scripted":
+            if args.robot != "sim":
+                raise UserError(f"--teleop scripted drives the simulator only; use --teleop keyboard with "
+                                f"--robot {args.robot}")
+            from ..progress import progress
+            from ..record.scripted import record_scripted
+            with progress() as bar:
+                task = bar.add_task(f"recording {spec.name}", total=args.episodes, status="")
+                for k in range(args.episodes):
+                    row = record_scripted(ds, spec, params, seed=args.seed + k, operator=args.operator,
+                                          max_seconds=args.max_seconds)
+                    bar.update(task, advance=1, status=f"{row.id} {row.duration_s:.0f} s")
+            print(f"{args.episodes} episode(s) in {ds.root}")
+        else:
+            from ..record.teleop import record_keyboard
+            record_keyboard(ds, spec, params, args)
+        print(f"next: msbot info {ds.root}  |  msbot label rules {ds.root}  |  msbot view {ds.root}")
+    finally:
+        ds.close()
+    return 0
+
+
+def _handle_unfinished(ds: Dataset, auto: bool):
+    from ..format.episode import recover
+    files = ds.unfinished()
+    if not files:
+        return
+    if not auto and sys.stdin.isatty():
+        answer = input(f"{len(files)} unfinished episode file(s) in {ds.episodes_dir}; recover them now? [Y/n] ")
+        auto = answer.strip().lower() in ("", "y", "yes")
+    for f in files:
+        if not auto:
+            print(f"unfinished: {f} (run: msbot recover {f})", file=sys.stderr)
+            continue
+        r = recover(f)
+        ds.register(r.output)
+        f.rename(f.with_name(f.name + ".recovered-source"))   # keep the original bytes, out of the way
+        print(f"recovered {r.messages} messages from {f.name} into {r.output.name}")

@@ -1,0 +1,35 @@
+"""What every package's subcommands share: one-line usage errors, groups that several packages fill (`msbot export
+lerobot|mcap|rrd`), and KEY=VALUE options."""
+from __future__ import annotations
+
+import argparse
+
+from ..errors import UserError
+
+
+class Parser(argparse.ArgumentParser):
+    """Usage errors as one line (and exit code 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+GROUPS: dict[str, argparse._SubParsersAction] = {}
+
+
+def subgroup(sub, name: str, help: str):
+    """The sub-subcommands of a group shared by several packages (e.g. `msbot export lerobot|mcap|rrd`)."""
+    if name not in GROUPS:
+        p = sub.add_parser(name, help=help)
+        GROUPS[name] = p.add_subparsers(dest=f"{name}_format", required=True, metavar="FORMAT")
+    return GROUPS[name]
+
+
+def parse_params(items) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--param {item!r}: expected KEY=VALUE")
+        out[key] = value
+    return out
