@@ -30,7 +30,7 @@ import numpy as np
 from collector import Episode
 
 from .stages import labels_from_boundaries
-from .store import load_target, select_rows, store
+from .store import label_each, load_target, select_rows
 
 SENSOR_KINDS = ("audio", "image", "depth")
 MOTION_KINDS = ("hold", "translate", "rotate+", "rotate-")
@@ -199,13 +199,10 @@ def changepoint_labels(ep: Episode, spec, actions, cfg: ChangepointConfig = Chan
 def label_dataset(ds, cfg: ChangepointConfig = ChangepointConfig(), episodes=None, spec_override=None,
                   on_progress=None) -> dict:
     rows = select_rows(ds, episodes)
-    summary = {"episodes": len(rows), "stored": 0, "unchanged": 0}
-    for row in rows:
+
+    def label_one(row):
         target = load_target(ds, row, spec_override)
         with Episode(ds.path_of(row)) as ep:
             labels, info = changepoint_labels(ep, target.spec, target.actions, cfg)
-        rev = store(ds, row.id, labels, "changepoint", cfg.author, info)
-        summary["stored" if rev else "unchanged"] += 1
-        if on_progress:
-            on_progress(row)
-    return summary
+        return labels, cfg.author, info
+    return label_each(ds, rows, label_one, "changepoint", {"episodes": len(rows)}, on_progress)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from collector.errors import UserError
@@ -110,7 +111,13 @@ def cmd_rules(args):
     print(f"rule labels: {s['episodes']} episodes, {s['stored']} new revisions, {s['unchanged']} unchanged")
     for m in s["missing"]:
         print(f"  {m['episode']}: no transition found into {', '.join(m['stages'])} (placed at the end)")
+    _unreadable(s)
     return 0
+
+
+def _unreadable(s: dict):
+    for u in s["unreadable"]:
+        print(f"skipped {u['episode']}: {u['error']}", file=sys.stderr)
 
 
 def _prompt_config(args):
@@ -183,6 +190,7 @@ def cmd_changepoint(args):
         with bar:
             s = label_dataset(ds, cfg, args.episode, args.task, on_progress=tick)
     print(f"change-point labels: {s['episodes']} episodes, {s['stored']} new revisions, {s['unchanged']} unchanged")
+    _unreadable(s)
     return 0
 
 

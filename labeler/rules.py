@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .stages import labels_from_boundaries
-from .store import load_target, select_rows, store
+from .store import label_each, load_target, select_rows
 
 
 @dataclass
@@ -63,14 +63,12 @@ def label_dataset(ds, rules: str | None = None, episodes=None, spec_override: st
                   on_progress=None) -> dict:
     """Rule-label every episode (or the given ones); store each result as a `rule` revision. Returns a summary."""
     rows = select_rows(ds, episodes)
-    summary = {"episodes": len(rows), "stored": 0, "unchanged": 0, "missing": []}
-    for row in rows:
+    summary = {"episodes": len(rows), "missing": []}
+
+    def label_one(row):
         target = load_target(ds, row, spec_override)
         result = rule_labels(target.spec, target.actions, rules)
-        rev = store(ds, row.id, result.labels, "rule", f"rules:{result.rules}", result.info())
-        summary["stored" if rev else "unchanged"] += 1
         if result.missing:
             summary["missing"].append({"episode": row.id, "stages": result.missing})
-        if on_progress:
-            on_progress(row)
-    return summary
+        return result.labels, f"rules:{result.rules}", result.info()
+    return label_each(ds, rows, label_one, "rule", summary, on_progress)

@@ -5,8 +5,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collector import Dataset, Episode, UserError, load_task
+from collector import Dataset, Episode, EpisodeError, UserError, load_task
 from collector.format.catalog import EpisodeRow, Revision
+
+BATCH = 200   # episodes whose revisions are stored in one commit (one journal fsync)
 
 
 @dataclass
@@ -49,3 +51,27 @@ def store(ds: Dataset, episode_id: str, labels, source: str, author: str, info: 
                 return None
             break
     return ds.catalog.add_revision(episode_id, labels, source, author, info=info)
+
+
+def label_each(ds: Dataset, rows: list[EpisodeRow], label_one, source: str, summary: dict, on_progress=None) -> dict:
+    """Label the rows with label_one(row) -> (labels, author, info) and store the results, BATCH episodes per
+    commit (computed first, so the catalog is locked only while storing). An episode whose file cannot be read is
+    reported in summary["unreadable"] and the run goes on."""
+    summary.setdefault("stored", 0)
+    summary.setdefault("unchanged", 0)
+    summary.setdefault("unreadable", [])
+    for i in range(0, len(rows), BATCH):
+        results = []
+        for row in rows[i:i + BATCH]:
+            try:
+                results.append((row, *label_one(row)))
+            except EpisodeError as e:
+                summary["unreadable"].append({"episode": row.id, "error": str(e)})
+        with ds.catalog.batch():
+            for row, labels, author, info in results:
+                rev = store(ds, row.id, labels, source, author, info)
+                summary["stored" if rev else "unchanged"] += 1
+        if on_progress:
+            for row in rows[i:i + BATCH]:
+                on_progress(row)
+    return summary

@@ -112,9 +112,13 @@ def _print_dataset(info: dict):
     c.print(f"[bold]{info['path']}[/]: {info['count']} episodes, {info['duration_s'] / 60:.1f} min")
     t = Table("episode", "task", "parameters", "s", "steps", "labels", "review")
     for r in info["episodes"]:
-        t.add_row(r["id"], r["task"], " ".join(f"{k}={v}" for k, v in r["parameters"].items()),
-                  f"{r['duration_s']:.1f}", str(r["n_steps"]), ",".join(r["label_sources"]), r["status"])
+        t.add_row(r["id"] + (" [red](unreadable)[/]" if "error" in r else ""), r["task"],
+                  " ".join(f"{k}={v}" for k, v in r["parameters"].items()), f"{r['duration_s']:.1f}",
+                  str(r["n_steps"]), ",".join(r["label_sources"]), r["status"])
     c.print(t)
+    for r in info["episodes"]:
+        if "error" in r:
+            c.print(f"[red]unreadable[/] {r['id']}: {r['error']}", markup=True, highlight=False)
     for p in info["unfinished"]:
         c.print(f"[yellow]unfinished[/] {p}: run msbot recover {p}")
 
@@ -126,6 +130,7 @@ def cmd_recover(args):
         raise UserError(f"{src}: no such file")
     r = recover(src, args.output)
     tail = "; the incomplete tail was dropped" if r.damaged_tail else ""
+    tail += f"; {r.damaged_chunks} damaged chunks skipped" if r.damaged_chunks else ""
     print(f"recovered {r.messages} messages in {r.chunks} chunks on {r.channels} channels into {r.output}{tail}")
     return 0
 
@@ -133,10 +138,18 @@ def cmd_recover(args):
 def cmd_catalog_rebuild(args):
     from ..format.dataset import Dataset
     from ..progress import track
-    with Dataset(args.dataset) as ds:
+    with Dataset(args.dataset, open_catalog=False) as ds:   # the old catalog may be garbage: never opened
         r = ds.rebuild(progress=lambda xs: track(xs, "registering"))
-    print(f"catalog rebuilt: {r['episodes']} episodes, {r['human_revisions']} human revisions restored"
+    revs = ", ".join(f"{n} {s}" for s, n in r["revisions"].items()) or "none"
+    print(f"catalog rebuilt from {r['journal_lines']} journal lines: {r['episodes']} episodes, {r['reviews']} "
+          f"reviews, revisions {revs} ({r['parents']} with parents); {r['human_revisions']} human revisions restored"
           + (f"; old catalog kept as {r['backup']}" if r["backup"] else ""))
+    if r["torn_tail"]:
+        print("left out: a torn last journal line (a write that never finished, so never acknowledged)")
+    if r["legacy_human_revisions"]:
+        print(f"imported {r['legacy_human_revisions']} human revisions from the old labels/human.jsonl")
+    for eid in r["missing"]:
+        print(f"missing: episode {eid}: its file is gone; its catalog rows and labels are kept", file=sys.stderr)
     for s in r["skipped"]:
         print(f"skipped: {s}", file=sys.stderr)
     return 0

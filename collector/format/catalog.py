@@ -1,21 +1,28 @@
-"""The dataset catalog: SQLite (WAL), append-only.
+"""The dataset catalog: SQLite (WAL), append-only, an index of the journal.
 
 Tables: `episodes` (one row per registered MCAP file), `reviews` (accept/reject decisions; the newest is the
-episode's status) and `revisions` (stage labels: per-step stage indices from a source, with author and parent).
-Triggers refuse every UPDATE and DELETE, so no revision, review or registration is ever changed or lost; what looks
-like an edit is a new row. Human revisions are also appended to labels/human.jsonl (fsynced) beside the catalog, so
-that a lost catalog does not lose annotators' work: `msbot catalog rebuild` reads them back.
+episode's status), `revisions` (stage labels: per-step stage indices from a source, with author and parent) and
+`journal_applied` (which journal lines the tables hold). Triggers refuse every UPDATE and DELETE, so no revision,
+review or registration is ever changed or lost; what looks like an edit is a new row.
+
+Every write goes through the journal (journal.py) first: under the journal's lock and SQLite's write lock, the
+catalog applies any lines a dead writer left, checks the write, appends and fsyncs its lines, then commits the same
+rows. So the journal holds every acknowledged write in commit order, and a lost or damaged catalog is rebuilt from
+it with ids, parents and reviews intact (Dataset.rebuild). A dataset the user may not write opens read-only.
 """
 from __future__ import annotations
 
 import json
 import os
 import sqlite3
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import CatalogError, StaleRevision
+from .journal import Journal, JournalError
 
 SOURCES = ("rule", "llm", "human", "truth", "changepoint")
 DEFAULT_PREFERENCE = ("human", "llm", "rule", "changepoint", "truth")
@@ -55,13 +62,18 @@ CREATE TABLE IF NOT EXISTS revisions (
     parent_id INTEGER REFERENCES revisions(id),
     info TEXT NOT NULL DEFAULT '{}'
 );
+CREATE TABLE IF NOT EXISTS journal_applied (
+    seq INTEGER PRIMARY KEY,
+    start INTEGER NOT NULL,
+    end INTEGER NOT NULL
+);
 CREATE INDEX IF NOT EXISTS revisions_by_episode ON revisions(episode_id, source, id);
 CREATE INDEX IF NOT EXISTS reviews_by_episode ON reviews(episode_id, id);
 """
 APPEND_ONLY = "".join(
     f"CREATE TRIGGER IF NOT EXISTS {t}_no_{op.lower()} BEFORE {op} ON {t} "
     f"BEGIN SELECT RAISE(ABORT, '{t} are append-only'); END;\n"
-    for t in ("episodes", "reviews", "revisions") for op in ("UPDATE", "DELETE"))
+    for t in ("episodes", "reviews", "revisions", "journal_applied") for op in ("UPDATE", "DELETE"))
 
 
 def now_iso() -> str:
@@ -98,114 +110,266 @@ class EpisodeRow:
     note: str = ""
 
 
+EPISODE_COLUMNS = ("id", "task", "parameters", "duration_s", "n_steps", "num_stages", "path", "checksum",
+                   "recorded_at", "operator", "robot", "recording_status", "registered_at")
+
+
 class Catalog:
-    def __init__(self, path: str | Path, human_log: str | Path | None = None):
+    """The catalog of one dataset. `journal` is the dataset's journal; without one (a scratch build) writes go only
+    to SQLite. Thread-safe: one connection, writes serialised by a lock."""
+
+    def __init__(self, path: str | Path, journal: Journal | None = None):
         self.path = Path(path)
-        self.human_log = Path(human_log) if human_log else None
+        self.journal = journal
+        self._lock = threading.RLock()
+        self._pending: list[dict] | None = None   # the entries of the batch being written
+        self.read_only = not _writable(self.path)
+        self._ino = _inode(self.path)
         try:
-            self.db = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
-            self.db.execute("PRAGMA journal_mode=WAL")
-            self.db.execute("PRAGMA synchronous=FULL")
+            if self.read_only:
+                self.db = _open_read_only(self.path)
+            else:
+                self.db = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
+                self.db.execute("PRAGMA journal_mode=WAL")
+                self.db.execute("PRAGMA synchronous=FULL")
+                self.db.executescript(SCHEMA + APPEND_ONLY)
             self.db.execute("PRAGMA foreign_keys=ON")
-            self.db.executescript(SCHEMA + APPEND_ONLY)
+            self.db.execute("SELECT COUNT(*) FROM episodes").fetchone()
         except sqlite3.DatabaseError as e:
             raise CatalogError(f"{self.path}: not a usable catalog ({e}); "
-                               "'msbot catalog rebuild' recreates it from the episodes") from None
+                               "'msbot catalog rebuild' recreates it from the journal and the episodes") from None
+        if self.journal is not None and not self.read_only:
+            with self._writing():
+                pass   # applies what a dead writer left in the journal, or starts the journal of an old dataset
 
     def close(self):
         self.db.close()
 
+    # -- the write path
+    @contextmanager
+    def batch(self):
+        """Group writes into one commit: one journal append and one fsync for all of them (labelling runs)."""
+        with self._writing():
+            yield self
+
+    @contextmanager
+    def _writing(self):
+        """Hold the journal's lock and SQLite's write lock and catch up with the journal; the writes inside insert
+        their rows at once (later writes of the batch see them) and queue their journal entries; on leaving, the
+        entries are appended and fsynced (the commit point), then SQLite commits. Re-entrant: nested writes join
+        the outer batch. A failure before the commit takes back both."""
+        if self.read_only:
+            raise CatalogError(f"{self.path.parent}: the dataset is read-only here; nothing was saved")
+        with self._lock:
+            if self._pending is not None:
+                yield
+                return
+            try:
+                with self._locked_batch():
+                    yield
+            except OSError as e:   # the journal or the catalog cannot be written (permissions, a full disk)
+                where = e.filename or (self.journal.path if self.journal is not None else self.path)
+                raise CatalogError(f"{where}: cannot write ({e.strerror or e}); nothing was saved") from None
+            except sqlite3.OperationalError as e:
+                raise CatalogError(f"{self.path}: cannot write ({e}); nothing was saved") from None
+
+    @contextmanager
+    def _locked_batch(self):
+        with self.journal.locked() if self.journal is not None else _nothing():
+            self._reopen_if_replaced()
+            self.db.execute("BEGIN IMMEDIATE")
+            self._pending, size, appended = [], None, False
+            try:
+                if self.journal is not None:
+                    self._catch_up()
+                    size = self.journal.size()
+                yield
+                entries = self._pending
+                if entries and self.journal is not None:
+                    spans = self.journal.append(entries)
+                    appended = True
+                    for e, (start, end) in zip(entries, spans):
+                        self._mark(e, start, end)
+                self.db.execute("COMMIT")
+            except BaseException:
+                self.db.execute("ROLLBACK")
+                if appended:   # our lines are in the journal but not committed: take them back
+                    self.journal.truncate(size)
+                raise
+            finally:
+                self._pending = None
+
+    def _write(self, entry: dict) -> dict:
+        """One write of the current batch: its rows now, its journal line when the batch commits."""
+        seq = self.db.execute("SELECT COALESCE(MAX(seq), 0) FROM journal_applied").fetchone()[0]
+        entry["seq"] = seq + 1 + len(self._pending)
+        self._apply(entry)
+        self._pending.append(entry)
+        return entry
+
+    def _next_id(self, table: str) -> int:
+        return self.db.execute(f"SELECT COALESCE(MAX(id), 0) + 1 FROM {table}").fetchone()[0]
+
+    def _catch_up(self):
+        """Apply the journal's lines that the catalog does not hold yet (a writer died after its append); cut off a
+        torn last line (a writer died during its append: never acknowledged); start the journal of a catalog
+        made before journals existed."""
+        last = self.db.execute("SELECT seq, start, end FROM journal_applied ORDER BY seq DESC LIMIT 1").fetchone()
+        if last is None and self.journal.size() == 0:
+            if self.db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]:
+                self._start_journal_from_tables()
+            return
+        offset = 0
+        if last is not None:
+            seq, start, end = last
+            lines, _ = self.journal.read(start)
+            if not lines or lines[0].entry.get("seq") != seq or lines[0].end != end:
+                raise CatalogError(f"{self.journal.path} does not match {self.path} (the catalog holds line {seq}, "
+                                   "which the journal lacks); 'msbot catalog rebuild' makes the catalog from the "
+                                   "journal")
+            offset = end
+        elif self.db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]:
+            raise CatalogError(f"{self.path} holds episodes that {self.journal.path} does not name; "
+                               "'msbot catalog rebuild' makes the catalog from the journal and the episode files")
+        lines, torn = self.journal.read(offset)
+        for line in lines:
+            self._apply(line.entry)
+            self._mark(line.entry, line.start, line.end)
+        if torn is not None:
+            self.journal.truncate(torn)
+
+    def _start_journal_from_tables(self):
+        """A dataset from before journals: its rows become the journal's first lines, in their order."""
+        entries = [{"op": "register", "episode": dict(zip(EPISODE_COLUMNS, r))} for r in self.db.execute(
+            f"SELECT {', '.join(EPISODE_COLUMNS)} FROM episodes ORDER BY registered_at, id")]
+        for e in entries:
+            e["episode"]["parameters"] = json.loads(e["episode"]["parameters"])
+        later = [(r.created_at, 0, r.id, _revision_entry(r)) for r in self.revisions()]
+        later += [(r[5], 1, r[0], {"op": "review", "id": r[0], "episode": r[1], "status": r[2], "note": r[3],
+                                   "author": r[4], "created_at": r[5]})
+                  for r in self.db.execute("SELECT id, episode_id, status, note, author, created_at FROM reviews")]
+        entries += [e for *_, e in sorted(later, key=lambda x: x[:3])]
+        for k, e in enumerate(entries, 1):
+            e["seq"] = k
+        for e, (start, end) in zip(entries, self.journal.append(entries)):
+            self._mark(e, start, end)
+
+    def _apply(self, e: dict):
+        """Insert one journal entry's rows (in the open transaction)."""
+        op = e["op"]
+        if op == "register":
+            r = e["episode"]
+            self.db.execute(
+                f"INSERT INTO episodes({', '.join(EPISODE_COLUMNS)}) VALUES ({', '.join('?' * len(EPISODE_COLUMNS))})",
+                tuple(json.dumps(r["parameters"], sort_keys=True) if c == "parameters" else r.get(c)
+                      for c in EPISODE_COLUMNS))
+        elif op == "revision":
+            self.db.execute(
+                "INSERT INTO revisions(id, episode_id, source, labels, author, created_at, parent_id, info)"
+                " VALUES (?,?,?,?,?,?,?,?)",
+                (e["id"], e["episode"], e["source"], json.dumps(e["labels"]), e["author"], e["created_at"],
+                 e.get("parent"), json.dumps(e.get("info") or {}, sort_keys=True)))
+        elif op == "review":
+            self.db.execute("INSERT INTO reviews(id, episode_id, status, note, author, created_at) VALUES (?,?,?,?,?,?)",
+                            (e["id"], e["episode"], e["status"], e.get("note", ""), e["author"], e["created_at"]))
+        else:
+            raise JournalError(f"journal line {e.get('seq')}: unknown operation {op!r}")
+
+    def _mark(self, e: dict, start: int, end: int):
+        """Record that the tables hold journal line e (at bytes start..end)."""
+        self.db.execute("INSERT INTO journal_applied(seq, start, end) VALUES (?,?,?)", (e["seq"], start, end))
+
+    def _reopen_if_replaced(self):
+        """A rebuild in another process swapped catalog.sqlite: reconnect to the new file."""
+        ino = _inode(self.path)
+        if ino != self._ino:
+            self.db.close()
+            self.db = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
+            self.db.executescript("PRAGMA journal_mode=WAL; PRAGMA synchronous=FULL; PRAGMA foreign_keys=ON;"
+                                  + SCHEMA + APPEND_ONLY)
+        self._ino = ino
+
     # -- episodes
     def register(self, row: dict) -> bool:
         """Add an episode; registering the same file again is a no-op, a different file under the same id an error."""
-        have = self.db.execute("SELECT checksum FROM episodes WHERE id=?", (row["id"],)).fetchone()
-        if have:
-            if have[0] != row["checksum"]:
-                raise CatalogError(f"episode {row['id']} is already registered with different content")
-            return False
-        self.db.execute(
-            "INSERT INTO episodes(id, task, parameters, duration_s, n_steps, num_stages, path, checksum, recorded_at,"
-            " operator, robot, recording_status, registered_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
-            (row["id"], row["task"], json.dumps(row["parameters"], sort_keys=True), row["duration_s"],
-             row["n_steps"], row["num_stages"], row["path"], row["checksum"], row.get("recorded_at"),
-             row.get("operator"), row.get("robot"), row.get("recording_status"), now_iso()))
+        with self._writing():
+            have = self.db.execute("SELECT checksum FROM episodes WHERE id=?", (row["id"],)).fetchone()
+            if have:
+                if have[0] != row["checksum"]:
+                    raise CatalogError(f"episode {row['id']} is already registered with different content")
+                return False
+            self._write({"op": "register", "episode": {**{c: row.get(c) for c in EPISODE_COLUMNS},
+                                                        "registered_at": now_iso()}})
         return True
 
     def episodes(self, task: str | None = None, status: str | None = None) -> list[EpisodeRow]:
-        rows = self.db.execute(
-            "SELECT e.id, e.task, e.parameters, e.duration_s, e.n_steps, e.num_stages, e.path, e.checksum,"
-            " e.recorded_at, e.operator, e.robot, e.recording_status,"
-            " COALESCE(r.status, 'unreviewed'), COALESCE(r.note, '') FROM episodes e"
-            " LEFT JOIN reviews r ON r.id = (SELECT MAX(id) FROM reviews WHERE episode_id = e.id)"
-            " ORDER BY e.recorded_at, e.id").fetchall()
+        return self._episodes(task=task, status=status)
+
+    def _episodes(self, task=None, status=None, episode_id=None) -> list[EpisodeRow]:
+        where, args = [], []
+        for col, v in (("e.task", task), ("e.id", episode_id)):
+            if v is not None:
+                where.append(f"{col}=?")
+                args.append(v)
+        with self._lock:
+            rows = self.db.execute(
+                "SELECT e.id, e.task, e.parameters, e.duration_s, e.n_steps, e.num_stages, e.path, e.checksum,"
+                " e.recorded_at, e.operator, e.robot, e.recording_status,"
+                " COALESCE(r.status, 'unreviewed'), COALESCE(r.note, '') FROM episodes e"
+                " LEFT JOIN reviews r ON r.id = (SELECT MAX(id) FROM reviews WHERE episode_id = e.id)"
+                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY e.recorded_at, e.id", args).fetchall()
         out = [EpisodeRow(r[0], r[1], json.loads(r[2]), *r[3:12], status=r[12], note=r[13]) for r in rows]
-        return [e for e in out if (task is None or e.task == task) and (status is None or e.status == status)]
+        return [e for e in out if status is None or e.status == status]
 
     def episode(self, episode_id: str) -> EpisodeRow:
-        for e in self.episodes():
-            if e.id == episode_id:
-                return e
-        raise CatalogError(f"{self.path}: no episode {episode_id!r}")
+        rows = self._episodes(episode_id=episode_id)
+        if not rows:
+            raise CatalogError(f"{self.path}: no episode {episode_id!r}")
+        return rows[0]
 
     # -- reviews
     def review(self, episode_id: str, status: str, author: str, note: str = ""):
         if status not in STATUSES:
             raise CatalogError(f"review status must be one of {', '.join(STATUSES)}, not {status!r}")
-        self.episode(episode_id)
-        self.db.execute("INSERT INTO reviews(episode_id, status, note, author, created_at) VALUES (?,?,?,?,?)",
-                        (episode_id, status, note, author, now_iso()))
+        with self._writing():
+            self.episode(episode_id)
+            self._write({"op": "review", "id": self._next_id("reviews"), "episode": episode_id, "status": status,
+                         "note": note, "author": author, "created_at": now_iso()})
 
     def reviews(self, episode_id: str) -> list[dict]:
-        rows = self.db.execute("SELECT status, note, author, created_at FROM reviews WHERE episode_id=? ORDER BY id",
-                               (episode_id,)).fetchall()
+        with self._lock:
+            rows = self.db.execute("SELECT status, note, author, created_at FROM reviews WHERE episode_id=?"
+                                   " ORDER BY id", (episode_id,)).fetchall()
         return [dict(zip(("status", "note", "author", "created_at"), r)) for r in rows]
 
     # -- label revisions
     def add_revision(self, episode_id: str, labels, source: str, author: str, parent_id: int | None = None,
                      info: dict | None = None, expect_newest: bool | int | None = False,
                      created_at: str | None = None) -> Revision:
-        """Append a revision. `expect_newest` is the episode's newest revision id the edit was based on (True: the
-        parent); if another revision was saved since, refuse with StaleRevision, so that two annotators cannot
-        silently overwrite each other. The parent is the revision edited, which need not be the newest (a human
-        may correct the rule labels while a newer change-point revision exists)."""
+        """Append a revision. `expect_newest` is the newest revision id the edit was based on (True: the parent):
+        if a human revision was saved after it, refuse with StaleRevision, so that two annotators cannot silently
+        overwrite each other. Machine labels saved meanwhile (a labelling run) do not make a human's edit stale.
+        The parent is the revision edited, which need not be the newest."""
         if source not in SOURCES:
             raise CatalogError(f"label source must be one of {', '.join(SOURCES)}, not {source!r}")
-        ep = self.episode(episode_id)
         labels = [int(x) for x in labels]
-        if len(labels) != ep.n_steps:
-            raise CatalogError(f"episode {episode_id}: {len(labels)} labels for {ep.n_steps} steps")
-        if labels and (min(labels) < 0 or max(labels) >= ep.num_stages):
-            raise CatalogError(f"episode {episode_id}: stage labels must lie in 0..{ep.num_stages - 1}")
-        created_at = created_at or now_iso()
-        self.db.execute("BEGIN IMMEDIATE")
-        try:
+        with self._writing():
+            ep = self.episode(episode_id)
+            if len(labels) != ep.n_steps:
+                raise CatalogError(f"episode {episode_id}: {len(labels)} labels for {ep.n_steps} steps")
+            if labels and (min(labels) < 0 or max(labels) >= ep.num_stages):
+                raise CatalogError(f"episode {episode_id}: stage labels must lie in 0..{ep.num_stages - 1}")
             if expect_newest is not False:
                 seen = parent_id if expect_newest is True else expect_newest
-                newest = self.db.execute("SELECT MAX(id) FROM revisions WHERE episode_id=?", (episode_id,)).fetchone()[0]
-                if newest != seen:
-                    raise StaleRevision(f"episode {episode_id}: revision {newest} was saved after these edits "
+                newer = self.db.execute("SELECT MAX(id) FROM revisions WHERE episode_id=? AND source='human'"
+                                        " AND id > ?", (episode_id, seen or 0)).fetchone()[0]
+                if newer is not None:
+                    raise StaleRevision(f"episode {episode_id}: revision {newer} was saved after these edits "
                                         f"started (from revision {seen}); reload and apply them again")
-            cur = self.db.execute(
-                "INSERT INTO revisions(episode_id, source, labels, author, created_at, parent_id, info)"
-                " VALUES (?,?,?,?,?,?,?)",
-                (episode_id, source, json.dumps(labels), author, created_at, parent_id,
-                 json.dumps(info or {}, sort_keys=True)))
-            self.db.execute("COMMIT")
-        except BaseException:
-            self.db.execute("ROLLBACK")
-            raise
-        rev = Revision(cur.lastrowid, episode_id, source, labels, author, created_at, parent_id, info or {})
-        if source == "human" and self.human_log is not None:
-            self._log_human(rev)
-        return rev
-
-    def _log_human(self, rev: Revision):
-        self.human_log.parent.mkdir(parents=True, exist_ok=True)
-        line = json.dumps(_revision_json(rev), sort_keys=True) + "\n"
-        with open(self.human_log, "a") as f:
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
+            e = self._write({"op": "revision", "id": self._next_id("revisions"), "episode": episode_id, "source": source,
+                             "labels": labels, "author": author, "created_at": created_at or now_iso(),
+                             "parent": parent_id, "info": info or {}})
+        return Revision(e["id"], episode_id, source, labels, author, e["created_at"], parent_id, info or {})
 
     def revisions(self, episode_id: str | None = None, source: str | None = None) -> list[Revision]:
         q, args = "SELECT id, episode_id, source, labels, author, created_at, parent_id, info FROM revisions", []
@@ -218,12 +382,16 @@ class Catalog:
             args.append(source)
         if where:
             q += " WHERE " + " AND ".join(where)
-        return [Revision(r[0], r[1], r[2], json.loads(r[3]), r[4], r[5], r[6], json.loads(r[7]))
-                for r in self.db.execute(q + " ORDER BY id", args)]
+        with self._lock:
+            rows = self.db.execute(q + " ORDER BY id", args).fetchall()
+        return [Revision(r[0], r[1], r[2], json.loads(r[3]), r[4], r[5], r[6], json.loads(r[7])) for r in rows]
 
     def newest(self, episode_id: str, source: str) -> Revision | None:
-        revs = self.revisions(episode_id, source)
-        return revs[-1] if revs else None
+        with self._lock:
+            r = self.db.execute("SELECT id, episode_id, source, labels, author, created_at, parent_id, info"
+                                " FROM revisions WHERE episode_id=? AND source=? ORDER BY id DESC LIMIT 1",
+                                (episode_id, source)).fetchone()
+        return Revision(r[0], r[1], r[2], json.loads(r[3]), r[4], r[5], r[6], json.loads(r[7])) if r else None
 
     def current(self, episode_id: str, prefer=DEFAULT_PREFERENCE) -> Revision | None:
         """The newest revision of the most preferred source present."""
@@ -234,36 +402,73 @@ class Catalog:
         return None
 
     def sources(self, episode_id: str) -> list[str]:
-        return [r[0] for r in self.db.execute(
-            "SELECT DISTINCT source FROM revisions WHERE episode_id=? ORDER BY source", (episode_id,))]
+        with self._lock:
+            return [r[0] for r in self.db.execute(
+                "SELECT DISTINCT source FROM revisions WHERE episode_id=? ORDER BY source", (episode_id,))]
 
     # -- human work as JSON
     def export_human(self) -> list[dict]:
         return [_revision_json(r) for r in self.revisions(source="human")]
 
     def import_human(self, items: list[dict]) -> int:
-        """Re-add human revisions (from export_human or labels/human.jsonl); ones already present are skipped."""
+        """Re-add human revisions (from export_human, or an old dataset's labels/human.jsonl); ones already present
+        are skipped. Journaled like every write, in one commit."""
         have = {(r.episode_id, r.created_at, tuple(r.labels), r.author) for r in self.revisions(source="human")}
         known = {e.id for e in self.episodes()}
         added = 0
-        for i, item in enumerate(items):
-            try:
-                key = (item["episode"], item["created_at"], tuple(item["labels"]), item["author"])
-            except (KeyError, TypeError):
-                raise CatalogError(f"human revision #{i}: needs episode, labels, author, created_at") from None
-            if key in have or item["episode"] not in known:
-                continue
-            log, self.human_log = self.human_log, None   # the log already holds what we import
-            try:
+        with self._writing():
+            for i, item in enumerate(items):
+                try:
+                    key = (item["episode"], item["created_at"], tuple(item["labels"]), item["author"])
+                except (KeyError, TypeError):
+                    raise CatalogError(f"human revision #{i}: needs episode, labels, author, created_at") from None
+                if key in have or item["episode"] not in known:
+                    continue
                 self.add_revision(item["episode"], item["labels"], "human", item["author"],
                                   info={**item.get("info", {}), "imported": True}, created_at=item["created_at"])
-            finally:
-                self.human_log = log
-            have.add(key)
-            added += 1
+                have.add(key)
+                added += 1
         return added
 
 
 def _revision_json(r: Revision) -> dict:
     return {"episode": r.episode_id, "labels": r.labels, "author": r.author, "created_at": r.created_at,
             "revision": r.id, "parent": r.parent_id, "info": r.info}
+
+
+def _revision_entry(r: Revision) -> dict:
+    return {"op": "revision", "id": r.id, "episode": r.episode_id, "source": r.source, "labels": r.labels,
+            "author": r.author, "created_at": r.created_at, "parent": r.parent_id, "info": r.info}
+
+
+def _inode(path: Path) -> int | None:
+    try:
+        return os.stat(path).st_ino
+    except FileNotFoundError:
+        return None
+
+
+@contextmanager
+def _nothing():
+    yield
+
+
+def _writable(path: Path) -> bool:
+    """Whether this process may write the catalog (and beside it: SQLite's WAL and shared-memory files)."""
+    if path.exists():
+        return os.access(path, os.W_OK) and os.access(path.parent, os.W_OK)
+    return os.access(path.parent, os.W_OK)
+
+
+def _open_read_only(path: Path) -> sqlite3.Connection:
+    """A catalog this process may not write: read it as it is. In a read-only directory SQLite cannot make the
+    WAL's shared-memory file, so the file is opened as immutable (nobody can be writing it from here)."""
+    if not path.exists():
+        raise sqlite3.DatabaseError("no catalog, and the dataset is read-only")
+    uri = path.resolve().as_uri()
+    try:
+        db = sqlite3.connect(f"{uri}?mode=ro", uri=True, timeout=30, isolation_level=None, check_same_thread=False)
+        db.execute("SELECT COUNT(*) FROM episodes").fetchone()
+        return db
+    except sqlite3.OperationalError:
+        return sqlite3.connect(f"{uri}?mode=ro&immutable=1", uri=True, isolation_level=None, check_same_thread=False)

@@ -1,4 +1,5 @@
-"""A dataset is a directory: episodes/*.mcap, catalog.sqlite and labels/human.jsonl.
+"""A dataset is a directory: episodes/*.mcap, journal.jsonl (every catalog write, the durable record) and
+catalog.sqlite (its index).
 
 Every other package reads and writes data through this module: it opens episodes, registers them, hands out the
 catalog and selects curated subsets (accepted only, label-source preference, train/validation split).
@@ -7,8 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import random
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,9 +17,11 @@ from pathlib import Path
 from ..errors import CatalogError, UserError
 from .catalog import DEFAULT_PREFERENCE, Catalog, EpisodeRow, Revision
 from .episode import PARTIAL, Episode
+from .journal import JOURNAL, Journal
 
 CATALOG = "catalog.sqlite"
-HUMAN_LOG = "labels/human.jsonl"
+LEGACY_HUMAN_LOG = "labels/human.jsonl"   # before the journal: human revisions only
+BACKUPS = "catalog-backups"
 
 
 def checksum(path: Path) -> str:
@@ -27,23 +30,27 @@ def checksum(path: Path) -> str:
 
 
 class Dataset:
-    def __init__(self, root: str | Path, create: bool = False):
+    def __init__(self, root: str | Path, create: bool = False, open_catalog: bool = True):
         self.root = Path(root)
         if not self.root.is_dir():
             if not create:
                 raise UserError(f"{self.root}: no such dataset directory")
             self.root.mkdir(parents=True)
-        elif not create and not (self.root / CATALOG).exists() and not (self.root / "episodes").is_dir():
-            raise UserError(f"{self.root}: not a dataset (no {CATALOG} and no episodes/)")
-        self.episodes_dir.mkdir(exist_ok=True)
-        self.catalog = Catalog(self.root / CATALOG, self.root / HUMAN_LOG)
+        elif not create and not any((self.root / n).exists() for n in (CATALOG, JOURNAL, "episodes")):
+            raise UserError(f"{self.root}: not a dataset (no {CATALOG}, no {JOURNAL} and no episodes/)")
+        if not self.episodes_dir.is_dir() and os.access(self.root, os.W_OK):
+            self.episodes_dir.mkdir()
+        self.journal = Journal(self.root / JOURNAL)
+        # A missing catalog is made anew from the journal as it opens (the journal is the record).
+        self.catalog = Catalog(self.root / CATALOG, self.journal) if open_catalog else None
 
     @property
     def episodes_dir(self) -> Path:
         return self.root / "episodes"
 
     def close(self):
-        self.catalog.close()
+        if self.catalog is not None:
+            self.catalog.close()
 
     def __enter__(self):
         return self
@@ -90,31 +97,74 @@ class Dataset:
         return self.catalog.episode(row["id"])
 
     def rebuild(self, progress=None) -> dict:
-        """Recreate the catalog from the episode files and labels/human.jsonl; the old catalog is kept as a backup."""
-        self.catalog.close()
-        old = self.root / CATALOG
-        backup = None
-        if old.exists():
-            backup = old.with_name(f"{CATALOG}.bak-{time.strftime('%Y%m%d-%H%M%S')}")
-            shutil.move(old, backup)
+        """Make the catalog anew from the journal, then register the episode files the journal does not name.
+
+        The journal is checked whole first: a damaged line stops the rebuild, naming it, before anything changes
+        (a torn last line, an append that never finished, is left out and reported). The new catalog is built
+        beside the live one and swapped in with one rename; the old one is kept under catalog-backups/ with a name
+        no other rebuild uses. Killed at any point, the live catalog is the old one or the new one, never a part."""
+        with self.journal.locked():
+            lines, torn = self.journal.read_all()
+            if self.catalog is not None:
+                self.catalog.close()
+                self.catalog = None
+            live = self.root / CATALOG
+            for old in self.root.glob(f".{CATALOG}.rebuild-*"):
+                old.unlink()   # a rebuild that was killed
+            tmp = self.root / f".{CATALOG}.rebuild-{os.getpid()}"
+            new = Catalog(tmp, self.journal)   # the lock is held: it catches up from nothing, replaying every line
+            report = {"journal_lines": len(lines), "torn_tail": torn is not None, "skipped": []}
+            self.catalog = new
+            known = {r.path for r in new.episodes()}
+            files = [f for f in sorted(self.episodes_dir.glob("*.mcap"))
+                     if str(f.resolve().relative_to(self.root.resolve())) not in known]
+            with new.batch():
+                for f in (progress(files) if progress and files else files):
+                    try:
+                        self.register(f)
+                    except UserError as e:
+                        report["skipped"].append(str(e))
+                legacy = self.root / LEGACY_HUMAN_LOG
+                report["legacy_human_revisions"] = new.import_human(read_jsonl(legacy)) \
+                    if not lines and legacy.exists() else 0
+            new.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            new.close()
+            report["backup"] = self._set_aside(live)
+            os.replace(tmp, live)
             for ext in ("-wal", "-shm"):
-                side = old.with_name(CATALOG + ext)
-                if side.exists():
-                    shutil.move(side, backup.with_name(backup.name + ext))
-        self.catalog = Catalog(old, self.root / HUMAN_LOG)
-        files = sorted(self.episodes_dir.glob("*.mcap"))
-        skipped = []
-        for f in (progress(files) if progress else files):
+                Path(f"{tmp}{ext}").unlink(missing_ok=True)
+            self.catalog = Catalog(live, self.journal)
+        cat = self.catalog
+        revs = cat.revisions()
+        report.update(
+            episodes=len(cat.episodes()), reviews=cat.db.execute("SELECT COUNT(*) FROM reviews").fetchone()[0],
+            revisions={s: sum(r.source == s for r in revs) for s in sorted({r.source for r in revs})},
+            parents=sum(r.parent_id is not None for r in revs),
+            missing=[r.id for r in cat.episodes() if not self.path_of(r).exists()])
+        report["human_revisions"] = report["revisions"].get("human", 0)
+        return report
+
+    def _set_aside(self, live: Path) -> str | None:
+        """Keep the live catalog (and its WAL) under catalog-backups/ by hard links, under a fresh name; then take
+        its WAL files away, so that they cannot be applied to the catalog that replaces it."""
+        if not live.exists():
+            return None
+        (self.root / BACKUPS).mkdir(exist_ok=True)
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        for k in range(1000):
+            backup = self.root / BACKUPS / f"catalog-{stamp}-{os.getpid()}-{k}.sqlite"
             try:
-                self.register(f)
-            except UserError as e:
-                skipped.append(str(e))
-        human = 0
-        log = self.root / HUMAN_LOG
-        if log.exists():
-            human = self.catalog.import_human(read_jsonl(log))
-        return {"episodes": len(self.catalog.episodes()), "skipped": skipped, "human_revisions": human,
-                "backup": str(backup) if backup else None}
+                os.link(live, backup)   # fails if the name exists: no backup is ever overwritten
+                break
+            except FileExistsError:
+                continue
+        for ext in ("-wal", "-shm"):
+            side = Path(f"{live}{ext}")
+            if side.exists():
+                if ext == "-wal":
+                    os.link(side, Path(f"{backup}{ext}"))
+                side.unlink()
+        return str(backup)
 
     # -- curation, shared by every export and by trainset building
     def select(self, only_accepted: bool = False, prefer=DEFAULT_PREFERENCE, task: str | None = None,
@@ -175,13 +225,15 @@ def parse_labels(text: str) -> tuple[str, ...]:
 
 
 def read_jsonl(path: Path) -> list[dict]:
+    """An old dataset's labels/human.jsonl: a torn last line (a crash mid-append) is left out; any other bad line
+    is an error naming it."""
+    lines = path.read_text().splitlines()
     out = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(lines, 1):
         if line.strip():
             try:
                 out.append(json.loads(line))
             except json.JSONDecodeError:
-                # a torn last line from a crash mid-append; everything before it is intact
-                if n != len(path.read_text().splitlines()):
+                if n != len(lines):
                     raise UserError(f"{path}:{n}: not valid JSON") from None
     return out

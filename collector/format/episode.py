@@ -23,6 +23,7 @@ import os
 import struct
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -32,6 +33,7 @@ import mcap.writer
 import numpy as np
 import zstandard
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from google.protobuf.message import DecodeError
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.RawAudio_pb2 import RawAudio
@@ -65,6 +67,11 @@ def _decompress(data: bytes, size: int) -> bytes:
     if d is None:
         d = _LOCAL.zstd = zstandard.ZstdDecompressor()
     return d.decompress(data, max_output_size=size)
+
+
+class DamagedChunk(EpisodeError):
+    """A chunk whose records do not match its CRC."""
+
 
 FORMAT_VERSION = "1"
 MAGIC = b"\x89MCAP0\r\n"
@@ -272,11 +279,14 @@ class Sample:
     @cached_property
     def message(self):
         data = bytes(self.data)    # a window read hands out views into the chunk; copy only what is parsed
-        if self.kind == "json":
-            return json.loads(data)
-        msg = PROTO[self.kind]()
-        msg.ParseFromString(data)
-        return msg
+        try:
+            if self.kind == "json":
+                return json.loads(data)
+            msg = PROTO[self.kind]()
+            msg.ParseFromString(data)
+            return msg
+        except (ValueError, DecodeError) as e:   # json's and protobuf's: bytes that are not a message
+            raise EpisodeError(f"/{self.stream}: undecodable message at {self.t_ns} ({type(e).__name__})") from None
 
     @cached_property
     def value(self):
@@ -513,6 +523,7 @@ class Episode:
         raw = os.pread(self._file.fileno(), ci.chunk_length, ci.chunk_start_offset)
         pos = 1 + 8 + 8 + 8          # opcode, record length, message start and end times
         size = int.from_bytes(raw[pos:pos + 8], "little")
+        crc = int.from_bytes(raw[pos + 8:pos + 12], "little")
         pos += 8 + 4                 # uncompressed size, crc
         n = int.from_bytes(raw[pos:pos + 4], "little")
         compression = raw[pos + 4:pos + 4 + n].decode()
@@ -520,13 +531,20 @@ class Episode:
         length = int.from_bytes(raw[pos:pos + 8], "little")
         data = raw[pos + 8:pos + 8 + length]
         if compression == "zstd":
-            return _decompress(data, size)
-        if compression == "lz4":
+            out = _decompress(data, size)
+        elif compression == "lz4":
             import lz4.frame
-            return lz4.frame.decompress(data)
-        if compression == "":
-            return data
-        raise ValueError(f"unsupported chunk compression {compression!r}")
+            out = lz4.frame.decompress(data)
+        elif compression == "":
+            out = data
+        else:
+            raise ValueError(f"unsupported chunk compression {compression!r}")
+        # The chunk's CRC-32 of its records (0: the writer computed none). Bytes damaged on disk can still
+        # decompress; this catches them before protobuf decoding sees them.
+        if crc and zlib.crc32(out) != crc:
+            raise DamagedChunk(f"{self.path}: damaged chunk at byte {ci.chunk_start_offset} (CRC mismatch); "
+                               f"'msbot recover {self.path}' keeps every other chunk")
+        return out
 
     def window(self, t_ns: int, seconds: float, streams=None) -> dict[str, list[Sample]]:
         """Every stream's samples in the `seconds` before t_ns."""
@@ -605,13 +623,15 @@ class Recovered:
     chunks: int
     channels: int
     damaged_tail: bool
+    damaged_chunks: int = 0   # chunks inside the file that failed their CRC or did not decompress, skipped
 
 
 def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
     """Copy every complete record of an MCAP file whose writer died into a new, indexed file.
 
     The source is only read. Works for any MCAP writer's files: schemas, channels, messages (chunked or not),
-    metadata and attachments are copied; reading stops at the first incomplete record.
+    metadata and attachments are copied; a chunk damaged inside (CRC mismatch, undecompressable) is skipped and
+    the rest kept; reading stops at the first incomplete record.
     """
     from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader, breakup_chunk
@@ -642,6 +662,7 @@ def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
     messages = chunks = 0
     damaged = False
     has_episode = False
+    bad: list[int] = []   # start times of the chunks skipped as damaged
 
     def emit(m: Message):
         nonlocal messages
@@ -664,8 +685,13 @@ def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
         elif isinstance(record, Message):
             emit(record)
         elif isinstance(record, Chunk):
+            try:
+                records = list(breakup_chunk(record, validate_crc=True))
+            except (McapError, struct.error, ValueError, EOFError, zstandard.ZstdError):
+                bad.append(record.message_start_time)   # damaged inside, framing intact: skip it, read on
+                return
             chunks += 1
-            for inner in breakup_chunk(record, validate_crc=True):
+            for inner in records:
                 take(inner)
         elif isinstance(record, Metadata):
             has_episode |= record.name == "msbot.episode"
@@ -674,6 +700,12 @@ def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
         elif isinstance(record, Attachment):
             out.add_attachment(record.log_time, record.create_time, record.name, record.media_type, record.data)
 
+    try:   # a finished file names its schemas and channels in its summary: a damaged first chunk loses none
+        summary = make_reader(io.BytesIO(data)).get_summary()
+        for record in [*summary.schemas.values(), *summary.channels.values()] if summary else []:
+            take(record)
+    except (McapError, struct.error, ValueError, EOFError, KeyError):
+        pass   # no summary (the writer died): they come with the chunks
     try:
         for record in StreamReader(io.BytesIO(data), skip_magic=False, emit_chunks=True).records:
             take(record)
@@ -684,7 +716,8 @@ def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
         tmp.unlink(missing_ok=True)
         raise EpisodeError(f"{src}: no complete message to recover")
     if has_episode:
-        out.add_metadata("msbot.recording", {"status": "recovered", "recovered_messages": str(messages)})
+        out.add_metadata("msbot.recording", {"status": "recovered", "recovered_messages": str(messages),
+                                             "damaged_chunks_skipped": str(len(bad))})
     out.finish()
     os.replace(tmp, dst)
-    return Recovered(src, dst, messages, chunks, len(channel_map), damaged)
+    return Recovered(src, dst, messages, chunks, len(channel_map), damaged, len(bad))

@@ -59,7 +59,7 @@ def test_unknown_rule_set_is_a_user_error(pouring):
 
 def test_dataset_rules_match_truth_and_rerun_adds_nothing(dataset):
     s = label_dataset(dataset, "paper")
-    assert s == {"episodes": 3, "stored": 3, "unchanged": 0, "missing": []}
+    assert s == {"episodes": 3, "stored": 3, "unchanged": 0, "missing": [], "unreadable": []}
     r = evaluate(dataset, "rule", "truth")
     assert r["accuracy"] == 1.0 and r["worst_boundary_error"] == 0 and r["episodes"] == 3
     rev = dataset.catalog.newest("pour-0", "rule")
