@@ -20,10 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from collector import Dataset, load_task  # noqa: E402
-from collector.format.episode import (
-    EpisodeWriter,  # noqa: E402
-    episode_meta,  # noqa: E402
-)
+from collector.format.episode import EpisodeWriter, episode_meta  # noqa: E402
 from collector.record.synthetic import PAPER_SENSORS, write_synthetic  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"

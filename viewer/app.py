@@ -9,6 +9,7 @@ per image), and the charts' step marker follows, coalesced, once the picture is 
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -20,12 +21,14 @@ from collector import Dataset, StaleRevision, UserError
 from collector.format.analysis import read_analysis
 from collector.format.catalog import STATUSES
 
+from .guard import Guard, guarding
 from .labels import Draft
 from .media import EpisodeMedia, MediaConfig
 from .timelines import MODALITY_COLOURS, STAGE_COLOURS, action_chart, colour, legend_html, score_chart, stage_chart
 
 ROW_SOURCES = ("human", "llm", "rule", "changepoint", "truth")   # stage-label rows, top to bottom
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
+PAGE_ROWS = 40          # episodes a page of the episode table
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 NO_EPISODE = "(no episode)"
 DRAG_MERGE_S = 1.0      # slider updates closer than this are one drag: one undo step
@@ -38,6 +41,7 @@ class ViewerConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     annotator: str = field(default_factory=lambda: os.environ.get("USER", ""))
+    annotators: tuple[str, ...] = ()   # beyond loopback: one token each (default: just `annotator`)
     media: MediaConfig = field(default_factory=MediaConfig)
 
 
@@ -48,7 +52,13 @@ class Viewer:
         self.ds = Dataset(dataset)
         self.catalog_lock = threading.Lock()
         self.sessions: dict[int, Session] = {}
-        self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
+        loopback = config.host in LOOPBACK
+        names = [a for a in (config.annotators or (config.annotator,)) if a]
+        if not loopback and not names:
+            raise UserError("--host beyond loopback needs the annotators' names (--annotators a,b or --annotator)")
+        self.guard = Guard.for_annotators(loopback, names)
+        with guarding(self.guard):
+            self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 
@@ -58,8 +68,21 @@ class Viewer:
 
     @property
     def url(self) -> str:
+        """The address to open (beyond loopback, each annotator has their own: `urls`)."""
         host = self.config.host if self.config.host not in ("0.0.0.0", "::") else os.uname().nodename
         return f"http://{host}:{self.port}"
+
+    @property
+    def urls(self) -> dict[str, str]:
+        """Each annotator's URL with their token (beyond loopback); on loopback, {"": url}."""
+        if self.guard.loopback:
+            return {"": self.url}
+        return {who: f"{self.url}/?token={token}" for token, who in self.guard.tokens.items()}
+
+    def annotator_of(self, client) -> str | None:
+        """The annotator whose token the client's connection carried (None on loopback)."""
+        conn = self.server._websock_server._live_connections.get(client.client_id)
+        return self.guard.annotator_of(conn.request.headers) if conn is not None and conn.request else None
 
     def _connect(self, client):
         self.sessions[client.client_id] = Session(self, client)
@@ -120,6 +143,7 @@ class Session:
             tasks = sorted({e.task for e in self._episodes()})
             self.status_filter = g.add_dropdown("Status", ("all",) + STATUSES)
             self.task_filter = g.add_dropdown("Task", ("all", *tasks))
+            self.page = g.add_dropdown("Page", ("1",), hint=f"{PAGE_ROWS} episodes a page")
             self.episode_menu = g.add_dropdown("Episode", (NO_EPISODE,))
             self.table = g.add_markdown("")
         with g.add_folder("Playback"):
@@ -137,7 +161,9 @@ class Session:
             self.boundary_menu = g.add_dropdown("Boundary", ("-",))
             self.move_button = g.add_button("Move boundary to current step", hint="B")
             self.undo_button = g.add_button("Undo", hint="Z")
-            self.annotator = g.add_text("Annotator", self.viewer.config.annotator)
+            who = self.viewer.annotator_of(self.client)
+            # signed in by token: saves carry that name, which the page cannot change
+            self.annotator = g.add_text("Annotator", who or self.viewer.config.annotator, disabled=who is not None)
             self.save_button = g.add_button("Save revision", color="green", hint="Ctrl+S")
             self.save_info = g.add_markdown("")
         with g.add_folder("Review"):
@@ -159,6 +185,7 @@ class Session:
 
         self.status_filter.on_update(lambda _: self.refresh_browser())
         self.task_filter.on_update(lambda _: self.refresh_browser())
+        self.page.on_update(lambda _: None if getattr(self, "_menu_syncing", False) else self.refresh_browser())
         self.episode_menu.on_update(lambda e: self._menu_opened(e.target.value))
         self.step_slider.on_update(lambda e: self._on_step(int(e.target.value)))
         self.play_button.on_click(lambda _: self.toggle_play())
@@ -183,26 +210,49 @@ class Session:
         with self.viewer.catalog_lock:
             return self.viewer.catalog().episodes()
 
-    def refresh_browser(self):
+    def refresh_browser(self, follow: bool = False):
+        """Redraw one page of the episode table (a large dataset is never sent whole); `follow` turns to the page
+        of the open episode."""
         status = None if self.status_filter.value == "all" else self.status_filter.value
         task = None if self.task_filter.value == "all" else self.task_filter.value
         with self.viewer.catalog_lock:
             cat = self.viewer.catalog()
             rows = cat.episodes(task=task, status=status)
-            sources = {e.id: cat.sources(e.id) for e in rows}
-        lines = ["| episode | task | parameters | s | labels | review |", "|---|---|---|---|---|---|"]
-        for e in rows:
+            sources = cat.sources_by_episode()
+        pages = max(1, -(-len(rows) // PAGE_ROWS))
+        ids = [e.id for e in rows]
+        page = int(self.page.value)
+        if follow and self.episode_id in ids:
+            page = ids.index(self.episode_id) // PAGE_ROWS + 1
+        page = min(max(page, 1), pages)
+        numbers = tuple(str(k) for k in range(1, pages + 1))
+        self._menu_syncing = True
+        try:
+            if tuple(self.page.options) != numbers:
+                self.page.options = numbers
+            if self.page.value != str(page):
+                self.page.value = str(page)
+        finally:
+            self._menu_syncing = False
+        shown = rows[(page - 1) * PAGE_ROWS:page * PAGE_ROWS]
+        lines = [f"Episodes {(page - 1) * PAGE_ROWS + 1}–{(page - 1) * PAGE_ROWS + len(shown)} of {len(rows)}",
+                 "", "| episode | task | parameters | s | labels | review |", "|---|---|---|---|---|---|"]
+        for e in shown:
             params = ", ".join(f"{k}={v}" for k, v in e.parameters.items())
             mark = "**" if e.id == self.episode_id else ""
             lines.append(f"| {mark}{e.id}{mark} | {e.task} | {params} | {e.duration_s:.1f} | "
-                         f"{', '.join(sources[e.id]) or '-'} | {e.status} |")
-        self.table.content = "\n".join(lines) if rows else "No episodes match."
-        ids = tuple(e.id for e in rows)
+                         f"{', '.join(sources.get(e.id, [])) or '-'} | {e.status} |")
+        content = "\n".join(lines) if rows else "No episodes match."
+        if self.table.content != content:
+            self.table.content = content
+        on_page = tuple(e.id for e in shown)
         keep = self.episode_id if self.episode_id in ids else None
+        options = (NO_EPISODE,) + on_page if keep is None else on_page + ((keep,) if keep not in on_page else ())
         self._menu_syncing = True
         try:
-            self.episode_menu.options = (NO_EPISODE,) + ids if keep is None else ids
-            if keep is not None:
+            if tuple(self.episode_menu.options) != options:
+                self.episode_menu.options = options
+            if keep is not None and self.episode_menu.value != keep:
                 self.episode_menu.value = keep
         finally:
             self._menu_syncing = False
@@ -248,7 +298,7 @@ class Session:
                     self.episode_menu.value = episode_id
                 finally:
                     self._menu_syncing = False
-        self.refresh_browser()
+        self.refresh_browser(follow=True)
         self.request(0)
 
     def _load_labels(self, start_new_draft: bool):
@@ -527,8 +577,8 @@ class Session:
             except StaleRevision as e:
                 self._offer_reload(str(e))
                 return
-            except UserError as e:
-                self._say(f"Not saved: {e}")
+            except Exception as e:   # read-only dataset, full disk, a damaged catalog: say so on the page
+                self._failed("Not saved", e)
                 return
             d.base_id = d.seed_id = rev.id
             d.saved = d.boundaries
@@ -579,6 +629,13 @@ class Session:
     def _say(self, text: str):
         self.save_info.content = text
 
+    def _failed(self, what: str, e: Exception):
+        """A failed write, on the page: in the panel and as a notification (the panel may be folded away)."""
+        why = str(e) if isinstance(e, UserError) else f"{type(e).__name__}: {e}"
+        self._say(f"**{what}**: {why}")
+        self.client.add_notification(what, why, color="red", auto_close_seconds=None)
+        print(f"msbot view: {what.lower()} ({self.episode_id}): {why}", file=sys.stderr, flush=True)
+
     # ---------------------------------------------------------------- review
     def _show_review(self, row):
         self.review_info.content = f"Status **{row.status}**" + (f": {row.note}" if row.note else "")
@@ -586,11 +643,18 @@ class Session:
     def review(self, status: str):
         if self.episode_id is None:
             return
-        author = self.annotator.value.strip() or "unknown"
-        with self.viewer.catalog_lock:
-            cat = self.viewer.catalog()
-            cat.review(self.episode_id, status, author, self.note.value)
-            row = cat.episode(self.episode_id)
+        author = self.annotator.value.strip()
+        if not author:
+            self._failed("Review not saved", UserError("enter your name in Annotator first"))
+            return
+        try:
+            with self.viewer.catalog_lock:
+                cat = self.viewer.catalog()
+                cat.review(self.episode_id, status, author, self.note.value)
+                row = cat.episode(self.episode_id)
+        except Exception as e:
+            self._failed("Review not saved", e)
+            return
         self._show_review(row)
         self.viewer.episode_changed(self.episode_id, self, f"{author} marked it {status}")
 

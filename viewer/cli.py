@@ -17,7 +17,9 @@ def register(sub):
                    help="interface to serve on (default loopback; another host exposes the labels to the network)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if taken)")
     p.add_argument("--annotator", default=os.environ.get("USER", ""),
-                   help="name saved with your label revisions (default $USER; editable in the page)")
+                   help="name saved with your label revisions (default $USER; editable in the page on loopback)")
+    p.add_argument("--annotators", help="beyond loopback: comma-separated names, each given a URL with a token of "
+                                        "their own; saves carry the name of the token's annotator")
     p.set_defaults(func=cmd_view)
 
     from collector.cli.parsing import subgroup
@@ -30,15 +32,19 @@ def register(sub):
 
 
 def cmd_view(args):
-    from .app import LOOPBACK, Viewer, ViewerConfig
-    if args.host not in LOOPBACK:
-        print(f"warning: serving on {args.host}: anyone who can reach this machine can read the dataset and "
-              "change its labels (there is no login)", file=sys.stderr)
+    from .app import Viewer, ViewerConfig
     if not 0 <= args.port < 65536:
         raise UserError(f"--port: {args.port} is not a port number")
-    viewer = Viewer(args.dataset, ViewerConfig(host=args.host, port=args.port, annotator=args.annotator))
-    print(f"msbot view: open {viewer.url}  (Ctrl+C to stop)", flush=True)
+    names = tuple(n.strip() for n in (args.annotators or "").split(",") if n.strip())
+    viewer = Viewer(args.dataset, ViewerConfig(host=args.host, port=args.port, annotator=args.annotator,
+                                               annotators=names))
     try:
+        if viewer.guard.loopback:
+            print(f"msbot view: open {viewer.url}  (Ctrl+C to stop)", flush=True)
+        else:
+            print(f"msbot view: serving on {args.host}: only a browser holding an annotator's token gets in; "
+                  "send each annotator their own URL", file=sys.stderr)
+            _hand_out(viewer.urls, viewer.port)
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
@@ -46,6 +52,23 @@ def cmd_view(args):
     finally:
         viewer.stop()
     return 0
+
+
+def _hand_out(urls: dict[str, str], port: int):
+    """The annotators' URLs carry their tokens: to the terminal of whoever started the viewer, or, when output
+    goes elsewhere (a log, a service), to a file only this user can read."""
+    lines = [f"  {who}: {url}" for who, url in urls.items()]
+    if sys.stdout.isatty():
+        print("msbot view: open, one URL per annotator (Ctrl+C to stop):\n" + "\n".join(lines), flush=True)
+        return
+    home = Path(os.environ.get("XDG_RUNTIME_DIR") or Path.home() / ".cache" / "msbot")
+    home.mkdir(parents=True, exist_ok=True)
+    path = home / f"viewer-{port}.urls"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print(f"msbot view: serving on port {port}; the annotators' URLs (with their tokens) are in {path}, readable "
+          "by you only (Ctrl+C to stop)", flush=True)
 
 
 def cmd_export_rrd(args):

@@ -170,8 +170,9 @@ class Catalog:
             except OSError as e:   # the journal or the catalog cannot be written (permissions, a full disk)
                 where = e.filename or (self.journal.path if self.journal is not None else self.path)
                 raise CatalogError(f"{where}: cannot write ({e.strerror or e}); nothing was saved") from None
-            except sqlite3.OperationalError as e:
-                raise CatalogError(f"{self.path}: cannot write ({e}); nothing was saved") from None
+            except sqlite3.DatabaseError as e:   # locked past the timeout, or the file damaged underneath
+                raise CatalogError(f"{self.path}: cannot write ({e}); nothing was saved; 'msbot catalog rebuild' "
+                                   "remakes the catalog from the journal if it is damaged") from None
 
     @contextmanager
     def _locked_batch(self):
@@ -405,6 +406,15 @@ class Catalog:
         with self._lock:
             return [r[0] for r in self.db.execute(
                 "SELECT DISTINCT source FROM revisions WHERE episode_id=? ORDER BY source", (episode_id,))]
+
+    def sources_by_episode(self) -> dict[str, list[str]]:
+        """Every episode's label sources, in one query (the episode table of a large dataset)."""
+        out: dict[str, list[str]] = {}
+        with self._lock:
+            for eid, source in self.db.execute(
+                    "SELECT DISTINCT episode_id, source FROM revisions ORDER BY episode_id, source"):
+                out.setdefault(eid, []).append(source)
+        return out
 
     # -- human work as JSON
     def export_human(self) -> list[dict]:

@@ -193,3 +193,133 @@ def test_review_and_filters(browser, viewer, dataset):
     choose(page, "Task", "pouring")
     wait_for(lambda: "peg-0" not in table.inner_text() and "pour-1" in table.inner_text())
     page.context.close()
+
+
+# ---------------------------------------------------------------- who may write
+
+def ws_connect(port, origin=None, cookie=None):
+    """A WebSocket handshake with the viewer as a script outside the page would make it."""
+    from websockets.sync.client import connect
+    return connect(f"ws://127.0.0.1:{port}/", origin=origin, additional_headers={"Cookie": cookie} if cookie else None,
+                   subprotocols=["viser-v" + __import__("viser").__version__], open_timeout=5)
+
+
+def refused_status(fn):
+    from websockets.exceptions import InvalidStatus
+    try:
+        fn().close()
+    except InvalidStatus as e:
+        return e.response.status_code
+    return None
+
+
+def counts(dataset):
+    with Dataset(dataset) as ds:
+        return (len(ds.catalog.revisions()),
+                ds.catalog.db.execute("SELECT COUNT(*) FROM reviews").fetchone()[0])
+
+
+def test_foreign_origins_and_hosts_are_refused(browser, viewer, dataset):
+    port, before = viewer.port, counts(dataset)
+    assert refused_status(lambda: ws_connect(port, origin="http://evil.example")) == 403
+    assert refused_status(lambda: ws_connect(port)) == 403                                   # no Origin at all
+    import http.client
+    rebound = http.client.HTTPConnection("127.0.0.1", port, timeout=5)   # DNS rebinding: another site's name
+    rebound.putrequest("GET", "/", skip_host=True)
+    rebound.putheader("Host", f"evil.example:{port}")
+    rebound.endheaders()
+    assert rebound.getresponse().status == 403
+    rebound.close()
+    assert refused_status(lambda: ws_connect(port, origin=f"http://127.0.0.1:{port}")) is None   # its own page
+    # a page served by another local origin opens a WebSocket to the viewer from inside Chromium
+    import http.server
+    import threading
+    evil_page = f"""<script>window.result = 'pending';
+        const ws = new WebSocket('ws://127.0.0.1:{port}/', ['viser-v{__import__("viser").__version__}']);
+        ws.onopen = () => window.result = 'open'; ws.onerror = () => window.result = 'refused';</script>"""
+
+    class Evil(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            body = evil_page.encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *a):
+            pass
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Evil)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        page = browser.new_context().new_page()
+        page.goto(f"http://127.0.0.1:{srv.server_address[1]}/")
+        page.wait_for_function("window.result !== 'pending'", timeout=TIMEOUT)
+        assert page.evaluate("window.result") == "refused"
+        page.context.close()
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    assert viewer.guard.refused >= 4 and counts(dataset) == before
+
+
+@pytest.fixture
+def lan_viewer(dataset):
+    """The viewer bound beyond loopback (all interfaces; the test reaches it on 127.0.0.1), two annotators."""
+    from viewer.app import Viewer, ViewerConfig
+    v = Viewer(dataset, ViewerConfig(host="0.0.0.0", port=0, annotators=("bob", "carol")))
+    yield v
+    v.stop()
+
+
+def test_beyond_loopback_a_token_is_needed_and_names_the_annotator(browser, lan_viewer, dataset):
+    import urllib.error
+    import urllib.request
+    port = lan_viewer.port
+    local = {who: url.replace(lan_viewer.url, f"http://127.0.0.1:{port}") for who, url in lan_viewer.urls.items()}
+    assert set(local) == {"bob", "carol"} and all("?token=" in u for u in local.values())
+    with pytest.raises(urllib.error.HTTPError) as e:
+        urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5)
+    assert e.value.code == 401
+    origin = f"http://127.0.0.1:{port}"
+    assert refused_status(lambda: ws_connect(port, origin=origin)) == 401                   # same origin, no token
+    assert refused_status(lambda: ws_connect(port, origin=origin, cookie="msbot_viewer_token=guess")) == 401
+    before = counts(dataset)
+    page = browser.new_context(viewport={"width": 1600, "height": 1000}).new_page()
+    page.set_default_timeout(TIMEOUT)
+    page.goto(local["bob"])
+    page.get_by_text("Episodes", exact=True).wait_for()
+    assert "token" not in page.url                                  # the token moved into a cookie
+    field = text_field(page, "Annotator")
+    assert field.input_value() == "bob" and field.is_disabled()     # saves carry the token's name
+    open_episode(page, "pour-0")
+    scrub(page, 12)
+    page.get_by_role("button", name="Move boundary to current step").click()
+    page.get_by_role("button", name="Save revision").click()
+    page.get_by_text(re.compile(r"Saved revision #\d+")).wait_for()
+    assert [r.author for r in human_revisions(dataset, "pour-0")] == ["bob"]
+    assert counts(dataset)[0] == before[0] + 1
+    page.context.close()
+
+
+def test_a_failed_save_is_shown_on_the_page(browser, viewer, dataset):
+    page = page_for(browser, viewer)
+    open_episode(page, "pour-1")
+    scrub(page, 15)
+    page.get_by_role("button", name="Move boundary to current step").click()
+    journal = Path(dataset) / "journal.jsonl"
+    aside = journal.with_name("journal.aside")
+    journal.rename(aside)
+    journal.mkdir()                                                 # the journal cannot be written
+    try:
+        page.get_by_role("button", name="Save revision").click()
+        page.get_by_text(re.compile("Not saved")).first.wait_for()
+        page.get_by_text(re.compile("cannot write")).first.wait_for()
+    finally:
+        journal.rmdir()
+        aside.rename(journal)
+    assert human_revisions(dataset, "pour-1") == []
+    page.get_by_role("button", name="Save revision").click()        # writable again: the same edit saves
+    page.get_by_text(re.compile(r"Saved revision #\d+")).wait_for()
+    assert len(human_revisions(dataset, "pour-1")) == 1
+    page.context.close()
