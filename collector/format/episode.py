@@ -16,6 +16,8 @@ it when the file is complete, so a finished name always means a complete, indexe
 from __future__ import annotations
 
 import bisect
+import dataclasses
+import functools
 import io
 import json
 import math
@@ -43,18 +45,21 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from ..errors import EpisodeError
+from ..errors import EpisodeError, UserError
 from ..version import __version__
 
 
 class _Zstd1:
     """The mcap writer compresses chunks with zstandard.compress at level 3, which on depth costs three times what
-    level 1 does for a ratio within a few percent; recording must keep up with the sensors, so use level 1."""
+    level 1 does for a ratio within a few percent; recording must keep up with the sensors, so use level 1. Each
+    frame carries zstd's own checksum of its content (XXH64), which zstd checks as it decompresses: several times
+    cheaper than the chunk's CRC-32, which readers then need not compute (the CRC is still written, for others)."""
     @staticmethod
     def compress(data: bytes) -> bytes:
-        c = getattr(_LOCAL, "zstd_c", None)
-        if c is None:
-            c = _LOCAL.zstd_c = zstandard.ZstdCompressor(level=1)
+        flag, c = getattr(_LOCAL, "zstd_c", (None, None))
+        if c is None or flag != ZSTD_CHECKSUM:
+            c = zstandard.ZstdCompressor(level=1, write_checksum=ZSTD_CHECKSUM)
+            _LOCAL.zstd_c = (ZSTD_CHECKSUM, c)
         return c.compress(data)
 
 
@@ -76,6 +81,9 @@ class DamagedChunk(EpisodeError):
 FORMAT_VERSION = "1"
 MAGIC = b"\x89MCAP0\r\n"
 PARTIAL = ".partial"
+CHECK_CRC = True             # every chunk read is checked (bench/episode_io.py turns it off to measure its cost)
+ZSTD_CHECKSUM = True         # new chunks carry zstd content checksums (off: files as older versions wrote them)
+PARALLEL_BYTES = 4 << 20     # a read decompresses its chunks in threads when they hold more than this
 FLUSH_EVERY_NS = 500_000_000  # end a chunk at least twice a second: a crash loses at most ~0.5 s
 
 PROTO = {"image": CompressedImage, "depth": RawImage, "audio": RawAudio, "pose": PoseInFrame, "log": Log}
@@ -402,11 +410,10 @@ class Episode:
     @cached_property
     def spec(self):
         """The task spec the episode was recorded with (its text is stored in the file)."""
-        from .spec import parse_task
         text = self.meta.get("spec")
         if not text:
             raise EpisodeError(f"{self.path}: episode metadata has no task spec")
-        return parse_task(text, f"{self.path}#spec")
+        return _spec_of(text, f"{self.path}#spec")
 
     @property
     def start_ns(self) -> int:
@@ -502,7 +509,9 @@ class Episode:
                     name = channel.topic[1:]
                     out[name].append(Sample(name, self._kind[name], m.log_time, m.publish_time, m.data))
                 return out
-            for records in _pool().map(self._chunk_records, chunks):
+            # in parallel only where there is enough to decompress: for small chunks the hand-off costs more
+            big = len(chunks) > 1 and sum(ci.uncompressed_size for ci in chunks) > PARALLEL_BYTES
+            for records in (_pool().map if big else map)(self._chunk_records, chunks):
                 taken = [(wanted[cid], t, p, data) for cid, t, p, data in _messages(records)
                          if cid in wanted and start <= t < end]
                 # Views into the chunk avoid copying ~20 MB per second of depth, but keep the whole chunk alive:
@@ -530,8 +539,14 @@ class Episode:
         pos += 4 + n
         length = int.from_bytes(raw[pos:pos + 8], "little")
         data = raw[pos + 8:pos + 8 + length]
+        verified = False
         if compression == "zstd":
-            out = _decompress(data, size)
+            try:
+                out = _decompress(data, size)
+            except zstandard.ZstdError as e:
+                raise DamagedChunk(f"{self.path}: damaged chunk at byte {ci.chunk_start_offset} ({e}); "
+                                   f"'msbot recover {self.path}' keeps every other chunk") from None
+            verified = len(data) > 4 and bool(data[4] & 0x04)   # the frame's content checksum, checked by zstd
         elif compression == "lz4":
             import lz4.frame
             out = lz4.frame.decompress(data)
@@ -541,7 +556,7 @@ class Episode:
             raise ValueError(f"unsupported chunk compression {compression!r}")
         # The chunk's CRC-32 of its records (0: the writer computed none). Bytes damaged on disk can still
         # decompress; this catches them before protobuf decoding sees them.
-        if crc and zlib.crc32(out) != crc:
+        if crc and CHECK_CRC and not verified and zlib.crc32(out) != crc:
             raise DamagedChunk(f"{self.path}: damaged chunk at byte {ci.chunk_start_offset} (CRC mismatch); "
                                f"'msbot recover {self.path}' keeps every other chunk")
         return out
@@ -575,6 +590,23 @@ class Episode:
 
 
 _POOL = None
+
+
+def _spec_of(text: str, where: str):
+    """The spec stored in an episode, parsed once per distinct text (a dataset's episodes share a few); a bad one
+    is reported with the episode's own path."""
+    from .spec import parse_task
+    try:
+        spec = _parsed_spec(text)
+    except UserError:
+        return parse_task(text, where)
+    return dataclasses.replace(spec, path=where)
+
+
+@functools.lru_cache(maxsize=32)
+def _parsed_spec(text: str):
+    from .spec import parse_task
+    return parse_task(text, "<episode spec>")
 
 
 def _pool():

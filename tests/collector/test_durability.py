@@ -264,7 +264,9 @@ def test_read_only_dataset_opens_for_reading(readonly_dataset):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["count"] == 2
     for args in (["label", "eval", root, "--source", "human", "--against", "truth"],
-                 ["export", "mcap", root, out / "copy"], ["label", "prompt", root, "peg-0"]):
+                 ["export", "mcap", root, out / "copy"], ["label", "prompt", root, "peg-0"],
+                 ["export", "rrd", root, out / "peg-0.rrd", "--episode", "peg-0"],
+                 ["export", "lerobot", root, out / "lerobot", "--labels", "human,truth"], ["tasks"]):
         r = msbot(*args, user=nobody)
         assert r.returncode == 0, (args, r.stderr)
     for args in (["label", "rules", root], ["review", root, "peg-0", "accepted"]):
@@ -273,34 +275,39 @@ def test_read_only_dataset_opens_for_reading(readonly_dataset):
     assert not list(root.glob("*-wal")) and not list(root.glob("*-shm"))
 
 
-def damaged_copy(src: Path, dst: Path) -> int:
-    """A copy of the episode with one byte changed inside the largest chunk's compressed records, chosen so that
-    it still decompresses (only the chunk CRC can tell). Returns the chunk's offset."""
+def damaged_copy(src: Path, dst: Path, must_decompress: bool) -> int:
+    """A copy of the episode with one byte changed inside the largest chunk's compressed records; with
+    `must_decompress`, a byte whose change still decompresses (only the chunk's CRC can tell). Returns the chunk's
+    offset."""
+    import zstandard
     from mcap.reader import make_reader
     with open(src, "rb") as f:
         chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: -c.compressed_size)
     data = bytearray(src.read_bytes())
-    import zstandard
     for ci in chunks:
         start = ci.chunk_start_offset + ci.chunk_length - ci.compressed_size
         for pos in range(start + ci.compressed_size // 2, start + ci.compressed_size - 8):
             trial = bytearray(data)
             trial[pos] ^= 0x40
-            try:
-                zstandard.ZstdDecompressor().decompress(bytes(trial[start:start + ci.compressed_size]),
-                                                        max_output_size=ci.uncompressed_size)
-            except zstandard.ZstdError:
-                continue
+            if must_decompress:
+                try:
+                    zstandard.ZstdDecompressor().decompress(bytes(trial[start:start + ci.compressed_size]),
+                                                            max_output_size=ci.uncompressed_size)
+                except zstandard.ZstdError:
+                    continue
             dst.write_bytes(trial)
             return ci.chunk_start_offset
     raise AssertionError("no byte to damage found")
 
 
-def test_damaged_chunk_is_one_line_and_recover_keeps_the_rest(tmp_path):
+@pytest.mark.parametrize("zstd_checksum", [True, False], ids=["zstd-checksum", "crc-only (older files)"])
+def test_damaged_chunk_is_one_line_and_recover_keeps_the_rest(tmp_path, monkeypatch, zstd_checksum):
+    from collector.format import episode
+    monkeypatch.setattr(episode, "ZSTD_CHECKSUM", zstd_checksum)
     root = make_dataset(tmp_path / "ds", n=1)
     src = root / "episodes" / "peg-0.mcap"
     bad = tmp_path / "bad.mcap"
-    offset = damaged_copy(src, bad)
+    offset = damaged_copy(src, bad, must_decompress=not zstd_checksum)
     with Episode(bad) as ep:
         with pytest.raises(EpisodeError, match=f"damaged chunk at byte {offset}"):
             for s in ep.streams:
