@@ -100,7 +100,9 @@ def cmd_export_rrd(args):
         path = src
         with Episode(path) as ep:
             truth = ep.truth()
+            exported = ep.stage_labels()   # an `msbot export mcap` copy carries its labels on /stage
         labels = {"truth": [t["stage"] for t in truth]} if truth else {}
+        labels.update(exported)
     with progress() as p:
         task = p.add_task(f"exporting {path.name}", total=None, status="")
         result = export_rrd(path, out, labels, analysis,

@@ -573,6 +573,15 @@ class Episode:
     def truth(self) -> list[dict]:
         return [s.message for s in self.read("truth")] if "truth" in self._kind else []
 
+    def stage_labels(self) -> dict[str, list[int]]:
+        """The per-step stage labels an exported copy carries on /stage, by the source they came from."""
+        if "stage" not in self._kind:
+            return {}
+        out: dict[str, list[int]] = {}
+        for m in (s.message for s in self.read("stage")):
+            out.setdefault(m.get("source") or "stage", []).append(int(m["stage"]))
+        return out
+
     def steps(self, window_s: float = 3.0, streams=None):
         """The control-step view: for each action, the samples of each stream in the window before it."""
         streams = [s for s in (streams or self._kind) if s not in ("action", "truth", "stage", "log")]

@@ -54,3 +54,16 @@ def test_mcap_reexport_replaces_stage_and_filters(msbot, pouring_ds, tmp_path, c
     assert err.startswith("msbot: error: ") and err.count("\n") == 1
     assert msbot(["export", "mcap", pouring_ds, tmp_path / "c", "--labels", "llm"]) == 2   # nothing to export
     assert not (tmp_path / "c").exists() and not (tmp_path / "c.tmp").exists()
+
+
+def test_rrd_of_an_exported_copy_shows_its_stage_labels(msbot, pouring_ds, tmp_path, capsys):
+    from rerun.chunk import RrdReader
+    out = tmp_path / "labelled"
+    assert msbot(["export", "mcap", pouring_ds, out, "--labels", "human,rule"]) == 0
+    with Dataset(out) as dst:
+        row = dst.catalog.episodes()[0]
+        path, rev = dst.path_of(row), dst.catalog.current(row.id, ("human", "rule"))
+    rrd = tmp_path / "copy.rrd"
+    assert msbot(["export", "rrd", path, rrd]) == 0          # the file alone, no catalog
+    lines = RrdReader(rrd).store().summary().splitlines()
+    assert any(line.startswith(f"/labels/{rev.source} ") and "StateChange:state" in line for line in lines), lines
