@@ -29,6 +29,8 @@ def register(sub):
                    help="codec of the RGB and tactile videos (depth is always lossless HEVC, 12-bit mm)")
     p.add_argument("--audio-window", type=float, metavar="SECONDS",
                    help="seconds of audio per frame at 16 kHz (default: one control period)")
+    p.add_argument("--no-language", action="store_true",
+                   help="leave out the language_persistent column (subtask spans) for lerobot older than 0.6")
     p.add_argument("--data-file-mb", type=float, default=100.0, metavar="MB",
                    help="start a new data parquet file at the first episode boundary past this size (default 100)")
     p.add_argument("--video-file-mb", type=float, default=500.0, metavar="MB",
@@ -56,6 +58,7 @@ def cmd_export_lerobot(args):
         if mb <= 0:
             raise UserError(f"{flag} {mb}: must be positive")
     cfg = LeRobotExportConfig(fps=args.fps, vcodec=args.vcodec, audio_window_s=args.audio_window,
+                              language=not args.no_language,
                               data_file_mb=args.data_file_mb, video_file_mb=args.video_file_mb, **curation(args))
     with Dataset(args.dataset) as ds:
         r = export_lerobot(ds, args.out, cfg)

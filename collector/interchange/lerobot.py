@@ -84,6 +84,7 @@ class LeRobotExportConfig:
     audio_rate: int = 16000
     audio_window_s: float | None = None    # None: one control period
     stats_frames: int = 20                 # video frames sampled per episode and stream for the stats
+    language: bool = True                  # the language_persistent column (subtask spans); off for lerobot < 0.6
     data_file_mb: float = 100.0            # a file is closed at the first episode boundary past this size
     video_file_mb: float = 500.0
 
@@ -217,7 +218,9 @@ class VideoFile:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.container = av.open(str(self.path), "w")
         if self.depth:
-            codec, opts = "libx265", {"preset": "ultrafast", "x265-params": "lossless=1:log-level=error"}
+            # closed GOPs without B-frames: a seek to any keyframe decodes exactly that frame
+            codec, opts = "libx265", {"preset": "ultrafast",
+                                      "x265-params": "lossless=1:open-gop=0:bframes=0:log-level=error"}
         else:
             codec, opts = VIDEO_CODECS[self.cfg.vcodec]
             os.environ.setdefault("SVT_LOG", "1")   # SVT-AV1 prints its banner otherwise
@@ -255,8 +258,11 @@ class VideoFile:
         info = {"video.height": h, "video.width": w, "video.codec": self.codec, "video.pix_fmt": self.pix_fmt,
                 "video.is_depth_map": self.depth, "video.fps": self.fps, "video.channels": c, "has_audio": False}
         if self.depth:
-            info["video.depth_unit"] = "mm"
-            info["video.depth_max_mm"] = DEPTH_MAX_MM
+            # lerobot reads depth video as codes to dequantise: linear over 0..4.095 m in 4095 steps is 1 code per
+            # millimetre, so the millimetres come back exact (without these keys it assumes log codes over 0.01-10 m)
+            info.update({"is_depth_map": True, "depth_unit": "mm", "video.depth_min": 0.0,
+                         "video.depth_max": DEPTH_MAX_MM / 1000, "video.use_log": False, "video.shift": 0.0,
+                         "video.depth_unit": "mm", "video.depth_max_mm": DEPTH_MAX_MM})
         return {"dtype": "video", "shape": [h, w, c], "names": ["height", "width", "channels"], "info": info}
 
 
@@ -369,13 +375,24 @@ def _subtask_rows(stage: np.ndarray, names, fps: int) -> list[dict]:
              "timestamp": float(np.float32(k / fps)), "camera": None, "tool_calls": None} for k in starts]
 
 
-def _language_type():
+def _language_type(json_type=None):
+    """lerobot's `language_persistent` column exactly as it declares it (0.7): a list of rows whose `tool_calls`
+    is a list of JSON values (Arrow's JSON extension type where pyarrow has it), `role` and `timestamp` required."""
     import pyarrow as pa
-    return pa.list_(pa.struct([("role", pa.string()), ("content", pa.string()), ("style", pa.string()),
-                               ("timestamp", pa.float32()), ("camera", pa.string()), ("tool_calls", pa.string())]))
+    if json_type is None:
+        json_type = pa.json_() if hasattr(pa, "json_") else pa.string()
+    return pa.list_(pa.struct([pa.field("role", pa.string(), nullable=False), ("content", pa.string()),
+                               ("style", pa.string()), pa.field("timestamp", pa.float32(), nullable=False),
+                               ("camera", pa.string()), ("tool_calls", pa.list_(json_type))]))
 
 
-def _data_schema(audio_n: int | None):
+def _language_column(rows: list[dict], n: int):
+    """The same rows on each of n frames. pyarrow builds extension types only by a cast from their storage."""
+    import pyarrow as pa
+    return pa.array([rows] * n, type=_language_type(pa.string())).cast(_language_type())
+
+
+def _data_schema(audio_n: int | None, language: bool = True):
     import pyarrow as pa
     fields = [("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
               ("index", pa.int64()), ("task_index", pa.int64()),
@@ -383,7 +400,9 @@ def _data_schema(audio_n: int | None):
               ("observation.state", pa.list_(pa.float32(), 4)), ("observation.stage", pa.int64())]
     if audio_n:
         fields.append(("observation.audio", pa.list_(pa.float32(), audio_n)))
-    fields += [("source_time", pa.float64()), ("language_persistent", _language_type())]
+    fields.append(("source_time", pa.float64()))
+    if language:
+        fields.append(("language_persistent", _language_type()))
     return pa.schema(fields)
 
 
@@ -409,7 +428,8 @@ def export_lerobot(ds: Dataset, out: str | Path, cfg: LeRobotExportConfig = LeRo
     try:
         videos = {m: VideoFile(tmp, f"observation.images.{m}", depth=kind == "depth", fps=fps, cfg=cfg)
                   for m, kind in layout.video_streams.items()}
-        data = DataFiles(tmp, _data_schema(layout.audio_n if layout.audio_stream else None), cfg.data_file_mb)
+        data = DataFiles(tmp, _data_schema(layout.audio_n if layout.audio_stream else None, cfg.language),
+                         cfg.data_file_mb)
         tasks: dict[str, dict] = {}
         episodes, stats = [], {}
         index = 0
@@ -496,9 +516,9 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     cols["source_time"] = (T - ep.start_ns) / 1e9
     for k, v in cols.items():
         stats.setdefault(k, RunningStats()).add(v.reshape(n, -1) if v.ndim == 1 else v)
-    rows = _subtask_rows(stage, spec.stages, fps)
     arrays = {k: (_fixed(v, v.dtype) if v.ndim == 2 else pa.array(v)) for k, v in cols.items()}
-    arrays["language_persistent"] = pa.array([rows] * n, type=_language_type())
+    if cfg.language:
+        arrays["language_persistent"] = _language_column(_subtask_rows(stage, spec.stages, fps), n)
     table = pa.table(arrays)
 
     row = {"episode_index": e_index, "length": n, "dataset_from_index": index0, "dataset_to_index": index0 + n}
@@ -550,7 +570,8 @@ def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, sp
     if layout.audio_stream:
         features["observation.audio"] = {"dtype": "float32", "shape": [layout.audio_n], "names": None}
     features["source_time"] = {"dtype": "float64", "shape": [1], "names": None}
-    features["language_persistent"] = {"dtype": "language", "shape": [1], "names": None}
+    if cfg.language:
+        features["language_persistent"] = {"dtype": "language", "shape": [1], "names": None}
     for m, v in videos.items():
         features[f"observation.images.{m}"] = v.feature()
     info = {

@@ -221,3 +221,38 @@ def test_lerobot_starts_new_files_at_episode_boundaries(pour5, pour5_files, pour
     assert info["data_files_size_in_mb"] == 1e-6
     _, whole, *_ = read(pour5)
     assert whole == data   # the same frames, only split into more files
+
+
+# ---------------------------------------------------------------- what lerobot itself reads (fast checks of the
+# facts bench/lerobot_check.py confirms with the real lerobot)
+
+def test_language_column_as_lerobot_declares_it(pour5, msbot, pouring_ds, tmp_path):
+    schema = pq.read_schema(sorted((pour5 / "data").rglob("*.parquet"))[0])
+    row = schema.field("language_persistent").type.value_type
+    assert not row.field("role").nullable and not row.field("timestamp").nullable
+    assert row.field("timestamp").type == pa.float32()
+    assert str(row.field("tool_calls").type.value_type) == "extension<arrow.json>"   # lerobot's list<json>
+    plain = export(msbot, pouring_ds, tmp_path / "plain", "--no-language")           # for lerobot < 0.6
+    info = json.loads((plain / "meta/info.json").read_text())
+    data = pq.read_schema(sorted((plain / "data").rglob("*.parquet"))[0])
+    assert "language_persistent" not in info["features"] and "language_persistent" not in data.names
+
+
+def test_depth_video_is_what_lerobot_dequantises_exactly(peg5):
+    info = json.loads((peg5 / "meta/info.json").read_text())["features"]["observation.images.depth"]["info"]
+    assert info["is_depth_map"] and info["depth_unit"] == "mm" and info["video.use_log"] is False
+    # lerobot's linear decoding: depth_min + code * (depth_max - depth_min) / 4095 metres = code millimetres
+    assert (info["video.depth_max"] - info["video.depth_min"]) / 4095 == pytest.approx(0.001)
+    path = next((peg5 / "videos" / "observation.images.depth").rglob("*.mp4"))
+    frames = decode(path)
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        kinds = [(f.pts, f.key_frame, av.video.frame.PictureType(f.pict_type).name) for f in c.decode(s)]
+        assert "B" not in {k for *_, k in kinds}                            # no B-frames
+        keys = [pts for pts, key, _ in kinds if key]
+        assert len(keys) >= len(kinds) // 2                                 # a keyframe every 2 frames
+        for pts in keys:                                                    # closed GOPs: every seek is exact
+            c.seek(pts, stream=s, backward=True, any_frame=False)
+            first = next(c.decode(s))
+            assert first.pts == pts
+            assert np.array_equal(first.to_ndarray(format="gray12le"), frames[pts * s.time_base])
