@@ -1,0 +1,179 @@
+"""Our LeRobot exports loaded by the real, newest lerobot: every frame of every stream, depth, labels, the visualiser.
+
+    .venv/bin/python bench/lerobot_check.py [--episodes 2] [--venv ~/.cache/msbot/lerobot-venv]
+
+lerobot needs Python >= 3.12 and its own torch, so it lives in a venv of its own (`lerobot[dataset,viz]`, the
+newest release), made once and cached (about 7 GB,
+a CUDA torch from PyPI; minutes to install). The script records a pouring and a peg-insertion dataset in the
+simulator, rule-labels them, exports each at 5 and 30 fps, and in the lerobot venv checks with `LeRobotDataset`:
+every frame of every video decodes within lerobot's timestamp tolerance (1e-4 s); depth comes back as the exact
+millimetres (compared with PyAV's lossless decode of the same file, which the test suite compares with the source
+episodes); `observation.stage` and the subtask rows match the catalog's labels; `lerobot-dataset-viz --save 1`
+writes an .rrd file (of the same export without the language column: lerobot 0.7.1's visualiser batches with torch's
+default collate, which fails on the language column lerobot itself declares, whoever wrote it). CI does not run it
+(the install is large); tests/export keeps fast checks of the same facts.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from collector import Dataset, load_task  # noqa: E402
+from collector.cli import main as msbot  # noqa: E402
+from collector.progress import track  # noqa: E402
+from collector.record.scripted import record_scripted  # noqa: E402
+
+# Runs inside the lerobot venv: argv = export dir, expected.json; prints one JSON line of findings.
+CHECK = r'''
+import json, sys
+import av, numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+root, expected = sys.argv[1], json.load(open(sys.argv[2]))
+ds = LeRobotDataset("local/msbot-check", root=root)   # default tolerance_s = 1e-4
+keys = ds.meta.video_keys
+out = {"frames": len(ds), "video_keys": keys, "decoded": {k: 0 for k in keys}, "depth_exact": None,
+       "stage_ok": True, "subtasks_ok": True, "lerobot": __import__("lerobot").__version__}
+depth_key = next((k for k in keys if k.endswith("depth")), None)
+ref = {}
+if depth_key:   # PyAV's lossless decode of the same file: the millimetres the export wrote
+    for f in sorted(__import__("glob").glob(f"{root}/videos/{depth_key}/*/*.mp4")):
+        with av.open(f) as c:
+            s = c.streams.video[0]
+            ref[f] = [fr.to_ndarray(format="gray12le") for fr in c.decode(s)]
+    flat = [a for f in sorted(ref) for a in ref[f]]
+    out["depth_exact"] = True
+for i in range(len(ds)):
+    item = ds[i]
+    for k in keys:
+        assert item[k].numel() > 0
+        out["decoded"][k] += 1
+    e = int(item["episode_index"]); fi = int(item["frame_index"])
+    if int(item["observation.stage"]) != expected["stages"][str(e)][fi]:
+        out["stage_ok"] = False
+    if depth_key:
+        got = item[depth_key].numpy().reshape(flat[i].shape)
+        if not np.array_equal(np.rint(got).astype(np.int64), flat[i].astype(np.int64)):
+            out["depth_exact"] = False
+            out.setdefault("depth_max_error_mm", 0)
+            out["depth_max_error_mm"] = max(out["depth_max_error_mm"], int(np.abs(np.rint(got) - flat[i]).max()))
+lang = ds.hf_dataset.with_format(None)
+for e, names in expected["subtasks"].items():
+    rows = next(r["language_persistent"] for r in lang if int(r["episode_index"]) == int(e))
+    if [r["content"] for r in rows if r["style"] == "subtask"] != names:
+        out["subtasks_ok"] = False
+print(json.dumps(out))
+'''
+
+
+def lerobot_venv(path: Path) -> Path:
+    py = path / "bin" / "python"
+    if py.exists() and subprocess.run([str(py), "-c", "import lerobot, rerun"], capture_output=True).returncode == 0:
+        return py
+    candidates = [shutil.which("python3.12"),
+                  *sorted(glob.glob(os.path.expanduser("~/.pyenv/versions/3.12*/bin/python3.12")))]
+    base = next((c for c in candidates if c), None)
+    if base is None:
+        raise SystemExit("lerobot needs Python >= 3.12; no python3.12 found (PATH or ~/.pyenv)")
+    print(f"making the lerobot venv in {path} (once; ~7 GB, several minutes)", flush=True)
+    if not py.exists():
+        subprocess.run([base, "-m", "venv", str(path)], check=True)
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "lerobot[dataset,viz]"], check=True)
+    return py
+
+
+def record(root: Path, task: str, n: int) -> Path:
+    spec = load_task(task)
+    with Dataset(root, create=True) as ds:
+        for k in track(range(n), f"recording {task}"):
+            record_scripted(ds, spec, spec.resolve_params({}), seed=100 + k)
+    assert msbot(["label", "rules", str(root)]) == 0
+    return root
+
+
+def expected_labels(root: Path) -> dict:
+    with Dataset(root) as ds:
+        rows = ds.catalog.episodes()
+        spec = load_task(rows[0].task)
+        stages, subtasks = {}, {}
+        for e, row in enumerate(rows):
+            labels = ds.catalog.current(row.id).labels
+            stages[str(e)] = labels
+            subtasks[str(e)] = [spec.stages[s] for k, s in enumerate(labels) if k == 0 or s != labels[k - 1]]
+    return {"stages": stages, "subtasks": subtasks}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--venv", type=Path, default=Path.home() / ".cache" / "msbot" / "lerobot-venv")
+    args = ap.parse_args()
+    py = lerobot_venv(args.venv)
+    version = subprocess.run([str(py), "-c", "import lerobot; print(lerobot.__version__)"], capture_output=True,
+                             text=True).stdout.strip()
+    viz = py.with_name("lerobot-dataset-viz")
+    failures = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        check = tmp / "check.py"
+        check.write_text(CHECK)
+        for task in ("pouring", "peg_insertion"):
+            src = record(tmp / task, task, args.episodes)
+            for fps in (5, 30):
+                out = tmp / f"{task}-{fps}"
+                assert msbot(["export", "lerobot", str(src), str(out), "--fps", str(fps), "--split", "1/0"]) == 0
+                if fps == 30:   # at the camera rate each step's labels hold over its frames
+                    exp = {"stages": {}, "subtasks": expected_labels(src)["subtasks"]}
+                    import pyarrow.parquet as pq
+                    t = pq.read_table(sorted((out / "data").rglob("*.parquet"))[0]).to_pydict()
+                    for e, s in zip(t["episode_index"], t["observation.stage"]):
+                        exp["stages"].setdefault(str(e), []).append(s)
+                else:
+                    exp = expected_labels(src)
+                (tmp / "expected.json").write_text(json.dumps(exp))
+                t0 = time.perf_counter()
+                r = subprocess.run([str(py), str(check), str(out), str(tmp / "expected.json")], capture_output=True,
+                                   text=True)
+                took = time.perf_counter() - t0
+                if r.returncode != 0:
+                    failures += 1
+                    print(f"{task} @ {fps} fps: LeRobotDataset FAILED: {r.stderr.strip().splitlines()[-1]}")
+                    continue
+                res = json.loads(r.stdout.strip().splitlines()[-1])
+                # lerobot-dataset-viz batches frames with torch's default collate, which cannot batch the language
+                # column lerobot itself declares (its None fields; lerobot's own lerobot_collate_fn can, the viewer
+                # does not use it), so the viewer is shown the same export without that column
+                plain = tmp / f"{task}-{fps}-no-language"
+                assert msbot(["export", "lerobot", str(src), str(plain), "--fps", str(fps), "--split", "1/0",
+                              "--no-language"]) == 0
+                v = subprocess.run([str(viz), "--repo-id", "local/msbot-check", "--root", str(plain),
+                                    "--episode-index", "0", "--save", "1", "--output-dir", str(tmp / "viz")],
+                                   capture_output=True, text=True)
+                rrds = list((tmp / "viz").glob("*.rrd")) if v.returncode == 0 else []
+                decoded = ", ".join(f"{k.rsplit('.', 1)[-1]} {n}" for k, n in res["decoded"].items())
+                ok = (res["depth_exact"] in (True, None) and res["stage_ok"] and res["subtasks_ok"] and rrds
+                      and all(n == res["frames"] for n in res["decoded"].values()))
+                failures += not ok
+                print(f"{task} @ {fps} fps: {'ok' if ok else 'FAILED'} - lerobot {res['lerobot']} loaded "
+                      f"{res['frames']} frames; decoded {decoded} "
+                      f"(tolerance 1e-4 s); depth exact mm: {res['depth_exact']}; stages match: {res['stage_ok']}; "
+                      f"subtask rows match: {res['subtasks_ok']}; lerobot-dataset-viz --save 1 (no language column): "
+                      f"{rrds[0].name if rrds else 'FAILED ' + (v.stderr.strip().splitlines() or ['?'])[-1]} "
+                      f"({took:.0f} s)")
+                shutil.rmtree(tmp / "viz", ignore_errors=True)
+    print(f"lerobot {version}: {4 - failures} of 4 exports pass")
+    sys.exit(1 if failures else 0)
+
+
+if __name__ == "__main__":
+    main()
