@@ -10,6 +10,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import SpecError
 
 TASKS_DIR = Path(__file__).parent.parent / "tasks"
@@ -70,6 +72,19 @@ class Parameter:
 
 
 @dataclass(frozen=True)
+class ContinuousActions:
+    """How a dataset's continuous action vector (a LeRobot `action` column) maps onto the spec's named actions:
+    element `axes[k]` of the vector, times `scale[k]`, is the move along the spec's axis k (dx_mm, dy_mm, dz_mm,
+    dphi_deg; -1: not in the vector); with `delta`, the vector holds positions and a step's move is the difference
+    to the next frame. A step is the action whose own step it covers most, by at least `min_fraction`; else hold."""
+    feature: str = "action"
+    axes: tuple[int, int, int, int] = (0, 1, 2, 3)
+    scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    delta: bool = False
+    min_fraction: float = 0.5
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     name: str
     path: str
@@ -83,6 +98,7 @@ class TaskSpec:
     description: str
     sim: str | None = None
     test_sim: dict = field(default_factory=dict)   # simulator parameters of the test distribution (`eval --test-range`)
+    continuous_actions: ContinuousActions | None = None   # how imported continuous actions map onto `actions`
     source: str = field(default="", repr=False)   # the TOML text, stored in every episode
 
     @property
@@ -102,6 +118,23 @@ class TaskSpec:
     @property
     def hold(self) -> Action:
         return next(a for a in self.actions if a.is_hold)
+
+    def actions_from_vectors(self, vectors) -> np.ndarray:
+        """Action ids for continuous action vectors (one row per step), by the spec's [continuous_actions]."""
+        c = self.continuous_actions
+        v = np.asarray(vectors, dtype=np.float64).reshape(len(vectors), -1)
+        moves = np.zeros((len(v), 4))
+        for k, (i, scale) in enumerate(zip(c.axes, c.scale)):
+            if i >= 0:
+                moves[:, k] = v[:, i] * scale
+        if c.delta:
+            moves = np.vstack([np.diff(moves, axis=0), np.zeros((1, 4))]) if len(moves) else moves
+        steps = np.array([a.step for a in self.actions], dtype=np.float64)            # (A, 4)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cover = np.where(steps != 0, moves[:, None, :] / steps[None], 0.0).sum(axis=2)   # (n, A)
+        best = cover.argmax(axis=1)
+        ids = np.array([a.id for a in self.actions])[best]
+        return np.where(cover.max(axis=1) >= c.min_fraction, ids, self.hold.id)
 
     def action_for_signs(self, signs) -> Action:
         """The action whose step has this sign pattern (how scripted experts' moves map onto the spec)."""
@@ -198,7 +231,7 @@ class _Parser:
     def task(self) -> TaskSpec:
         d = self.doc
         known = {"name", "control_hz", "modalities", "stages", "default_rules", "sim", "test_sim", "description",
-                 "actions", "parameters", "rules"}
+                 "actions", "parameters", "rules", "continuous_actions"}
         for key in d:
             if key not in known:
                 self.fail(key, f"unknown field (known: {', '.join(sorted(known))})")
@@ -228,7 +261,28 @@ class _Parser:
                         actions=actions, rules=rules, default_rules=default_rules, parameters=params,
                         description=self.get(d, "description", str, "").strip(),
                         sim=self.get(d, "sim", str, "", None), test_sim=self.get(d, "test_sim", dict, "", {}),
-                        source=self.text)
+                        continuous_actions=self.continuous(d.get("continuous_actions")), source=self.text)
+
+    def continuous(self, c) -> ContinuousActions | None:
+        if c is None:
+            return None
+        where = "continuous_actions"
+        if not isinstance(c, dict):
+            self.fail(where, "must be a table")
+        for key in c:
+            if key not in ("feature", "axes", "scale", "delta", "min_fraction"):
+                self.fail(f"{where}.{key}", "unknown field (known: axes, delta, feature, min_fraction, scale)")
+        axes = self.get(c, "axes", list, where, [0, 1, 2, 3])
+        scale = self.get(c, "scale", list, where, [1.0, 1.0, 1.0, 1.0])
+        if len(axes) != 4 or not all(isinstance(i, int) and i >= -1 for i in axes):
+            self.fail(f"{where}.axes", "must be 4 element indices (dx_mm, dy_mm, dz_mm, dphi_deg), -1 for none")
+        if len(scale) != 4 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in scale):
+            self.fail(f"{where}.scale", "must be 4 numbers (to mm, mm, mm, deg)")
+        frac = self.get(c, "min_fraction", float, where, 0.5)
+        if not 0 < frac <= 1:
+            self.fail(f"{where}.min_fraction", "must lie in (0, 1]")
+        return ContinuousActions(self.get(c, "feature", str, where, "action"), tuple(axes),
+                                 tuple(float(x) for x in scale), self.get(c, "delta", bool, where, False), frac)
 
     def actions(self, items: list) -> tuple[Action, ...]:
         out, keys = [], {}
