@@ -119,8 +119,9 @@ class TaskSpec:
     def hold(self) -> Action:
         return next(a for a in self.actions if a.is_hold)
 
-    def actions_from_vectors(self, vectors) -> np.ndarray:
-        """Action ids for continuous action vectors (one row per step), by the spec's [continuous_actions]."""
+    def moves_from_vectors(self, vectors) -> np.ndarray:
+        """Continuous action vectors (one row per step) as moves [dx_mm, dy_mm, dz_mm, dphi_deg], by the spec's
+        [continuous_actions]."""
         c = self.continuous_actions
         v = np.asarray(vectors, dtype=np.float64).reshape(len(vectors), -1)
         moves = np.zeros((len(v), 4))
@@ -129,6 +130,12 @@ class TaskSpec:
                 moves[:, k] = v[:, i] * scale
         if c.delta:
             moves = np.vstack([np.diff(moves, axis=0), np.zeros((1, 4))]) if len(moves) else moves
+        return moves
+
+    def actions_from_vectors(self, vectors) -> np.ndarray:
+        """Action ids for continuous action vectors (one row per step), by the spec's [continuous_actions]."""
+        c = self.continuous_actions
+        moves = self.moves_from_vectors(vectors)
         steps = np.array([a.step for a in self.actions], dtype=np.float64)            # (A, 4)
         with np.errstate(divide="ignore", invalid="ignore"):
             cover = np.where(steps != 0, moves[:, None, :] / steps[None], 0.0).sum(axis=2)   # (n, A)

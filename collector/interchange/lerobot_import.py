@@ -3,7 +3,7 @@
 Each LeRobot episode becomes one episode file: its video frames as /rgb, /tactile (JPEG) and /depth (16UC1 mm,
 dequantised as lerobot does), its state as /pose where it is [x, y, z, phi], its actions as /action (named
 actions of the task spec: `action.id` where the dataset has it, else the spec's [continuous_actions] mapping of the
-action vector), at the frames' times (`source_time` where an msbot export kept it, else `timestamp`). Stage labels
+action vector, whose measured move is kept as the message's `move`), at the frames' times (`source_time` where an msbot export kept it, else `timestamp`). Stage labels
 come from `observation.stage` or the subtask rows of `language_persistent` (their text names the stage) and are
 stored as a revision; an msbot export's rows name the source they came from. An msbot export's audio windows
 (`observation.audio`, the samples before each frame) come back as /audio chunks, one per control step.
@@ -186,10 +186,14 @@ def import_lerobot(src: str | Path, dataset: str | Path, cfg: LeRobotImportConfi
             steps = rows[::stride]   # frames at the camera rate: the action is held over its step
             times = cols["source_time"] if "source_time" in cols else cols["timestamp"]
             t_ns = 1_000_000_000 + (np.array([times[i] for i in rows], np.float64) * 1e9).round().astype(np.int64)
+            moves = None   # the measured move of each step, where the dataset has continuous actions
             if "action.id" in cols:
                 ids = [int(cols["action.id"][i]) for i in steps]
             else:
-                ids = spec.actions_from_vectors([cols[spec.continuous_actions.feature][i] for i in steps]).tolist()
+                vectors = [cols[spec.continuous_actions.feature][i] for i in steps]
+                ids = spec.actions_from_vectors(vectors).tolist()
+                mm_deg = spec.moves_from_vectors(vectors)
+                moves = np.column_stack([mm_deg[:, :3] / 1000, np.radians(mm_deg[:, 3])]).tolist()
             frames = {_stream_name(k, spec, info): _video_frames(src, info, k, ep, n, fps) for k in video_keys}
             params = json.loads(ep.get("msbot/parameters") or "{}") or {}
             params = spec.resolve_params({k: str(v) for k, v in params.items()}) if params else \
@@ -219,9 +223,10 @@ def import_lerobot(src: str | Path, dataset: str | Path, cfg: LeRobotImportConfi
                     pcm = np.clip(np.rint(np.asarray(audio[i]) * 32768), -32768, 32767).astype(np.int16)
                     start = ns - round(len(pcm) * 1e9 / audio_rate)
                     writer.write("audio", start, encode_audio(pcm, start, audio_rate), start)
-                a = spec.action(ids[k // stride])
-                writer.write_json("action", ns, {"step": k // stride, "action": a.id, "name": a.name, "key": a.key,
-                                                 "move": a.move()})
+                j = k // stride
+                a = spec.action(ids[j])
+                writer.write_json("action", ns, {"step": j, "action": a.id, "name": a.name, "key": a.key,
+                                                 "move": moves[j] if moves is not None else a.move()})
             writer.close({"steps": len(steps), "status": "imported"})
             row = ds.register(path)
             labels = _labels(cols, steps, spec)

@@ -125,6 +125,10 @@ def test_a_plain_lerobot_dataset_imports_through_a_spec_mapping(pour5, msbot, tm
     assert msbot(["label", "changepoint", ds]) == 0
     with Dataset(ds) as d:
         assert all(set(d.catalog.sources(r.id)) >= {"human", "rule", "changepoint"} for r in d.catalog.episodes())
+    again = export(msbot, ds, tmp_path / "again", "--split", "1/0", "--labels", "human")   # and back out
+    _, d2, e2, _, _ = read(again)
+    for c in ("timestamp", "frame_index", "action", "action.id", "observation.state", "observation.stage"):
+        assert np.allclose(np.array(d2[c], dtype=float), np.array(data[c], dtype=float), atol=1e-6), c
 
 
 def test_bad_lerobot_input_is_one_line(msbot, tmp_path, capsys):
