@@ -16,6 +16,11 @@ NLL splits exactly into NLL(kind) + NLL(action | kind); down-weighting the secon
 with l2 on one-hot actions, peg's four action regimes (x/y, -z, +phi, -z) over three stages are ambiguous and the
 cut fell on the wrong change (35% against the physics truth; now ~97.6%, pouring ~99.2%, 12 sim demos each).
 
+Continuous actions (--moves): the measured move of each step (an imported dataset's action vector, kept in the
+/action message) in units of the spec's step per axis, cut by the within-segment squared error of features
+factorised the same way: translation length and signed rotation at full weight, the translation's direction
+down-weighted by --within-weight.
+
 Optional sensor features (--sensors): per-step audio RMS and mean frame-to-frame change of each image/depth
 stream, z-scored per episode, added as a Gaussian cost (within-segment squared error) with a small weight. On
 simulated demonstrations they add nothing (same accuracy at weight 0.1), so they are off by default.
@@ -44,9 +49,12 @@ class ChangepointConfig:
     sensor_weight: float = 0.1     # weight of the sensors' Gaussian cost (per z-scored feature and step)
     min_size: int = 2              # shortest stage, in steps
     max_points: int = 400          # longer episodes are cut on a coarser grid (the search is quadratic)
+    moves: bool = False            # segment the measured moves (continuous actions) instead of the named actions
 
     @property
     def author(self) -> str:
+        if self.moves:
+            return "changepoint:dp-moves" + ("+sensors" if self.sensors else "")
         return "changepoint:dp-categorical" + ("+sensors" if self.sensors else "")
 
 
@@ -135,9 +143,11 @@ def segment_costs(actions, spec, cfg: ChangepointConfig, grid: np.ndarray, senso
     prefix = np.vstack([np.zeros((1, spec.num_actions)), np.cumsum(np.eye(spec.num_actions)[a], 0)])[grid]
     counts = np.maximum(prefix[None, :, :] - prefix[:, None, :], 0)            # [start, end, action]
     kind = motion_kinds(spec)
-    cost = _nll(counts @ np.eye(len(MOTION_KINDS))[kind], cfg.prior)
-    for g in np.unique(kind):                                                  # NLL(action | kind)
-        cost += cfg.within_weight * _nll(counts[..., kind == g], cfg.prior)
+    cost = np.zeros(counts.shape[:2])
+    if not cfg.moves:
+        cost += _nll(counts @ np.eye(len(MOTION_KINDS))[kind], cfg.prior)
+        for g in np.unique(kind):                                              # NLL(action | kind)
+            cost += cfg.within_weight * _nll(counts[..., kind == g], cfg.prior)
     if sensors is not None and sensors.shape[1]:
         s1 = np.vstack([np.zeros((1, sensors.shape[1])), np.cumsum(sensors, 0)])[grid]
         s2 = np.vstack([np.zeros((1, sensors.shape[1])), np.cumsum(sensors ** 2, 0)])[grid]
@@ -183,14 +193,29 @@ def segment(actions, spec, cfg: ChangepointConfig = ChangepointConfig(), sensors
     return [lo + int(grid[c]) for c in optimal_partition(cost, s)]
 
 
+def step_moves(ep: Episode, spec, within_weight: float = 0.1) -> np.ndarray:
+    """Each step's measured move (the /action message's `move`: continuous actions keep theirs) in units of the
+    spec's own step per axis, as features factorised like the categorical cost: the kind of motion (how far it
+    translates, how far and which way it rotates) at full weight, the direction of a translation down-weighted."""
+    moves = np.array([s.message["move"] for s in ep.read("action")], dtype=np.float64).reshape(-1, 4)
+    unit = np.array([max((abs(m[k]) for m in (a.move() for a in spec.actions)), default=0.0) for k in range(4)])
+    m = moves / np.where(unit > 0, unit, 1.0)
+    return np.column_stack([np.linalg.norm(m[:, :3], axis=1), m[:, 3], within_weight ** 0.5 * m[:, :3]])
+
+
 def changepoint_labels(ep: Episode, spec, actions, cfg: ChangepointConfig = ChangepointConfig()):
-    names, sens = ["actions"], None
+    names, sens = (["moves"], step_moves(ep, spec, cfg.within_weight)) if cfg.moves else (["actions"], None)
     if cfg.sensors:
         feats, sens_names = sensor_features(ep, spec)
         if feats.shape[1] and len(feats) == len(actions):
-            sens, names = zscore(feats), names + sens_names
+            feats = zscore(feats) * (cfg.sensor_weight ** 0.5 if cfg.moves else 1.0)
+            sens, names = (feats if sens is None else np.hstack([sens, feats])), names + sens_names
+    if cfg.moves:   # the Gaussian cost alone, at full weight on the moves
+        cfg = replace(cfg, sensor_weight=1.0)
     bounds = segment(actions, spec, cfg, sens)
-    info = {"method": "optimal partition, categorical cost factorised by kind of motion", "features": names,
+    method = "optimal partition, Gaussian cost on the measured moves" if cfg.moves else \
+        "optimal partition, categorical cost factorised by kind of motion"
+    info = {"method": method, "features": names,
             "boundaries": bounds, "within_weight": cfg.within_weight, "prior": cfg.prior,
             "sensor_weight": cfg.sensor_weight if sens is not None else 0.0, "min_size": cfg.min_size}
     return labels_from_boundaries(bounds, len(actions)), info

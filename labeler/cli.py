@@ -50,6 +50,8 @@ def register(sub):
                    help="weight of the action within its kind of motion (hold/translate/rotate+/rotate-) next to the "
                         "kind itself; 1 = plain categorical cost (default 0.1)")
     q.add_argument("--sensor-weight", type=float, default=0.1, help="weight of the sensor features (default 0.1)")
+    q.add_argument("--moves", action="store_true", help="segment each step's measured move (continuous actions, "
+                                                       "e.g. an imported LeRobot dataset) instead of the named actions")
     _common(q)
     q.set_defaults(func=cmd_changepoint)
 
@@ -184,7 +186,8 @@ def cmd_changepoint(args):
     from .changepoint import ChangepointConfig, label_dataset
     if args.within_weight < 0 or args.sensor_weight < 0:
         raise UserError("--within-weight and --sensor-weight must not be negative")
-    cfg = ChangepointConfig(within_weight=args.within_weight, sensor_weight=args.sensor_weight, sensors=args.sensors)
+    cfg = ChangepointConfig(within_weight=args.within_weight, sensor_weight=args.sensor_weight, sensors=args.sensors,
+                            moves=args.moves)
     with _open(args.dataset) as ds:
         bar, tick = _bar(_count(ds, args.episode), "change-point labels")
         with bar:

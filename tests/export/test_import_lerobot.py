@@ -123,6 +123,7 @@ def test_a_plain_lerobot_dataset_imports_through_a_spec_mapping(pour5, msbot, tm
             assert rev.source == "human" and rev.author.startswith("lerobot:")
     assert msbot(["label", "rules", ds]) == 0
     assert msbot(["label", "changepoint", ds]) == 0
+    assert msbot(["label", "changepoint", ds, "--moves"]) == 0        # on the continuous moves themselves
     with Dataset(ds) as d:
         assert all(set(d.catalog.sources(r.id)) >= {"human", "rule", "changepoint"} for r in d.catalog.episodes())
     again = export(msbot, ds, tmp_path / "again", "--split", "1/0", "--labels", "human")   # and back out

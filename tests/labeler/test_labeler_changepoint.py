@@ -58,4 +58,9 @@ def test_changepoint_agrees_with_physics_truth(tmp_path, task):
     assert label_dataset(ds)["stored"] == 2
     r = evaluate(ds, "changepoint", "truth")
     assert r["episodes"] == 2 and r["accuracy"] >= 0.9 and r["worst_boundary_error"] <= 6, r
+    # the measured moves alone (what an imported dataset's continuous actions give) cut as well
+    assert label_dataset(ds, ChangepointConfig(moves=True))["stored"] == 2
+    r = evaluate(ds, "changepoint", "truth")
+    assert r["episodes"] == 2 and r["accuracy"] >= 0.9 and r["worst_boundary_error"] <= 6, r
+    assert ds.catalog.newest(ds.catalog.episodes()[0].id, "changepoint").author == "changepoint:dp-moves"
     ds.close()
