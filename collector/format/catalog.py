@@ -17,7 +17,7 @@ import os
 import sqlite3
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -176,7 +176,7 @@ class Catalog:
 
     @contextmanager
     def _locked_batch(self):
-        with self.journal.locked() if self.journal is not None else _nothing():
+        with self.journal.locked() if self.journal is not None else nullcontext():
             self._reopen_if_replaced()
             self.db.execute("BEGIN IMMEDIATE")
             self._pending, size, appended = [], None, False
@@ -456,11 +456,6 @@ def _inode(path: Path) -> int | None:
         return os.stat(path).st_ino
     except FileNotFoundError:
         return None
-
-
-@contextmanager
-def _nothing():
-    yield
 
 
 def _writable(path: Path) -> bool:

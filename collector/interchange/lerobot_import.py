@@ -23,9 +23,6 @@ from ..format.episode import EpisodeWriter, encode_audio, encode_depth, encode_i
 from ..format.spec import TaskSpec, load_task
 from ..progress import progress
 
-IMAGE_STREAMS = {"rgb", "tactile"}
-
-
 @dataclass(frozen=True)
 class LeRobotImportConfig:
     task: str | None = None       # spec name or file; default: the task an msbot export names
@@ -115,12 +112,10 @@ def _video_frames(src: Path, info: dict, key: str, ep: dict, n: int, fps: int) -
     return out
 
 
-def _stream_name(key: str, spec: TaskSpec, info: dict) -> str:
-    name = key.rsplit(".", 1)[-1]
+def _stream_name(key: str, info: dict) -> str:
+    """observation.images.rgb -> rgb; a depth-map video is /depth whatever its key."""
     feature = info["features"][key].get("info", {})
-    if feature.get("is_depth_map") or feature.get("video.is_depth_map"):
-        return "depth"
-    return name if name in IMAGE_STREAMS or name == "depth" else name
+    return "depth" if feature.get("is_depth_map") or feature.get("video.is_depth_map") else key.rsplit(".", 1)[-1]
 
 
 def _labels(cols: dict, rows: np.ndarray, spec: TaskSpec) -> list[int] | None:
@@ -194,7 +189,7 @@ def import_lerobot(src: str | Path, dataset: str | Path, cfg: LeRobotImportConfi
                 ids = spec.actions_from_vectors(vectors).tolist()
                 mm_deg = spec.moves_from_vectors(vectors)
                 moves = np.column_stack([mm_deg[:, :3] / 1000, np.radians(mm_deg[:, 3])]).tolist()
-            frames = {_stream_name(k, spec, info): _video_frames(src, info, k, ep, n, fps) for k in video_keys}
+            frames = {_stream_name(k, info): _video_frames(src, info, k, ep, n, fps) for k in video_keys}
             params = json.loads(ep.get("msbot/parameters") or "{}") or {}
             params = spec.resolve_params({k: str(v) for k, v in params.items()}) if params else \
                 spec.resolve_params({})
