@@ -320,3 +320,25 @@ def test_damaged_chunk_is_one_line_and_recover_keeps_the_rest(tmp_path, monkeypa
         assert rec.damaged_chunks == 1 and 0 < rec.messages < total
         for s in b.streams:
             b.read(s)                              # everything kept reads cleanly
+
+
+def test_a_dataset_from_before_journals_gets_one_from_its_catalog(tmp_path):
+    """An older release's dataset: catalog.sqlite without journal tables, no journal.jsonl."""
+    root = make_dataset(tmp_path / "ds", n=2)
+    with Dataset(root) as ds:
+        base = ds.catalog.add_revision("peg-0", [0] * 5 + [1] * 4 + [2] * 3, "rule", "bot")
+        ds.catalog.add_revision("peg-0", [0] * 6 + [1] * 3 + [2] * 3, "human", "ana", parent_id=base.id)
+        ds.catalog.review("peg-1", "rejected", "ana", "blurry")
+    before = dump(root)
+    old = root / "old.sqlite"
+    with sqlite3.connect(root / "catalog.sqlite") as live, sqlite3.connect(old) as db:
+        for table in ("episodes", "reviews", "revisions"):   # the old schema: these three tables only
+            db.execute(live.execute("SELECT sql FROM sqlite_master WHERE name=?", (table,)).fetchone()[0])
+            rows = live.execute(f"SELECT * FROM {table}").fetchall()
+            db.executemany(f"INSERT INTO {table} VALUES ({','.join('?' * len(rows[0]))})", rows)
+    for name in ("catalog.sqlite", "catalog.sqlite-wal", "catalog.sqlite-shm", "journal.jsonl"):
+        (root / name).unlink(missing_ok=True)
+    old.rename(root / "catalog.sqlite")
+    assert dump(root) == before                       # opens as it was; its rows became the journal's first lines
+    assert (root / "journal.jsonl").stat().st_size > 0
+    assert rebuild_from_journal(root) == before       # and the journal alone restores them, ids and parents
