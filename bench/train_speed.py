@@ -1,0 +1,106 @@
+"""Training throughput: samples per second of each method's training step (batch from the memory-mapped training
+set, augmentation, forward, loss, backward, Adam step) on this machine, small configuration.
+
+    .venv/bin/python bench/train_speed.py [--batches 20] [--repeats 3] [--methods msbot,concat,du,mulsa]
+    .venv/bin/python bench/train_speed.py --baseline-src DIR    # the same measurement of an older checkout, same run
+
+The training set is built once from simulated demonstrations (2 per task) at the default preprocessing (images
+140x105, six 64x48 log-mel pieces). Target (issue 16): >= 4x the baseline for MS-Bot small. Figures are medians of
+--repeats timed runs of --batches batches of 32, after two warm-up batches.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+# Runs in a fresh process for each method (and for the baseline checkout, with its code on sys.path); prints one
+# JSON line of samples per second.
+TIMER = r'''
+import json, sys, time
+import numpy as np, torch
+sys.path.insert(0, sys.argv[1])
+from trainer.train import make_config, run_batch, batches, epoch_generator
+from trainer.trainset import TrainSet
+from trainer.model import build_model
+ts_path, method, n_batches, repeats, threads = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
+torch.set_num_threads(threads)
+ts = TrainSet(ts_path)
+cfg = make_config(method, None, "small")
+torch.manual_seed(0)
+model = build_model(ts.info, cfg.model, ts.pre.frames)
+optim = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+idx = ts.indices("train")
+gen = epoch_generator(0, 0)
+plan = batches(np.resize(idx, 32 * (n_batches + 2)), 32)
+model.train()
+def step(b):
+    loss, _ = run_batch(model, ts, b, cfg, "cpu", True, gen)
+    optim.zero_grad(set_to_none=True); loss.backward(); optim.step()
+rates = []
+for r in range(repeats):
+    step(plan[0]); step(plan[1])
+    t = time.perf_counter()
+    for b in plan[2:]:
+        step(b)
+    rates.append(32 * n_batches / (time.perf_counter() - t))
+print(json.dumps({"rates": rates}))
+'''
+
+
+def build_trainset(tmp: Path) -> dict[str, Path]:
+    from collector import Dataset, load_task
+    from collector.record.scripted import record_scripted
+    from trainer.trainset import BuildOptions, build
+    out = {}
+    for task in ("pouring", "peg_insertion"):
+        spec = load_task(task)
+        with Dataset(tmp / task, create=True) as ds:
+            for k in range(2):
+                record_scripted(ds, spec, spec.resolve_params({}), seed=k)
+        build(tmp / task, tmp / f"{task}.ts", BuildOptions(split=(1, 0), labels=("truth",)))   # physics stages
+        out[task] = tmp / f"{task}.ts"
+    return out
+
+
+def measure(src: Path, ts: Path, method: str, args) -> list[float]:
+    r = subprocess.run([sys.executable, "-c", TIMER, str(src), str(ts), method, str(args.batches),
+                        str(args.repeats), str(args.threads)], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(src)})
+    if r.returncode != 0:
+        raise SystemExit(f"{method} at {src}: {r.stderr.strip().splitlines()[-1]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])["rates"]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batches", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--methods", default="msbot,concat,du,mulsa")
+    ap.add_argument("--baseline-src", type=Path, help="an older checkout to time the same way, in the same run")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        sets = build_trainset(Path(tmp))
+        print(f"{args.batches} batches of 32 x {args.repeats} runs per method, {args.threads} threads, small config")
+        for task, ts in sets.items():
+            for method in args.methods.split(","):
+                rates = measure(ROOT, ts, method, args)
+                line = f"{task:14s} {method:7s} {statistics.median(rates):7.1f} samples/s " \
+                       f"(runs {', '.join(f'{x:.1f}' for x in rates)})"
+                if args.baseline_src:
+                    base = statistics.median(measure(args.baseline_src.resolve(), ts, method, args))
+                    line += f"; baseline {base:.1f} samples/s, {statistics.median(rates) / base:.2f}x"
+                print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
