@@ -239,6 +239,10 @@ def readonly_dataset(tmp_path):
     """A dataset that another user may read but not write (the tests run as root, so as `nobody`)."""
     if shutil.which("setpriv") is None:
         pytest.skip("setpriv (util-linux) is not installed")
+    probe = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c",
+                            "import collector"], capture_output=True, cwd="/")
+    if probe.returncode != 0:   # the checkout lies where that user cannot reach it (a private home directory)
+        pytest.skip("user nobody cannot run this checkout's Python")
     base = Path(tempfile.mkdtemp(prefix="msbot-ro-"))
     try:
         os.chmod(base, 0o755)
