@@ -218,7 +218,6 @@ class Session:
         with self.viewer.catalog_lock:
             cat = self.viewer.catalog()
             rows = cat.episodes(task=task, status=status)
-            sources = cat.sources_by_episode()
         pages = max(1, -(-len(rows) // PAGE_ROWS))
         ids = [e.id for e in rows]
         page = int(self.page.value)
@@ -235,6 +234,8 @@ class Session:
         finally:
             self._menu_syncing = False
         shown = rows[(page - 1) * PAGE_ROWS:page * PAGE_ROWS]
+        with self.viewer.catalog_lock:
+            sources = self.viewer.catalog().sources_by_episode(e.id for e in shown)
         lines = [f"Episodes {(page - 1) * PAGE_ROWS + 1}–{(page - 1) * PAGE_ROWS + len(shown)} of {len(rows)}",
                  "", "| episode | task | parameters | s | labels | review |", "|---|---|---|---|---|---|"]
         for e in shown:

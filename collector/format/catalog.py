@@ -271,7 +271,8 @@ class Catalog:
                 (e["id"], e["episode"], e["source"], json.dumps(e["labels"]), e["author"], e["created_at"],
                  e.get("parent"), json.dumps(e.get("info") or {}, sort_keys=True)))
         elif op == "review":
-            self.db.execute("INSERT INTO reviews(id, episode_id, status, note, author, created_at) VALUES (?,?,?,?,?,?)",
+            self.db.execute("INSERT INTO reviews(id, episode_id, status, note, author, created_at)"
+                            " VALUES (?,?,?,?,?,?)",
                             (e["id"], e["episode"], e["status"], e.get("note", ""), e["author"], e["created_at"]))
         else:
             raise JournalError(f"journal line {e.get('seq')}: unknown operation {op!r}")
@@ -367,7 +368,8 @@ class Catalog:
                 if newer is not None:
                     raise StaleRevision(f"episode {episode_id}: revision {newer} was saved after these edits "
                                         f"started (from revision {seen}); reload and apply them again")
-            e = self._write({"op": "revision", "id": self._next_id("revisions"), "episode": episode_id, "source": source,
+            e = self._write({"op": "revision", "id": self._next_id("revisions"), "episode": episode_id,
+                             "source": source,
                              "labels": labels, "author": author, "created_at": created_at or now_iso(),
                              "parent": parent_id, "info": info or {}})
         return Revision(e["id"], episode_id, source, labels, author, e["created_at"], parent_id, info or {})
@@ -407,12 +409,14 @@ class Catalog:
             return [r[0] for r in self.db.execute(
                 "SELECT DISTINCT source FROM revisions WHERE episode_id=? ORDER BY source", (episode_id,))]
 
-    def sources_by_episode(self) -> dict[str, list[str]]:
-        """Every episode's label sources, in one query (the episode table of a large dataset)."""
+    def sources_by_episode(self, episode_ids) -> dict[str, list[str]]:
+        """The label sources of the given episodes, in one query (a page of a large dataset's episode table)."""
+        ids = list(episode_ids)
         out: dict[str, list[str]] = {}
+        marks = ",".join("?" * len(ids))
         with self._lock:
-            for eid, source in self.db.execute(
-                    "SELECT DISTINCT episode_id, source FROM revisions ORDER BY episode_id, source"):
+            for eid, source in self.db.execute(f"SELECT DISTINCT episode_id, source FROM revisions"
+                                               f" WHERE episode_id IN ({marks}) ORDER BY episode_id, source", ids):
                 out.setdefault(eid, []).append(source)
         return out
 

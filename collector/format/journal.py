@@ -37,11 +37,15 @@ class Line:
     end: int        # byte offset just past its newline
 
 
+def _crc(body: dict) -> str:
+    """CRC-32 of the entry's canonical JSON (keys sorted, no spaces), without its crc key."""
+    text = json.dumps({k: v for k, v in body.items() if k != "crc"}, sort_keys=True, separators=(",", ":"))
+    return f"{zlib.crc32(text.encode()):08x}"
+
+
 def encode(entry: dict) -> bytes:
     body = {k: v for k, v in entry.items() if k != "crc"}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
-    return (json.dumps({**body, "crc": f"{zlib.crc32(text.encode()):08x}"}, sort_keys=True,
-                       separators=(",", ":")) + "\n").encode()
+    return (json.dumps({**body, "crc": _crc(body)}, sort_keys=True, separators=(",", ":")) + "\n").encode()
 
 
 def decode(raw: bytes, where: str) -> dict:
@@ -51,11 +55,9 @@ def decode(raw: bytes, where: str) -> dict:
             raise ValueError
     except ValueError:
         raise JournalError(f"{where}: not valid JSON") from None
-    body = {k: v for k, v in entry.items() if k != "crc"}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
-    if entry.get("crc") != f"{zlib.crc32(text.encode()):08x}":
+    if entry.get("crc") != _crc(entry):
         raise JournalError(f"{where}: checksum mismatch (the line was changed or damaged)")
-    return body
+    return {k: v for k, v in entry.items() if k != "crc"}
 
 
 class Journal:
