@@ -5,7 +5,6 @@ import shutil
 
 import av
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from test_export_lerobot import export, peg5, pour5, read  # noqa: F401  (module fixtures)
@@ -50,7 +49,7 @@ def test_export_import_export_round_trip(fixture, msbot, request, tmp_path, caps
     assert msbot(["import", "lerobot", first, ds]) == 0
     assert "imported 2 episodes" in capsys.readouterr().out if fixture == "peg5" else True
     second = export(msbot, ds, tmp_path / "again", "--split", "1/0")
-    (info1, d1, e1, _, _), (info2, d2, e2, _, _) = read(first), read(second)
+    (info1, d1, e1, _, _), (_, d2, e2, _, _) = read(first), read(second)
     one, two = by_source_episode(d1, e1), by_source_episode(d2, e2)
     assert one.keys() == two.keys()
     for eid in one:
