@@ -138,9 +138,17 @@ class Catalog:
         except sqlite3.DatabaseError as e:
             raise CatalogError(f"{self.path}: not a usable catalog ({e}); "
                                "'msbot catalog rebuild' recreates it from the journal and the episodes") from None
-        if self.journal is not None and not self.read_only:
+        if self.journal is not None and not self.read_only and self._behind_journal():
             with self._writing():
                 pass   # applies what a dead writer left in the journal, or starts the journal of an old dataset
+
+    def _behind_journal(self) -> bool:
+        """Whether opening needs the write lock: the journal has bytes past the last line the catalog holds (a dead
+        writer's lines, a torn tail, a lost catalog), or an old dataset has no journal yet. Most opens read only."""
+        last = self.db.execute("SELECT end FROM journal_applied ORDER BY seq DESC LIMIT 1").fetchone()
+        if last is None:
+            return self.journal.size() > 0 or self.db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] > 0
+        return self.journal.size() != last[0]
 
     def close(self):
         self.db.close()
