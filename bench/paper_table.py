@@ -1,14 +1,16 @@
-"""The paper's Table 1 on the simulator: collect, label, build, train the four methods on both tasks, evaluate.
+"""The paper's Tables 1 and 2 on the simulator: collect, label, build, train the four methods (and MS-Bot's three
+ablations) on both tasks with several seeds, evaluate them in closed loop, in distribution and on the test range.
 
     python bench/paper_table.py [--out DIR] [--quick] [--plan]
 
-Phases, each skipped when its output exists (run the same command again to continue an interrupted run):
+Phases, each skipping what exists (run the same command again to continue an interrupted run):
   collect   scripted demonstrations, 30 per setting (pouring: initial 90/120 g x target 40/60 g; peg: one setting),
             sensors rendered at 160x120, 10 Hz (the training set keeps 140x105 frames, one per 0.2 s step)
   label     the spec's rule labels (labeler.rules.label_dataset)
   build     one training set per task, split 20 train / 10 validation per setting
-  train     msbot, concat, du, mulsa with the small configuration, a fixed number of batches per epoch
-  eval      closed loop in the simulator on the test distribution (pouring target 0-6 cm off, demos 0-3 cm)
+  first     seed 0 of every method (and, on pouring, of each ablation): train, then evaluate 10 episodes per setting
+            in distribution and (where the spec has a test distribution: pouring, target 0-6 cm off) on the test range
+  seeds     seeds 1.. of MS-Bot and of the best baseline of each task (by seed 0's in-distribution score)
 Output: DIR/table.md, DIR/results.json, DIR/phases.json (wall time per phase) beside data/, trainsets/, runs/.
 The small configuration must finish on this 2-core CPU within 90 minutes; the plan below is sized for that and
 printed, with a per-phase time estimate, before anything runs.
@@ -31,23 +33,29 @@ from collector.progress import progress  # noqa: E402
 
 TASKS = ("pouring", "peg_insertion")
 METHODS = ("concat", "du", "mulsa", "msbot")          # the paper's row order
-LABELS = {"concat": "Concat", "du": "Du et al.", "mulsa": "MULSA", "msbot": "MS-Bot"}
+BASELINES = ("concat", "du", "mulsa")
+LABELS = {"concat": "Concat", "du": "Du et al.", "mulsa": "MULSA", "msbot": "MS-Bot",
+          "no_blur": "MS-Bot w/o random attention blur", "no_stage": "MS-Bot w/o stage comprehension",
+          "no_state": "MS-Bot w/o state tokenizer"}
 # Table 1 of the paper (real robot): pouring error in grams, mean ± std, by initial mass and by target mass;
-# insertion successes out of 10.
+# insertion successes out of 10. Table 2: the ablations on pouring (initial 90/120 g, target 40/60 g).
 PAPER = {"concat": ((4.80, 1.14), (8.72, 2.39), (8.40, 2.21), (6.54, 2.14), 5),
          "du": ((4.32, 1.22), (7.79, 2.11), (8.54, 2.04), (6.26, 2.01), 5),
          "mulsa": ((3.05, 1.01), (6.42, 1.98), (7.12, 1.66), (4.19, 1.24), 6),
-         "msbot": ((1.60, 1.10), (5.58, 1.79), (6.48, 1.55), (1.80, 0.95), 8)}
+         "msbot": ((1.60, 1.10), (5.58, 1.79), (6.48, 1.55), (1.80, 0.95), 8),
+         "no_blur": ((2.13, 1.04), (5.99, 1.85), (6.73, 1.66), (2.85, 1.24), None),
+         "no_stage": ((2.79, 1.06), (6.32, 1.97), (7.01, 1.70), (3.57, 1.22), None),
+         "no_state": ((3.22, 1.27), (6.82, 2.08), (7.35, 1.81), (4.32, 1.40), None)}
 COLUMNS = (("initial_mass_g", 90), ("initial_mass_g", 120), ("target_mass_g", 40), ("target_mass_g", 60))
 SENSORS = {"rgb_size": [160, 120], "depth_size": [160, 120], "tactile_size": [160, 120],
            "rgb_hz": 10, "depth_hz": 10, "tactile_hz": 10}
 
-# Costs measured on this 2-core machine while shared with other jobs (seconds); they size the plan.
+# Costs measured on this 2-core machine (seconds); they size the plan.
 COST = {"record": {"pouring": 3.0, "peg_insertion": 1.3},     # per scripted episode
         "steps": {"pouring": 145, "peg_insertion": 150},       # control steps per demonstration
         "build": 0.008,                                        # per sample (decode, resize, log-mel)
-        "batch": {"msbot": 1.2, "concat": 0.8, "du": 0.8, "mulsa": 0.8},   # per training batch of 32
-        "val": 0.008,                                          # per validation sample (forward only)
+        "batch": {"msbot": 0.19, "concat": 0.15, "du": 0.16, "mulsa": 0.16},   # per training batch of 32
+        "val": 0.002,                                          # per validation sample (forward only)
         "eval_step": {"pouring": 0.04, "peg_insertion": 0.012}}   # per closed-loop step (sim, policy, recording)
 
 
@@ -55,17 +63,36 @@ COST = {"record": {"pouring": 3.0, "peg_insertion": 1.3},     # per scripted epi
 class Plan:
     demos: int = 30                       # per setting
     split: tuple = (20, 10)
-    epochs: int = 3                       # warm-up epoch (stage tokens set after it) + 2
-    batches: int = 100                    # per epoch, batch 32: a fresh random subset of the training set each epoch
-    eval_episodes: dict = field(default_factory=lambda: {"pouring": 5, "peg_insertion": 10})   # per setting
+    epochs: int = 5                       # warm-up epoch (stage tokens set after it) + 4
+    batches: int = 150                    # per epoch, batch 32: a fresh random subset of the training set each epoch
+    lr: float = 1e-3                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
+    onset_weight: float = 10.0            # loss weight of the stage-ending decisions (trainer/model.py LossConfig)
+    eval_episodes: int = 10               # per setting and distribution
+    seeds: int = 3                        # MS-Bot and the best baseline of each task; the others get seed 0
+    ablations: tuple = ("no_blur", "no_stage", "no_state")   # on pouring, seed 0, in distribution
     eval_max_seconds: float | None = None  # None: 1.5 x the longest demonstration
     config: str = "small"
-    seed: int = 0
 
     @classmethod
     def quick(cls) -> "Plan":
-        return cls(demos=3, split=(2, 1), epochs=1, batches=3, eval_episodes={"pouring": 1, "peg_insertion": 1},
+        return cls(demos=3, split=(2, 1), epochs=1, batches=3, eval_episodes=1, seeds=2, ablations=("no_state",),
                    eval_max_seconds=10.0)
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    method: str
+    ablate: str | None
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return "-".join([self.task, self.method] + ([self.ablate] if self.ablate else []) + [f"s{self.seed}"])
+
+    @property
+    def row(self) -> str:
+        return self.ablate or self.method
 
 
 def settings(spec) -> list[dict]:
@@ -73,9 +100,23 @@ def settings(spec) -> list[dict]:
     return parameter_settings(spec, {})
 
 
+def distributions(task: str, job: Job) -> list[str]:
+    """in: as demonstrated; test: the spec's test distribution (where it has one; ablations: in distribution)."""
+    return ["in"] + (["test"] if load_task(task).test_sim and not job.ablate else [])
+
+
+def first_jobs(plan: Plan) -> list[Job]:
+    return [Job(t, m, None, 0) for t in TASKS for m in METHODS] + [Job("pouring", "msbot", a, 0) for a in plan.ablations]
+
+
+def seed_jobs(plan: Plan, best: dict) -> list[Job]:
+    return [Job(t, m, None, s) for t in TASKS for m in ("msbot", best[t]) for s in range(1, plan.seeds)]
+
+
 def estimate(plan: Plan) -> dict:
     """Seconds per phase, from COST."""
-    est = {"collect": 0.0, "label": 0.0, "build": 0.0, "train": 0.0, "eval": 0.0}
+    est = {"collect": 0.0, "label": 0.0, "build": 0.0, "first": 0.0, "seeds": 0.0}
+    per_job = {}
     for task in TASKS:
         n_set = len(settings(load_task(task)))
         demos = n_set * plan.demos
@@ -84,12 +125,19 @@ def estimate(plan: Plan) -> dict:
         est["label"] += demos * 0.05
         est["build"] += demos * steps * COST["build"]
         val = demos * plan.split[1] / sum(plan.split) * steps
+        eval_steps = steps * 1.2 if plan.eval_max_seconds is None else plan.eval_max_seconds * 5
         for m in METHODS:
-            est["train"] += plan.epochs * (plan.batches * COST["batch"][m] + val * COST["val"])
-        est["train"] += (demos * steps - val) * COST["val"]   # MS-Bot's stage tokens: one pass over the train set
-        # a policy that never finishes runs to the time limit, 1.5 x the longest demonstration
-        eval_steps = steps * 1.5 if plan.eval_max_seconds is None else plan.eval_max_seconds * 5
-        est["eval"] += len(METHODS) * n_set * plan.eval_episodes[task] * eval_steps * COST["eval_step"][task]
+            train_s = plan.epochs * (plan.batches * COST["batch"][m] + val * COST["val"])
+            if m == "msbot":
+                train_s += (demos * steps - val) * COST["val"]   # stage tokens: one pass over the training set
+            eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task]
+            per_job[(task, m)] = (train_s, eval_s)
+    for j in first_jobs(plan):
+        tr, ev = per_job[(j.task, j.method)]
+        est["first"] += tr + ev * len(distributions(j.task, j))
+    for j in seed_jobs(plan, {t: "mulsa" for t in TASKS}):
+        tr, ev = per_job[(j.task, j.method)]
+        est["seeds"] += tr + ev * len(distributions(j.task, j))
     return est
 
 
@@ -138,8 +186,8 @@ def build(out: Path, plan: Plan):
             print(f"  {task}: {m['samples']} samples (train {m['counts']['train']}, val {m['counts']['val']})")
 
 
-def run_dir(out: Path, task: str, method: str) -> Path:
-    return out / "runs" / f"{task}-{method}"
+def run_dir(out: Path, job: Job) -> Path:
+    return out / "runs" / job.name
 
 
 def trained(run: Path, plan: Plan) -> bool:
@@ -147,72 +195,191 @@ def trained(run: Path, plan: Plan) -> bool:
     return m.exists() and any(json.loads(x)["epoch"] >= plan.epochs for x in m.read_text().splitlines() if x.strip())
 
 
-def train(out: Path, plan: Plan):
-    from trainer.train import make_config, train as train_run
-    for task in TASKS:
-        for method in METHODS:
-            run = run_dir(out, task, method)
-            if trained(run, plan):
-                continue
-            print(f"  training {task} {method}")
-            cfg = make_config(method, None, plan.config, train__epochs=plan.epochs, train__max_batches=plan.batches,
-                              train__seed=plan.seed)
-            m = train_run(out / "trainsets" / task, run, cfg, resume=(run / "checkpoint.pt").exists())
-            print(f"    epoch {m['epoch']}: train acc {m['train_acc']:.2f}"
-                  + (f", val acc {m['val_acc']:.2f}" if "val_acc" in m else ""))
+def results(out: Path, job: Job, dist: str) -> dict | None:
+    f = run_dir(out, job) / "eval" / dist / "results.json"
+    return json.loads(f.read_text()) if f.exists() else None
 
 
-def evaluate(out: Path, plan: Plan):
+def do_job(out: Path, plan: Plan, job: Job):
+    """Train the job's run (unless trained) and evaluate it on each of its distributions (unless evaluated)."""
     from trainer.evaluate import EvalConfig, evaluate as eval_run
-    for task in TASKS:
-        for method in METHODS:
-            run = run_dir(out, task, method)
-            if (run / "eval" / "table" / "results.json").exists():
-                continue
-            print(f"  evaluating {task} {method}")
-            r = eval_run(run, EvalConfig(episodes=plan.eval_episodes[task], test_range=True, name="table",
-                                         max_seconds=plan.eval_max_seconds))
+    from trainer.train import make_config, train as train_run
+    run = run_dir(out, job)
+    if not trained(run, plan):
+        print(f"  training {job.name}", flush=True)
+        cfg = make_config(job.method, job.ablate, plan.config, train__epochs=plan.epochs,
+                          train__max_batches=plan.batches, train__seed=job.seed, train__lr=plan.lr,
+                          loss__onset_weight=plan.onset_weight)
+        m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists())
+        print(f"    epoch {m['epoch']}: train acc {m['train_acc']:.2f}"
+              + (f", val acc {m['val_acc']:.2f}, onset error {m['val_onset_err']:.1f} steps" if "val_acc" in m
+                 else ""), flush=True)
+    for dist in distributions(job.task, job):
+        if results(out, job, dist) is None:
+            print(f"  evaluating {job.name} ({dist})", flush=True)
+            r = eval_run(run, EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
+                                         max_seconds=plan.eval_max_seconds, seed=10_000 + 100 * job.seed))
             o = r["overall"]
-            print("    " + ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items()))
+            print("    " + ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items()),
+                  flush=True)
 
 
-PHASES = (("collect", collect), ("label", label), ("build", build), ("train", train), ("eval", evaluate))
+def first(out: Path, plan: Plan):
+    for job in first_jobs(plan):
+        do_job(out, plan, job)
+
+
+def score(out: Path, job: Job, dist: str = "in") -> float:
+    """Lower is better: mean pouring error (g), or minus the insertion successes."""
+    o = results(out, job, dist)["overall"]
+    return o["scores"]["error_g"]["mean"] if "error_g" in o["scores"] else -o["successes"]
+
+
+def best_baselines(out: Path) -> dict:
+    return {t: min(BASELINES, key=lambda m: score(out, Job(t, m, None, 0))) for t in TASKS}
+
+
+def seeds(out: Path, plan: Plan):
+    best = best_baselines(out)
+    print("  best baselines (seed 0, in distribution): " + ", ".join(f"{t} {LABELS[m]}" for t, m in best.items()))
+    for job in seed_jobs(plan, best):
+        do_job(out, plan, job)
+
+
+PHASES = (("collect", collect), ("label", label), ("build", build), ("first", first), ("seeds", seeds))
 
 
 # ---------------------------------------------------------------- the table
 
-def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
+def se(values) -> float:
     import numpy as np
-    rows, doc = [], {"plan": asdict(plan), "phases": phases, "methods": {}}
-    for method in METHODS:
-        pour = json.loads((run_dir(out, "pouring", method) / "eval" / "table" / "results.json").read_text())
-        peg = json.loads((run_dir(out, "peg_insertion", method) / "eval" / "table" / "results.json").read_text())
+    v = np.asarray(values, float)
+    return float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
+
+
+def cell_stats(out: Path, jobs: list[Job], dist: str) -> dict:
+    """Per pouring column and for insertion: the mean over seeds of each seed's mean, ± the standard error over
+    seeds (with one seed: over that seed's episodes)."""
+    import numpy as np
+    runs = [results(out, j, dist) for j in jobs]
+    runs = [r for r in runs if r is not None]
+    doc = {"seeds": len(runs)}
+    if not runs:
+        return doc
+    if runs[0]["task"] == "pouring":
         cols = []
         for key, value in COLUMNS:   # the paper's columns: episodes of every setting with this mass
-            err = np.array([e["scores"]["error_g"] for e in pour["episodes"] if e["setting"][key] == value])
-            cols.append((float(err.mean()), float(err.std()), len(err)) if len(err) else (math.nan, math.nan, 0))
-        o = peg["overall"]
-        doc["methods"][method] = {"pouring": [dict(zip(("mean", "std", "n"), c)) for c in cols],
-                                  "pouring_settings": pour["settings"],
-                                  "insertion": {"successes": o["successes"], "episodes": o["episodes"]}}
-        p = PAPER[method]
-        cells = [f"{m:.2f} ± {s:.2f} ({pm:.2f} ± {ps:.2f})" for (m, s, _), (pm, ps) in zip(cols, p[:4])]
-        rows.append(f"| {LABELS[method]} | " + " | ".join(cells)
-                    + f" | {o['successes']}/{o['episodes']} ({p[4]}/10) |")
-    rows.append(expert_row(out))
-    n_pour = plan.eval_episodes["pouring"] * 2
-    md = ["# MS-Bot Table 1 on the simulator (paper's real-robot values in parentheses)", "",
-          f"Pouring error in grams, mean ± std over {n_pour} episodes per column (each column pools the two "
-          f"settings with that mass); insertion successes. Test distribution: pouring target 0-6 cm off "
-          f"(demonstrations 0-3 cm). Small configuration, {plan.epochs} epochs x {plan.batches} batches of 32, "
-          f"{plan.demos} demonstrations per setting ({plan.split[0]}/{plan.split[1]} split).", "",
-          "| Method | Pouring initial 90 g | initial 120 g | target 40 g | target 60 g | Insertion |",
-          "|---|---|---|---|---|---|", *rows, "",
-          "| phase | wall time |", "|---|---|",
-          *[f"| {k} | {fmt_s(v['wall_s']).strip()}{' (over several runs)' if v.get('resumed') else ''} |"
-            for k, v in phases.items()],
-          f"| total | {fmt_s(sum(v['wall_s'] for v in phases.values())).strip()} |", ""]
-    return "\n".join(md), doc
+            per = [np.array([e["scores"]["error_g"] for e in r["episodes"] if e["setting"][key] == value])
+                   for r in runs]
+            means = [float(x.mean()) for x in per]
+            cols.append({"mean": float(np.mean(means)), "se": se(means) if len(runs) > 1 else se(per[0]),
+                         "std": float(np.concatenate(per).std()), "seed_means": means,
+                         "episodes": int(sum(len(x) for x in per))})
+        doc["pouring"] = cols
+    else:
+        succ = [r["overall"]["successes"] for r in runs]
+        eps = runs[0]["overall"]["episodes"]
+        one = [float(bool(e["scores"].get("success"))) * eps for e in runs[0]["episodes"]]
+        doc["insertion"] = {"mean": float(np.mean(succ)), "se": se(succ) if len(runs) > 1 else se(one),
+                            "per_seed": succ, "episodes": eps}
+    return doc
+
+
+def fmt(c: dict) -> str:
+    return f"{c['mean']:.2f} ± {c['se']:.2f}" if not math.isnan(c["se"]) else f"{c['mean']:.2f}"
+
+
+def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
+    best = best_baselines(out)
+    doc = {"plan": asdict(plan), "phases": phases, "best_baselines": best, "rows": {}}
+    all_jobs = first_jobs(plan) + seed_jobs(plan, best)
+    stats = {}
+    for row in list(METHODS) + list(plan.ablations):
+        for task in TASKS:
+            jobs = [j for j in all_jobs if j.task == task and j.row == row]
+            for dist in ("in", "test"):
+                if jobs and dist in distributions(task, jobs[0]):
+                    stats[(row, task, dist)] = cell_stats(out, jobs, dist)
+        doc["rows"][row] = {f"{t}/{d}": v for (r, t, d), v in stats.items() if r == row}
+
+    def pour_cells(row, dist, paper=True):
+        c = stats.get((row, "pouring", dist), {}).get("pouring")
+        if not c:
+            return ["-"] * 4
+        p = PAPER[row]
+        return [fmt(x) + (f" ({pm:.2f})" if paper else "") for x, (pm, _) in zip(c, p[:4])]
+
+    def seeds_of(row, task):
+        return stats.get((row, task, "in"), {}).get("seeds", 0)
+    lines = ["# MS-Bot's Tables 1 and 2 on the simulator", "",
+             f"Small configuration: {plan.epochs} epochs x {plan.batches} batches of 32 (lr {plan.lr}, stage-ending "
+             f"decisions weighted x{plan.onset_weight:g}), {plan.demos} demonstrations per setting "
+             f"({plan.split[0]}/{plan.split[1]} split), {plan.eval_episodes} closed-loop episodes per setting. "
+             "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
+             f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "
+             "episodes); the paper's real-robot means in parentheses.", ""]
+    for dist, title in (("in", "In distribution (as demonstrated: pouring target 0-3 cm off)"),
+                        ("test", "Test range (pouring target 0-6 cm off; the peg task has no other range)")):
+        lines += [f"## {title}", "",
+                  "| Method | seeds (pour/peg) | initial 90 g | initial 120 g | target 40 g | target 60 g | Insertion |",
+                  "|---|---|---|---|---|---|---|"]
+        for row in METHODS:
+            peg = stats.get((row, "peg_insertion", "in"), {}).get("insertion")
+            pc = f"{fmt(peg)} ({PAPER[row][4]}/10)" if peg else "-"
+            lines.append(f"| {LABELS[row]} | {seeds_of(row, 'pouring')}/{seeds_of(row, 'peg_insertion')} | "
+                         + " | ".join(pour_cells(row, dist)) + f" | {pc} |")
+        if dist == "in":
+            lines.append(expert_row(out))
+        lines.append("")
+    if plan.ablations:
+        lines += ["## Ablations on pouring, in distribution (paper Table 2)", "",
+                  "| Model | seeds | initial 90 g | initial 120 g | target 40 g | target 60 g | mean |",
+                  "|---|---|---|---|---|---|---|"]
+        for row in ("msbot",) + tuple(plan.ablations):
+            c = stats.get((row, "pouring", "in"), {}).get("pouring")
+            m = f"{sum(x['mean'] for x in c) / 4:.2f}" if c else "-"
+            lines.append(f"| {LABELS[row]} | {seeds_of(row, 'pouring')} | " + " | ".join(pour_cells(row, "in"))
+                         + f" | {m} |")
+        lines.append("")
+    doc["targets"] = targets(stats, plan)
+    lines += ["## Targets (issue 16, in distribution)", "", *[f"- {t}" for t in doc["targets"]], "",
+              "| phase | wall time |", "|---|---|",
+              *[f"| {k} | {fmt_s(v['wall_s']).strip()}{' (over several runs)' if v.get('resumed') else ''} |"
+                for k, v in phases.items()],
+              f"| total | {fmt_s(sum(v['wall_s'] for v in phases.values())).strip()} |", ""]
+    return "\n".join(lines), doc
+
+
+def targets(stats: dict, plan: Plan) -> list[str]:
+    out = []
+
+    def pour(row):
+        return stats.get((row, "pouring", "in"), {}).get("pouring")
+
+    def peg(row):
+        c = stats.get((row, "peg_insertion", "in"), {}).get("insertion")
+        return c["mean"] if c else math.nan
+    ms = pour("msbot")
+    if ms:
+        worst = max(c["mean"] for c in ms)
+        out.append(f"MS-Bot pouring error <= 5 g in every column: {'met' if worst <= 5 else 'NOT met'} "
+                   f"(worst column {worst:.2f} g)")
+        lowest = sum(all(c["mean"] <= (pour(b) or ms)[i]["mean"] for b in BASELINES) for i, c in enumerate(ms))
+        out.append(f"MS-Bot lowest error of the four in >= 3 of 4 columns: {'met' if lowest >= 3 else 'NOT met'} "
+                   f"({lowest} of 4)")
+        for a in plan.ablations:
+            ab = pour(a)
+            if ab:
+                worse = sum(x["mean"] for x in ab) > sum(x["mean"] for x in ms)
+                out.append(f"{LABELS[a]} worse than the full model (mean over columns): "
+                           f"{'met' if worse else 'NOT met'} ({sum(x['mean'] for x in ab) / 4:.2f} vs "
+                           f"{sum(x['mean'] for x in ms) / 4:.2f} g)")
+    n = peg("msbot")
+    out.append(f"MS-Bot insertion >= 8/{plan.eval_episodes}: {'met' if n >= 0.8 * plan.eval_episodes else 'NOT met'} "
+               f"({n:.1f})")
+    top = max(peg(b) for b in BASELINES)
+    out.append(f"MS-Bot insertion count highest: {'met' if n >= top else 'NOT met'} ({n:.1f} vs best baseline {top:.1f})")
+    return out
 
 
 def expert_row(out: Path) -> str:
@@ -231,7 +398,7 @@ def expert_row(out: Path) -> str:
         err = np.array([res["error_g"] for p, res in scores["pouring"] if p[key] == value and "error_g" in res])
         cells.append(f"{err.mean():.2f} ± {err.std():.2f}" if len(err) else "-")
     peg = [bool(res.get("success")) for _, res in scores["peg_insertion"]]
-    return "| scripted expert (its demos) | " + " | ".join(cells) + f" | {sum(peg)}/{len(peg)} |"
+    return "| scripted expert (its demos; ± std) | - | " + " | ".join(cells) + f" | {sum(peg)}/{len(peg)} |"
 
 
 def main(argv=None) -> int:

@@ -35,6 +35,9 @@ ts_path, method, n_batches, repeats, threads = sys.argv[2], sys.argv[3], int(sys
 torch.set_num_threads(threads)
 ts = TrainSet(ts_path)
 cfg = make_config(method, None, "small")
+if hasattr(ts.pre, "downsample"):   # the run's input size (older checkouts have none)
+    import dataclasses
+    ts.pre = dataclasses.replace(ts.pre, downsample=cfg.model.downsample)
 torch.manual_seed(0)
 model = build_model(ts.info, cfg.model, ts.pre.frames)
 optim = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)

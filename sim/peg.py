@@ -1,4 +1,8 @@
-"""Peg insertion with a keyway, seen from the side: the keyway's orientation is hidden inside the base.
+"""Peg insertion with a keyway: the keyway's orientation is hidden inside the base.
+
+The colour camera looks along y (its image spans x and z); the depth camera faces the base along x (its image spans
+y and z), so each of the two lateral axes is a position in one image. With the depth camera beside the colour one,
+y showed only as depth, 3.75 mm a step, under the hole's 3 mm tolerance: a policy could not align it.
 
 A gripper drives the peg through a stiff spring (the wrist and gel compliance): blocked, the arm stops once the
 spring is compressed, so the blocking force shows as gel shear. World units: cm, g, s (x right, z up); y is kinematic."""
@@ -16,6 +20,7 @@ PEG_W, PEG_L, HOLE_W, CHAMFER = 2.0, 8.0, 2.2, 0.5
 BASE_TOP, HOLE_BOTTOM, KEY_Z = 5.0, 1.0, 1.5        # the key's underside sits KEY_Z above the peg's tip
 MASS, K, MAX_COMP = 50.0, 4.0e5, 1.0                # g, dyn/cm (4 N/cm), cm of compliance before the arm stops
 CAM_D = 60.0                                        # camera distance to the base's axis (cm)
+FRONT_Y = (-14.0, 14.0)                             # the depth camera's view across y (cm): the whole start box
 
 
 @dataclass
@@ -40,7 +45,8 @@ class PegEnv(Env):
         super().__init__(cfg, sensors)
         s, xr = sensors, (-28.0, 28.0)
         self.cam = View(s.rgb_size, xr, -3.0, s.rgb_noise) if "rgb" in self.streams else None
-        self.dcam = View(s.depth_size, xr, -3.0, s.depth_noise_mm, np.uint16, 1) if "depth" in self.streams else None
+        self.dcam = (View(s.depth_size, FRONT_Y, -3.0, s.depth_noise_mm, np.uint16, 1)
+                     if "depth" in self.streams else None)
 
     def expert(self, seed: int):
         return PegExpert(self, seed)
@@ -210,7 +216,30 @@ class PegEnv(Env):
         return self._draw(self.cam, None, False)
 
     def _depth(self):
-        return self._draw(self.dcam, None, True)
+        """Front view (camera on the -x side, facing +x): across is y, up is z, the value is distance along x."""
+        v = self.dcam
+        if getattr(v, "bg", None) is None or v.bg_seed is not self.peg:
+            img = v.buf
+            ground = v.px([[0, 0]])[0, 1]
+            img[:] = 1500
+            img[ground:] = np.linspace(900, 500, img.shape[0] - ground)[:, None]
+            face = box(self.by, BASE_TOP / 2, 12, BASE_TOP)
+            cv2.fillConvexPoly(img, v.px(face), int(10 * (CAM_D + self.bx - 6)))
+            p = v.px(face)
+            v.roi = (slice(p[:, 1].min(), p[:, 1].max() + 1), slice(p[:, 0].min(), p[:, 0].max() + 1))
+            v.bg, v.bg_seed = img.copy(), self.peg
+        np.copyto(v.buf, v.bg)
+        tip = np.array(self.peg.position)
+        s = CAM_D / (CAM_D + tip[0] - self.bx)              # nearer objects look bigger
+        about = (self.by, 15.0)
+        d = int(10 * (CAM_D + tip[0] - self.bx) - 10)
+        cv2.fillConvexPoly(v.buf, v.px(box(self.gy, tip[1] + PEG_L / 2, PEG_W, PEG_L), s, about), d)
+        v.buf[v.roi] = v.bg[v.roi]                           # the base's face hides the peg in the hole
+        gz = self.g[1]
+        cv2.fillConvexPoly(v.buf, v.px(box(self.gy, gz - 0.6, PEG_W + 1.4, 1.2), s, about), d - 20)
+        p0, p1 = v.px([[self.gy, gz], [self.gy, 45]], s, about)
+        cv2.line(v.buf, tuple(map(int, p0)), tuple(map(int, p1)), d - 15, int(2.5 * v.ppc * s))
+        return v.finish(self.rng_cam)
 
     def _contact(self):
         """Gel state: the spring's offset shears the markers (blocking pushes the peg up), twisting adds torsion."""

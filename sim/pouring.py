@@ -17,6 +17,10 @@ CUP_W, CUP_H, CUP_BOTTOM = 3.6, 12.0, -5.0           # source cylinder interior 
 TGT_W, TGT_H, SCALE_H = 7.0, 8.0, 1.5                # target cup interior, scale height
 GRIP_Z, TX0, POUR_LEAD = 17.0, 3.0, 7.0              # gripper height, target x at zero offset, stream reach
 SPOUT = 0.95                                         # spout gap (cm)
+# gel shear per unit load (gel half-widths at 200 g): 40 g of beads moves the markers ~2.5 px in a 64 px wide touch
+# image, what a soft gel shows; at 0.08 it was half a pixel, under the colour jitter's reach, and the held mass
+# (initial - poured) could not be read by a policy at the small configuration's resolution
+SHEAR = 0.4
 WHITE, RED = (235, 235, 230), (200, 40, 35)
 
 
@@ -273,7 +277,7 @@ class PouringEnv(Env):
         torque = 60.0 * com + m * (self.pos[self.in_src, 0] - x0).sum()          # g cm about the grip
         a = self.cup.angle
         k = held / 200.0
-        shear = (-np.sin(a) * 0.08 * k, np.cos(a) * 0.08 * k)
+        shear = (-np.sin(a) * SHEAR * k, np.cos(a) * SHEAR * k)
         height = self.tactile.band(depth=0.6 + 0.25 * k, slope=float(np.clip(torque / 600.0, -1, 1)))
         return height, shear, float(np.clip(torque / 600.0, -1, 1)) * 0.12
 

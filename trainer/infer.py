@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from collector import UserError, parse_task
+from collector.format.episode import as_stored
 
 from .model import FusionModel, InferenceEncoder, modality_attention, prepare_frames, resolve_precision
 from .trainset import Preprocess, TaskInfo, audio_piece, audio_pieces, resize_image
@@ -60,6 +61,9 @@ class Policy:
         self.encoders = {m: InferenceEncoder(e, self.dtype) for m, e in model.encoders.items()}
         self.kinds = {m: k for m, k, _ in info.modalities}
         self.span = (pre.frames - 1) * pre.stride(info.control_hz) + 1   # steps a stack reaches back
+        # live frames (simulator, robot) go through the recording codec, as the training frames did; frames read
+        # back from an episode (replay) have been through it already
+        self.live = True
         self.reset()
 
     @classmethod
@@ -172,6 +176,8 @@ class Policy:
         return action
 
     def _encode(self, m: str, kind: str, frames: list) -> torch.Tensor:
+        if self.live:
+            frames = [as_stored(kind, np.asarray(f)) for f in frames]
         x = torch.from_numpy(np.stack([resize_image(np.asarray(f), self.pre) for f in frames]))
         if kind == "depth":
             x = x.to(torch.int32)
@@ -226,16 +232,20 @@ def replay(policy: Policy, episode, params: dict | None = None) -> list[int]:
         if k == "audio" and data.get(m):
             rate = data[m][0].message.sample_rate
     policy.reset(params if params is not None else episode.meta.get("parameters", {}), audio_rate=rate)
+    policy.live = False   # these frames were decoded from the recording: no second pass through the codec
     pos = {s: 0 for s in streams}
     out = []
-    for a in episode.read("action"):
-        batch = {}
-        for s in streams:
-            items, k = data[s], pos[s]
-            j = k
-            while j < len(items) and items[j].t_ns <= a.t_ns:
-                j += 1
-            batch[s] = [(x.t_ns, x.value) for x in items[k:j]]
-            pos[s] = j
-        out.append(policy.act_ns(batch, a.t_ns))
+    try:
+        for a in episode.read("action"):
+            batch = {}
+            for s in streams:
+                items, k = data[s], pos[s]
+                j = k
+                while j < len(items) and items[j].t_ns <= a.t_ns:
+                    j += 1
+                batch[s] = [(x.t_ns, x.value) for x in items[k:j]]
+                pos[s] = j
+            out.append(policy.act_ns(batch, a.t_ns))
+    finally:
+        policy.live = True
     return out

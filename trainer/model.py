@@ -44,6 +44,8 @@ class ModelConfig:
     beta: float = 0.5
     blur_p: float = 0.25
     small_width: int = 16              # channels of the small CNN's first layer (doubling per layer, 4 layers)
+    keypoints: bool = False            # the small CNN adds spatial-softmax keypoints to its pooled features
+    downsample: int = 1                # average-pool the cropped frames by this factor (small preset: 2, 64x48)
 
     def check(self):
         if self.method not in METHODS:
@@ -88,22 +90,20 @@ def _gray(x):
 
 
 def color_jitter(x: torch.Tensor, strength: tuple, gen=None) -> torch.Tensor:
-    """x [B, T, 3, H, W] in [0, 1]; one factor per sample, shared by its T frames (a stack is one view)."""
+    """x [B, T, 3, H, W] in [0, 1]; one factor per sample, shared by its T frames (a stack is one view).
+
+    Brightness fb, contrast fc (about the mean grey m) and saturation fs (about each pixel's grey g), applied in that
+    order, compose to one affine map, computed in one pass: fs·fc·fb·x + (1 − fs)·fc·fb·g + (1 − fc)·fb·m."""
     b, c, s = strength
     B = x.shape[0]
     shape = (B,) + (1,) * (x.dim() - 1)
 
     def factor(k):
         return (1 + (torch.rand(B, generator=gen) * 2 - 1) * k).to(x.device).view(shape)
-    if b:
-        x = x * factor(b)
-    if c:
-        mean = _gray(x).mean(dim=(-3, -2, -1), keepdim=True)
-        x = (x - mean) * factor(c) + mean
-    if s:
-        g = _gray(x)
-        x = (x - g) * factor(s) + g
-    return x.clamp(0, 1)
+    fb, fc, fs = factor(b), factor(c), factor(s)
+    g = _gray(x)
+    m = g.mean(dim=(-3, -2, -1), keepdim=True)   # per frame
+    return (x * (fs * fc * fb) + g * ((1 - fs) * fc * fb) + m * ((1 - fc) * fb)).clamp_(0, 1)
 
 
 def crop(x: torch.Tensor, size: tuple, train: bool, gen=None) -> torch.Tensor:
@@ -126,14 +126,18 @@ def prepare_frames(kind: str, x: torch.Tensor, info, pre, train=False, jitter=No
         return x.float().unsqueeze(-3)
     x = x.movedim(-1, -3) if kind == "image" else x.unsqueeze(-3)      # [..., C, H, W]
     single = x.dim() == 4                                               # [N, C, H, W]: frames, not stacks
-    x = crop(x.unsqueeze(1) if single else x, pre.crop, train, gen)
+    x = crop(x.unsqueeze(1) if single else x, pre.crop, train, gen).contiguous().float()
+    if pre.downsample > 1:   # average-pool the crop: the small configuration's input (trainset.Preprocess)
+        lead = x.shape[:-3]
+        x = F.avg_pool2d(x.flatten(0, -4), pre.downsample)
+        x = x.view(*lead, *x.shape[-3:])
     if kind == "image":
-        x = x.float() / 255.0
+        x = x / 255.0
         if train and jitter:
             x = color_jitter(x, jitter, gen)
     else:
         lo, hi = info.depth_range_mm
-        x = ((x.float() - lo) / (hi - lo)).clamp(0, 1)
+        x = ((x - lo) / (hi - lo)).clamp(0, 1)
     x = (x - 0.5) / 0.5
     return x.squeeze(1) if single else x
 
@@ -203,9 +207,11 @@ class ResNet18(nn.Module):
 
 
 class SmallCNN(nn.Module):
-    """Four stride-2 conv-BN-ReLU layers and average pooling: a CPU-sized stand-in for dry runs."""
+    """Four stride-2 conv-BN-ReLU layers: a CPU-sized stand-in for dry runs. Its features are the channels' means and,
+    with keypoints, each channel's spatial-softmax expected (x, y) position (Levine et al. 2016, as visuomotor
+    policies use): average pooling alone cannot say where something is, and aligning a peg is a matter of where."""
 
-    def __init__(self, in_channels=3, width=16):
+    def __init__(self, in_channels=3, width=16, keypoints=True):
         super().__init__()
         layers, cin = [], in_channels
         for i in range(4):
@@ -214,10 +220,22 @@ class SmallCNN(nn.Module):
                        nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
             cin = cout
         self.net = nn.Sequential(*layers)
-        self.out_dim = cin
+        self.keypoints = keypoints
+        self.out_dim = cin * (3 if keypoints else 1)
+        if keypoints:
+            self.temperature = nn.Parameter(torch.ones(()))
 
     def forward(self, x):
-        return self.net(x).mean(dim=(2, 3))
+        f = self.net(x)
+        mean = f.mean(dim=(2, 3))
+        if not self.keypoints:
+            return mean
+        N, C, h, w = f.shape
+        p = torch.softmax(f.reshape(N, C, h * w).float() / self.temperature, -1).view(N, C, h, w)
+        ys = torch.linspace(-1, 1, h, device=f.device)
+        xs = torch.linspace(-1, 1, w, device=f.device)
+        kx, ky = (p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)
+        return torch.cat([mean.float(), kx, ky], 1)
 
 
 class Encoder(nn.Module):
@@ -230,11 +248,11 @@ class Encoder(nn.Module):
             if cfg.pretrained:
                 self.backbone.load_torchvision(cfg.pretrained)
         else:
-            self.backbone = SmallCNN(channels, cfg.small_width)
+            self.backbone = SmallCNN(channels, cfg.small_width, cfg.keypoints)
         self.proj = nn.Linear(self.backbone.out_dim, cfg.dim)
 
     def forward(self, x):
-        return self.proj(self.backbone(x))
+        return self.proj(self.backbone(x.contiguous(memory_format=torch.channels_last)))
 
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -439,8 +457,10 @@ MODELS = {"msbot": MSBot, "concat": Concat, "du": Du, "mulsa": MULSA}
 
 
 def build_model(info, cfg: ModelConfig, frames: int) -> FusionModel:
+    """The method's model, its convolution weights channels-last (the layout oneDNN's CPU kernels run fastest on;
+    the encoders convert their input to match)."""
     cfg.check()
-    return MODELS[cfg.method](info, cfg, frames)
+    return MODELS[cfg.method](info, cfg, frames).to(memory_format=torch.channels_last)
 
 
 # ---------------------------------------------------------------- loss
@@ -450,6 +470,9 @@ class LossConfig:
     gate_lambda: float = 5.0     # λ (pouring 5; peg: paper 5, official code 10)
     gamma_before: int = 15       # steps before a boundary where the next stage is not penalised (γ)
     gamma_after: int = 15        # steps after a boundary where the previous stage is not penalised (code: 5)
+    # The decisions that end a stage (first tilt back, first rotation) are one step per episode. Options for them:
+    onset_weight: float = 1.0    # weight of the samples at which a label run begins (the stage-ending action)
+    logit_adjust: float = 0.0    # tau: train on logits + tau * log(class prior) (Menon et al. 2021), infer on raw
 
 
 def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
@@ -465,8 +488,18 @@ def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
     return w
 
 
-def loss_fn(out: dict, batch: dict, cfg: LossConfig) -> tuple[torch.Tensor, dict]:
-    ce = F.cross_entropy(out["logits"], batch["action"])
+def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | None = None
+            ) -> tuple[torch.Tensor, dict]:
+    logits = out["logits"]
+    if cfg.logit_adjust and log_prior is not None:
+        logits = logits + cfg.logit_adjust * log_prior.to(logits)
+    ce = F.cross_entropy(logits, batch["action"], reduction="none")
+    if cfg.onset_weight != 1.0:
+        onset = (batch["since_start"] == 0) & (batch["stage_prev"] >= 0)
+        w = torch.where(onset, cfg.onset_weight, 1.0)
+        ce = (ce * w).sum() / w.sum()
+    else:
+        ce = ce.mean()
     parts = {"ce": ce.detach()}
     loss = ce
     if out["gate"] is not None:

@@ -3,18 +3,21 @@
 A run directory holds
   config.json      everything needed to rebuild the model and its inputs (configs, TaskInfo, preprocessing, spec)
   checkpoint.pt    the last finished epoch: model, optimizer, scheduler, RNG states (written atomically)
-  best.pt          the weights with the best validation action accuracy (the last epoch's when there is no val split)
-  metrics.jsonl    one line per epoch: train and validation loss, action accuracy, stage accuracy, lr
+  best.pt          the weights with the best validation score (`select`: the stage-ending decisions' onset error
+                   by default, trainer/metrics.py; the last epoch's when there is no val split)
+  metrics.jsonl    one line per epoch: train and validation loss, action accuracy, stage accuracy, lr; validation
+                   per-action recall, balanced accuracy, onset errors
 Randomness (shuffling, crops, jitter, blur) is drawn from generators seeded by (seed, epoch), so a resumed run repeats
 exactly what an uninterrupted one does.
 """
 from __future__ import annotations
 
 import io
+import math
 import json
 import os
 import random
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +27,7 @@ from collector import UserError
 from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
-from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare
+from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare, resolve_precision
 from .trainset import TrainSet
 
 
@@ -39,8 +42,12 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     threads: int = 0              # torch CPU threads; 0: all cores this process may use
+    precision: str = "auto"       # autocast: auto (bf16 where native: CUDA, AVX512-BF16/AMX CPUs) | fp32 | bf16
     max_batches: int | None = None   # per epoch (dry runs, tests)
     eval_batch_size: int = 64
+    select: str = "onset"         # best.pt by: onset (validation onset error, lower) | acc (validation accuracy)
+    balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
+    #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch
 
 
 @dataclass
@@ -70,7 +77,7 @@ PRESETS = {
     # paper: ResNet-18 encoders, 75 epochs (a GPU job)
     "paper": {"model": {"encoder": "resnet18"}, "train": {"epochs": 75}},
     # small: a small CNN and a few epochs, for dry runs on a CPU
-    "small": {"model": {"encoder": "small"}, "train": {"epochs": 8}},
+    "small": {"model": {"encoder": "small", "downsample": 2, "keypoints": True}, "train": {"epochs": 8}},
 }
 
 
@@ -161,14 +168,20 @@ def batches(idx: np.ndarray, size: int, limit: int | None = None):
     return out[:limit] if limit else out
 
 
-def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen=None):
+def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen=None, log_prior=None,
+              preds: list | None = None):
     batch = prepare(to_device(ts.batch(idx), device), ts.info, ts.pre, train, cfg.augment if train else None, gen)
-    out = model(batch)
-    loss, parts = loss_fn(out, batch, cfg.loss)
-    stats = {"n": len(idx), "loss": float(loss.detach()) * len(idx),
-             "acc": int((out["logits"].argmax(1) == batch["action"]).sum())}
+    dtype = resolve_precision(cfg.train.precision, torch.device(device))
+    with torch.autocast(torch.device(device).type, dtype=dtype, enabled=dtype != torch.float32):
+        out = model(batch)
+        loss, parts = loss_fn(out, batch, cfg.loss, log_prior)
+    out = {k: v.float() if torch.is_tensor(v) else v for k, v in out.items()}
+    pred = out["logits"].argmax(1)
+    stats = {"n": len(idx), "loss": float(loss.detach()) * len(idx), "acc": int((pred == batch["action"]).sum())}
     if out["gate"] is not None:
         stats["stage_acc"] = int((out["gate"].argmax(1) == batch["stage"]).sum())
+    if preds is not None:
+        preds.append((batch["index"].cpu().numpy(), pred.cpu().numpy()))
     return loss, stats
 
 
@@ -187,11 +200,32 @@ def add(total: dict, stats: dict):
 
 @torch.no_grad()
 def evaluate(model, ts: TrainSet, idx, cfg: RunConfig, device) -> dict:
+    """Loss and accuracies over `idx`, and the stage-ending decisions' metrics (trainer/metrics.py)."""
+    from .metrics import decision_metrics
     model.eval()
-    total = {}
+    total, preds = {}, []
     for b in batches(idx, cfg.train.eval_batch_size):
-        add(total, run_batch(model, ts, b, cfg, device, False)[1])
-    return summarise(total)
+        add(total, run_batch(model, ts, b, cfg, device, False, preds=preds)[1])
+    rows = np.concatenate([r for r, _ in preds])
+    pred = np.concatenate([p for _, p in preds])
+    a = ts.a
+    names = [x.name for x in ts.spec.actions]
+    return {**summarise(total), **decision_metrics(a["action"][rows], a["stage"][rows], a["episode"][rows],
+                                                   a["step"][rows], pred, names, list(ts.spec.stages))}
+
+
+def log_prior(ts: TrainSet, idx, num_actions: int) -> torch.Tensor:
+    """log of the training set's action frequencies (add-one smoothed), for logit adjustment."""
+    counts = np.bincount(np.asarray(ts.a["action"][idx], np.int64), minlength=num_actions) + 1.0
+    return torch.from_numpy(np.log(counts / counts.sum())).float()
+
+
+def selection_score(metrics: dict, select: str) -> float:
+    """Higher is better: the negated validation onset error, or the validation accuracy (training accuracy
+    without a validation split)."""
+    if select == "onset" and "val_onset_err" in metrics:
+        return -metrics["val_onset_err"] + 1e-3 * metrics["val_balanced_acc"]
+    return metrics.get("val_acc", metrics["train_acc"])
 
 
 @torch.no_grad()
@@ -248,6 +282,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     elif out.exists() and any(out.iterdir()) and not resume:
         raise UserError(f"{out}: exists and is not empty; choose a new directory")
 
+    ts.pre = replace(ts.pre, downsample=cfg.model.downsample)   # the run's input size, saved in its config.json
     tc = cfg.train
     torch.set_num_threads(tc.threads or max(1, len(os.sched_getaffinity(0))))
     dist = Dist(tc.device)
@@ -257,7 +292,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         model = build_model(ts.info, cfg.model, ts.pre.frames).to(device)
         optim = torch.optim.Adam(model.parameters(), lr=tc.lr)
         sched = torch.optim.lr_scheduler.StepLR(optim, step_size=tc.lr_step, gamma=tc.lr_gamma)
-        start, best = 0, -1.0
+        start, best = 0, -math.inf
         if state is not None:
             model.load_state_dict(state["model"])
             optim.load_state_dict(state["optimizer"])
@@ -279,18 +314,25 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         if not len(train_idx):
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
+        if tc.select not in ("onset", "acc"):
+            raise UserError(f"select {tc.select!r}: choose onset or acc")
+        prior = log_prior(ts, train_idx, ts.info.num_actions).to(device)
+        sample_weights = None
+        if tc.balance:
+            sample_weights = torch.exp(-tc.balance * prior.cpu())[torch.from_numpy(
+                np.asarray(ts.a["action"][train_idx], np.int64))].double()
         metrics = {}
         with progress(enabled=dist.main and not quiet) as bar:
             task = bar.add_task("training", total=max(0, tc.epochs - start), status="")
             for epoch in range(start, tc.epochs):
                 gen = epoch_generator(tc.seed, epoch)
-                order = _order(train_idx, gen, dist, tc.seed, epoch)
+                order = _order(train_idx, gen, dist, tc.seed, epoch, sample_weights)
                 net.train()
                 total = {}
                 plan = batches(order, tc.batch_size, tc.max_batches)
                 inner = bar.add_task(f"epoch {epoch + 1}/{tc.epochs}", total=len(plan), status="")
                 for b in plan:
-                    loss, stats = run_batch(net, ts, b, cfg, device, True, gen)
+                    loss, stats = run_batch(net, ts, b, cfg, device, True, gen, prior)
                     optim.zero_grad(set_to_none=True)
                     loss.backward()
                     optim.step()
@@ -306,7 +348,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                 if dist.main:
                     if len(val_idx):
                         metrics.update({f"val_{k}": v for k, v in evaluate(model, ts, val_idx, cfg, device).items()})
-                    score = metrics.get("val_acc", metrics["train_acc"])
+                    score = selection_score(metrics, tc.select)
                     with open(out / "metrics.jsonl", "a") as f:
                         f.write(json.dumps(metrics) + "\n")
                     if score >= best:
@@ -323,7 +365,13 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         dist.close()
 
 
-def _order(train_idx, gen, dist: Dist, seed: int, epoch: int) -> np.ndarray:
+def _order(train_idx, gen, dist: Dist, seed: int, epoch: int, weights=None) -> np.ndarray:
+    """This epoch's sample order: a permutation (split between ranks), or with weights, draws with replacement
+    (each rank its own)."""
+    if weights is not None:
+        n = len(train_idx) // dist.world
+        g = torch.Generator().manual_seed(int(gen.initial_seed()) * 131 + dist.rank)
+        return train_idx[torch.multinomial(weights, n, replacement=True, generator=g).numpy()]
     if dist.enabled:
         from torch.utils.data import DistributedSampler
         sampler = DistributedSampler(range(len(train_idx)), dist.world, dist.rank, shuffle=True, seed=seed)
@@ -339,7 +387,7 @@ def _status(m: dict) -> str:
     if get("stage_acc") is not None:
         s += f" stage {get('stage_acc'):.2f}"
     if "val_acc" in m:
-        s += f" | val acc {m['val_acc']:.2f}"
+        s += f" | val acc {m['val_acc']:.2f} bal {m['val_balanced_acc']:.2f} onset {m['val_onset_err']:.1f}"
     return s
 
 

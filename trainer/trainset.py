@@ -66,6 +66,8 @@ class Preprocess:
     audio_mode: str = "window"           # window: T pieces cut from the 3 s before the action (paper);
     #   anchored: piece k is the 0.5 s before the action of the stack's k-th step, like the frames, so streaming
     #   inference encodes one new piece per step (pieces 0.6 s apart at 5 Hz: 0.1 s gaps, 3.5 s span)
+    downsample: int = 1                  # the crop average-pooled by this factor before the encoder; set by the
+    #   run's model configuration (the small one: 2, a 64x48 input), so one training set serves every configuration
 
     def stride(self, control_hz: float) -> int:
         return max(1, round(self.window_s * control_hz / max(1, self.frames - 1)))
@@ -152,6 +154,40 @@ def audio_piece(chunks, rate: int, t_ns: int, pre: Preprocess) -> np.ndarray:
     if rate != pre.audio_rate:
         x = (np.fft.irfft(np.fft.rfft(x)[: n_out // 2 + 1], n_out) * (n_out / len(x))).astype(np.float32)
     return log_mel(x, pre).astype(np.float16)
+
+
+DEPTH_MOVING_MM = 20      # a depth pixel this much nearer than the farthest it reads in an episode shows a mover
+
+
+def depth_extent(frames: np.ndarray) -> tuple:
+    """(whole-frame 99th percentile, 0.5th and 99.5th percentiles of the moving foreground or None) of one episode's
+    depth frames [n, H, W] in mm. The foreground is every pixel value nearer than the farthest that pixel reads over
+    the episode (its static background), away from the mover's edges: the arm and what it holds."""
+    frames = np.asarray(frames)
+    hi = float(np.percentile(frames, 99))
+    if len(frames) < 2:
+        return hi, None
+    sub = frames[:: max(1, len(frames) // 64)].astype(np.int32)     # a few dozen frames say where things move
+    mask = (sub < sub.max(axis=0) - DEPTH_MOVING_MM).astype(np.uint8)
+    # interior pixels only: an edge pixel blends the mover with what is behind it (resizing averages them)
+    mask = np.stack([cv2.erode(m, np.ones((3, 3), np.uint8)) for m in mask]).astype(bool)
+    moving = sub[mask]
+    if moving.size < 16:
+        return hi, None
+    return hi, (float(np.percentile(moving, 0.5)), float(np.percentile(moving, 99.5)))
+
+
+def depth_window(extents: list) -> list:
+    """The depth normalisation window [lo, hi] mm: the moving foreground's range over every episode with a 25 %
+    margin each side. The whole frame's range (0 to the far background, ~1.5 m) would squeeze what matters, such
+    as a peg's lateral offset (3.75 mm a step), into a few thousandths of the model's input; without any
+    foreground, 0 to the frames' 99th percentile."""
+    fg = [e[1] for e in extents if e[1] is not None]
+    if not fg:
+        return [0.0, float(max(1.0, max(e[0] for e in extents)))]
+    lo, hi = min(f[0] for f in fg), max(f[1] for f in fg)
+    pad = 0.25 * max(hi - lo, 10.0)
+    return [float(max(0.0, lo - pad)), float(hi + pad)]
 
 
 def pose_value(sample) -> np.ndarray:
@@ -358,7 +394,7 @@ def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: B
                             decoded[k] = resize_image(samples[k].value, pre)
                         arrays[f"frames_{m}"][at + j] = decoded[k]
                     if kind == "depth":
-                        depth_hi.append(np.percentile(arrays[f"frames_{m}"][sl], 99))
+                        depth_hi.append(depth_extent(arrays[f"frames_{m}"][sl]))
                 if "pose" in ep.streams:
                     poses = ep.read("pose")
                     if poses:
@@ -397,7 +433,7 @@ def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: B
         info.pose_mean = [float(v) for v in train_rows.mean(0)]
         info.pose_std = [float(v) if v > 1e-6 else 1.0 for v in train_rows.std(0)]   # constant axes stay unscaled
     if depth_hi:
-        info.depth_range_mm = [0.0, float(max(1.0, np.max(depth_hi)))]
+        info.depth_range_mm = depth_window(depth_hi)
     files = {}
     for f in sorted(tmp.glob("*.npy")):
         a = np.load(f, mmap_mode="r")

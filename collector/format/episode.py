@@ -111,11 +111,26 @@ def _stamp(msg, ns: int):
 # ---------------------------------------------------------------- encoding (runs in sensor threads: cv2 and zstd
 # release the GIL, so encoding in parallel with the writer is real parallelism)
 
-def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quality: int = 90) -> bytes:
+IMAGE_QUALITY = 90   # JPEG quality of every recorded image stream
+
+
+def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quality: int = IMAGE_QUALITY) -> bytes:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise ValueError("JPEG encoding failed")
     return encode_jpeg(buf.tobytes(), stamp_ns, frame_id)
+
+
+def as_stored(kind: str, frame: np.ndarray) -> np.ndarray:
+    """A live frame as it reads back after recording: images pass through JPEG at the recording quality (a policy
+    trained on recorded episodes must see the same artefacts live); depth and the rest are stored losslessly."""
+    if kind != "image":
+        return frame
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.asarray(frame, np.uint8), cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, IMAGE_QUALITY])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def encode_jpeg(jpeg: bytes, stamp_ns: int, frame_id: str = "camera") -> bytes:

@@ -67,7 +67,7 @@ def test_blur_replaces_attention_with_uniform_at_rate_p(pouring_ts):
     model = build_model(ts.info, cfg, ts.pre.frames)
     B, M, T = 2000, model.M, model.T
     tok = torch.randn(B, M, T, model.D)
-    batch = {"history": torch.randint(-1, model.A, (B, ts.pre.history)), "params": torch.zeros(B, 1, dtype=torch.long)}
+    batch = {"history": torch.randint(-1, model.A, (B, ts.pre.history)), "params": torch.zeros(B, len(ts.info.conditioned), dtype=torch.long)}
     with torch.no_grad():
         model.train()
         attn = model.fuse(tok, batch)["attn"]

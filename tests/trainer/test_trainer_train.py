@@ -17,17 +17,18 @@ from trainer.trainset import TrainSet
 
 def test_stage_tokens_equal_the_per_stage_mean_after_warmup(pouring_ts, tmp_path):
     train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=1), quiet=True)
-    model, *_ = load_run(tmp_path / "run", "last")
-    assert bool(model.stage_ready)
+    model, _, _, info, pre = load_run(tmp_path / "run", "last")
+    assert bool(model.stage_ready) and pre.downsample == 2   # the small configuration's input size, kept by the run
     ts = TrainSet(pouring_ts / "ts")
     idx = ts.indices("train")
     with torch.no_grad():
-        batch = prepare(ts.batch(idx), ts.info, ts.pre, False)
+        batch = prepare(ts.batch(idx), info, pre, False)
         z = model(batch)["state"]
     for s in range(model.S):
         assert torch.allclose(model.stage_tokens[s], z[batch["stage"] == s].mean(0), atol=1e-5)
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
-    assert len(lines) == 1 and {"train_loss", "train_acc", "train_stage_acc", "val_acc"} <= json.loads(lines[0]).keys()
+    assert len(lines) == 1 and {"train_loss", "train_acc", "train_stage_acc", "val_acc", "val_recall", "val_balanced_acc",
+                                 "val_onset_err"} <= json.loads(lines[0]).keys()
 
 
 def test_resume_reaches_the_same_loss(pouring_ts, tmp_path, monkeypatch):
@@ -95,8 +96,11 @@ def test_streaming_gives_the_same_actions_as_full_reencoding(pouring_ts, tmp_pat
 def test_policy_needs_the_conditioned_parameter_values_it_knows(pouring_ts, tmp_path):
     train(pouring_ts / "ts", tmp_path / "run", tiny("concat", train__epochs=1, train__max_batches=1), quiet=True)
     policy = Policy.load(tmp_path / "run")
-    policy.reset({"target_mass_g": 60})
-    assert policy.param_idx == [1]
+    policy.reset({"target_mass_g": 60})   # both varying parameters are conditioned; the initial mass's default
+    assert policy.info.conditioned == [["initial_mass_g", [90, 120]], ["target_mass_g", [40, 60]]]
+    assert policy.param_idx == [0, 1]
+    policy.reset({"initial_mass_g": 120, "target_mass_g": 40})
+    assert policy.param_idx == [1, 0]
     with pytest.raises(Exception, match="target_mass_g"):
         policy.reset({"target_mass_g": 50})
 

@@ -1,0 +1,63 @@
+"""Is the peg's lateral offset observable? A probe (trainer/probe.py: small CNN + linear readout) regresses the
+lateral position y from the newest depth frame, prepared as the policy's input, under the depth window the
+training set chose (the moving foreground's range) and under the whole-frame window the trainer used before
+(0 mm to the frames' 99th percentile, the far background). The hole admits the peg within 0.3 cm of its axis and
+one y step is 0.375 cm, so a policy needs the offset to better than half a step (0.19 cm).
+
+    .venv/bin/python bench/peg_probe.py [--episodes 12] [--steps 400] [--seeds 3] [--trainset DIR]
+
+Prints the probes' validation RMSE (median over seeds) beside the spread of y itself.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def record(tmp: Path, n: int) -> Path:
+    from collector import Dataset, load_task
+    from collector.record.scripted import record_scripted
+    from trainer.trainset import BuildOptions, build
+    spec = load_task("peg_insertion")
+    with Dataset(tmp / "peg", create=True) as ds:
+        for k in range(n):
+            record_scripted(ds, spec, spec.resolve_params({}), seed=k)
+    build(tmp / "peg", tmp / "peg.ts", BuildOptions(split=(n - n // 4, n // 4), labels=("truth",)))
+    return tmp / "peg.ts"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--trainset", type=Path, help="a peg training set with a validation split (else recorded)")
+    args = ap.parse_args()
+    import numpy as np
+    import torch
+    from trainer.probe import probe_pose
+    from trainer.trainset import TrainSet
+    torch.set_num_threads(2)
+    with tempfile.TemporaryDirectory() as tmp:
+        ts = TrainSet(args.trainset or record(Path(tmp), args.episodes))
+        whole = [0.0, float(np.percentile(np.asarray(ts.a["frames_depth"]), 99))]
+        print(f"{ts.manifest['counts']} samples; y spread (std) in the validation split, cm:")
+        for name, window, kp in (("foreground, keypoints", ts.info.depth_range_mm, True),
+                                 ("foreground, avg pool", ts.info.depth_range_mm, False),
+                                 ("whole frame, avg pool", whole, False)):
+            runs = [probe_pose(ts, "depth", 1, args.steps, window=window, seed=s, keypoints=kp)
+                    for s in range(args.seeds)]
+            rmse = [100 * r["rmse"] for r in runs]
+            each = ", ".join(f"{x:.3f}" for x in rmse)
+            print(f"  {name:22s} [{window[0]:6.0f}, {window[1]:6.0f}] mm: y RMSE {statistics.median(rmse):.3f} cm "
+                  f"(runs {each}; y std {100 * runs[0]['std']:.2f} cm)", flush=True)
+
+
+if __name__ == "__main__":
+    main()

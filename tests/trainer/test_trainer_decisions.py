@@ -1,0 +1,115 @@
+"""What makes policies learn the task: stage-ending decision metrics, their loss weight and balanced sampling,
+the fused colour jitter, the depth window, live frames through the recording codec, and the small configuration."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from trainer_testkit import tiny
+
+from collector.format.episode import as_stored, encode_image
+from trainer.metrics import decision_metrics
+from trainer.model import LossConfig, _gray, color_jitter, loss_fn
+from trainer.train import load_run, train
+from trainer.trainset import TrainSet, depth_extent, depth_window
+
+ACTIONS = ["a", "b", "c"]
+STAGES = ["s0", "s1"]
+
+
+def _episode(pred):
+    """One episode of 10 steps: stage s1 begins at step 6 with action c (a rare, stage-ending action)."""
+    action = np.array([0, 0, 1, 0, 0, 0, 2, 2, 2, 2])
+    stage = np.array([0] * 6 + [1] * 4)
+    return action, stage, np.zeros(10, int), np.arange(10), np.asarray(pred)
+
+
+def test_onset_error_on_time_early_and_missed():
+    on_time = decision_metrics(*_episode([0, 0, 1, 0, 0, 0, 2, 2, 2, 2]), ACTIONS, STAGES)
+    assert on_time["onset"] == {"s1": 0.0} and on_time["onset_misses"] == 0 and on_time["balanced_acc"] == 1.0
+    early = decision_metrics(*_episode([0, 0, 1, 0, 2, 0, 0, 2, 2, 2]), ACTIONS, STAGES)
+    assert early["onset"] == {"s1": 2.0}                           # c first predicted at step 4, two steps early
+    # "repeat the previous action": 90 % frame accuracy, yet the stage never ends
+    repeat = decision_metrics(*_episode([0, 0, 0, 1, 0, 0, 0, 2, 2, 2]), ACTIONS, STAGES)
+    assert repeat["onset_misses"] == 1 and repeat["onset_err"] == 6.0 and repeat["recall"]["c"] == 0.75
+    assert repeat["recall"]["b"] == 0.0
+
+
+def test_onset_weight_scales_the_stage_ending_samples():
+    logits = torch.zeros(4, 3, requires_grad=True)
+    batch = {"action": torch.tensor([0, 1, 2, 0]), "since_start": torch.tensor([3, 0, 0, 1]),
+             "stage_prev": torch.tensor([0, -1, 0, 0])}                    # only sample 2 begins a later stage
+    out = {"logits": logits, "gate": None}
+    loss, _ = loss_fn(out, batch, LossConfig(onset_weight=10.0))
+    loss.backward()
+    g = logits.grad.norm(dim=1)
+    assert torch.isclose(g[2], 10 * g[0]) and torch.isclose(g[1], g[0])
+
+
+def test_fused_jitter_equals_brightness_contrast_saturation_in_turn():
+    torch.manual_seed(0)
+    x = torch.rand(5, 2, 3, 12, 16) * 0.6 + 0.2
+    got = color_jitter(x, (0.3, 0.3, 0.3), torch.Generator().manual_seed(4))
+    g = torch.Generator().manual_seed(4)
+    f = [1 + (torch.rand(5, generator=g) * 2 - 1) * 0.3 for _ in range(3)]
+    fb, fc, fs = (v.view(5, 1, 1, 1, 1) for v in f)
+    y = x * fb                                                              # brightness
+    m = _gray(y).mean(dim=(-3, -2, -1), keepdim=True)
+    y = (y - m) * fc + m                                                    # contrast about the frame's mean grey
+    gr = _gray(y)
+    y = ((y - gr) * fs + gr).clamp(0, 1)                                    # saturation about each pixel's grey
+    assert torch.allclose(got, y, atol=1e-5)
+
+
+def test_depth_window_covers_the_moving_foreground_not_the_background():
+    frames = np.full((20, 30, 40), 1500, np.uint16)                         # far wall
+    frames[:, 20:] = 700                                                    # static floor
+    for i in range(20):
+        frames[i, 5:15, 2 * i:2 * i + 6] = 580 + i                          # a box sliding across, nearer
+    hi, fg = depth_extent(frames)
+    assert hi == 1500 and fg == (580.0, 599.0)
+    lo, top = depth_window([(hi, fg)])
+    assert lo == pytest.approx(575.25) and top == pytest.approx(603.75)    # a quarter of its 19 mm each side
+    assert depth_window([(1500.0, None)]) == [0.0, 1500.0]                  # nothing moves: the whole range
+
+
+def test_live_frames_pass_through_the_recording_codec():
+    rng = np.random.default_rng(0)
+    img = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+    import cv2
+    from collector.format.episode import CompressedImage
+    msg = CompressedImage()
+    msg.ParseFromString(encode_image(img, 0))
+    stored = cv2.cvtColor(cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(as_stored("image", img), stored) and not np.array_equal(stored, img)
+    depth = rng.integers(0, 4000, (48, 64)).astype(np.uint16)
+    assert as_stored("depth", depth) is depth
+
+
+def test_balanced_sampling_draws_rare_actions_more_and_checkpoints_by_onset(pouring_ts, tmp_path):
+    ts = TrainSet(pouring_ts / "ts")
+    train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=1, train__balance=1.0, train__max_batches=1),
+          quiet=True)
+    from trainer.train import Dist, _order, epoch_generator, log_prior
+    idx = ts.indices("train")
+    prior = log_prior(ts, idx, ts.info.num_actions)
+    w = torch.exp(-1.0 * prior)[torch.from_numpy(np.asarray(ts.a["action"][idx], np.int64))].double()
+    drawn = _order(idx, epoch_generator(0, 0), Dist("cpu"), 0, 0, w)
+    counts = np.bincount(np.asarray(ts.a["action"])[np.resize(drawn, 20 * len(drawn))], minlength=ts.info.num_actions)
+    natural = np.bincount(np.asarray(ts.a["action"])[idx], minlength=ts.info.num_actions)
+    present = natural > 0
+    share = counts[present] / counts.sum()
+    assert share.max() / share.min() < (natural[present].max() / natural[present].min())
+    m = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=False)
+    assert best["metrics"]["val_onset_err"] == m["val_onset_err"] and m["val_boundaries"] > 0
+    model, cfg, _, _, pre = load_run(tmp_path / "run")
+    assert cfg.train.select == "onset" and pre.downsample == 2 and model.encoders["rgb"].backbone.keypoints
+
+
+def test_checkpoint_choice_prefers_timely_decisions_over_frame_accuracy():
+    from trainer.train import selection_score
+    repeat = {"val_acc": 0.90, "val_onset_err": 40.0, "val_balanced_acc": 0.5, "train_acc": 0.9}
+    decides = {"val_acc": 0.86, "val_onset_err": 2.0, "val_balanced_acc": 0.8, "train_acc": 0.9}
+    assert selection_score(decides, "onset") > selection_score(repeat, "onset")
+    assert selection_score(decides, "acc") < selection_score(repeat, "acc")

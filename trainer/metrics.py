@@ -1,0 +1,48 @@
+"""Validation metrics for the decisions that matter: the rare actions that end a stage.
+
+Frame accuracy rewards "repeat the previous action": in pouring that scores ~90 % and never tilts the cup back. These
+metrics look at what a policy must get right, teacher-forced over the validation episodes (true history and
+observations at every step, the model's argmax as its prediction):
+
+  recall[action]     the share of the steps labelled with that action that the model predicts as it
+  balanced_acc       the mean recall over the actions that occur
+  onset[stage]       for every label boundary (a step b where stage X begins, with the action a_b taken there): the
+                     predicted onset is the first step from the start of the previous stage up to b at which the
+                     model predicts a_b; its error is b minus that step (0: on time; positive: early). A boundary
+                     at which a_b is never predicted by b is a miss and counts the whole previous stage's length,
+                     as a policy that never starts the next stage would.
+  onset_err          the mean onset error in steps over every boundary (lower is better; checkpoints choose by it)
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray, step: np.ndarray,
+                     pred: np.ndarray, action_names: list[str], stage_names: list[str]) -> dict:
+    action, stage, episode, step, pred = (np.asarray(a, np.int64) for a in (action, stage, episode, step, pred))
+    recall = {}
+    for a, name in enumerate(action_names):
+        hit = action == a
+        if hit.any():
+            recall[name] = float((pred[hit] == a).mean())
+    onset: dict[str, list] = {}
+    misses = 0
+    for e in np.unique(episode):
+        rows = np.flatnonzero(episode == e)
+        rows = rows[np.argsort(step[rows])]
+        s, a, p = stage[rows], action[rows], pred[rows]
+        starts = [0] + [i for i in range(1, len(s)) if s[i] != s[i - 1]]
+        for r in range(1, len(starts)):
+            b, r0 = starts[r], starts[r - 1]
+            found = np.flatnonzero(p[r0:b + 1] == a[b])
+            if len(found):
+                err = b - (r0 + int(found[0]))
+            else:
+                err, misses = b - r0, misses + 1
+            onset.setdefault(stage_names[s[b]], []).append(err)
+    errs = [x for v in onset.values() for x in v]
+    return {"recall": recall, "balanced_acc": float(np.mean(list(recall.values()))) if recall else 0.0,
+            "onset": {k: float(np.mean(v)) for k, v in onset.items()},
+            "onset_err": float(np.mean(errs)) if errs else 0.0, "onset_misses": misses,
+            "boundaries": len(errs)}
