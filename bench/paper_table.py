@@ -56,7 +56,8 @@ COST = {"record": {"pouring": 3.0, "peg_insertion": 1.3},     # per scripted epi
         "build": 0.008,                                        # per sample (decode, resize, log-mel)
         "batch": {"msbot": 0.19, "concat": 0.15, "du": 0.16, "mulsa": 0.16},   # per training batch of 32
         "val": 0.002,                                          # per validation sample (forward only)
-        "eval_step": {"pouring": 0.04, "peg_insertion": 0.012}}   # per closed-loop step (sim, policy, recording)
+        "eval_step": {"pouring": 0.062, "peg_insertion": 0.03},   # per closed-loop step (sim, policy, recording)
+        "eval_parallel": 1.8}                                   # two evaluations side by side: throughput gain
 
 
 @dataclass
@@ -65,8 +66,9 @@ class Plan:
     split: tuple = (20, 10)
     epochs: int = 5                       # warm-up epoch (stage tokens set after it) + 4
     batches: int = 150                    # per epoch, batch 32: a fresh random subset of the training set each epoch
-    lr: float = 1e-3                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
+    lr: float = 5e-4                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
     onset_weight: float = 10.0            # loss weight of the stage-ending decisions (trainer/model.py LossConfig)
+    balance: float = 0.5                  # action-balanced sampling exponent (trainer/train.py TrainConfig)
     eval_episodes: int = 10               # per setting and distribution
     seeds: int = 3                        # MS-Bot and the best baseline of each task; the others get seed 0
     ablations: tuple = ("no_blur", "no_stage", "no_state")   # on pouring, seed 0, in distribution
@@ -130,7 +132,7 @@ def estimate(plan: Plan) -> dict:
             train_s = plan.epochs * (plan.batches * COST["batch"][m] + val * COST["val"])
             if m == "msbot":
                 train_s += (demos * steps - val) * COST["val"]   # stage tokens: one pass over the training set
-            eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task]
+            eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task] / COST["eval_parallel"]
             per_job[(task, m)] = (train_s, eval_s)
     for j in first_jobs(plan):
         tr, ev = per_job[(j.task, j.method)]
@@ -200,33 +202,54 @@ def results(out: Path, job: Job, dist: str) -> dict | None:
     return json.loads(f.read_text()) if f.exists() else None
 
 
-def do_job(out: Path, plan: Plan, job: Job):
-    """Train the job's run (unless trained) and evaluate it on each of its distributions (unless evaluated)."""
-    from trainer.evaluate import EvalConfig, evaluate as eval_run
+def train_job(out: Path, plan: Plan, job: Job):
     from trainer.train import make_config, train as train_run
     run = run_dir(out, job)
-    if not trained(run, plan):
-        print(f"  training {job.name}", flush=True)
-        cfg = make_config(job.method, job.ablate, plan.config, train__epochs=plan.epochs,
-                          train__max_batches=plan.batches, train__seed=job.seed, train__lr=plan.lr,
-                          loss__onset_weight=plan.onset_weight)
-        m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists())
-        print(f"    epoch {m['epoch']}: train acc {m['train_acc']:.2f}"
-              + (f", val acc {m['val_acc']:.2f}, onset error {m['val_onset_err']:.1f} steps" if "val_acc" in m
-                 else ""), flush=True)
-    for dist in distributions(job.task, job):
-        if results(out, job, dist) is None:
-            print(f"  evaluating {job.name} ({dist})", flush=True)
-            r = eval_run(run, EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
-                                         max_seconds=plan.eval_max_seconds, seed=10_000 + 100 * job.seed))
-            o = r["overall"]
-            print("    " + ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items()),
-                  flush=True)
+    if trained(run, plan):
+        return
+    print(f"  training {job.name}", flush=True)
+    cfg = make_config(job.method, job.ablate, plan.config, train__epochs=plan.epochs, train__max_batches=plan.batches,
+                      train__seed=job.seed, train__lr=plan.lr, train__balance=plan.balance,
+                      loss__onset_weight=plan.onset_weight)
+    m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists())
+    print(f"    epoch {m['epoch']}: train acc {m['train_acc']:.2f}"
+          + (f", val acc {m['val_acc']:.2f}, onset error {m['val_onset_err']:.1f} steps" if "val_acc" in m else ""),
+          flush=True)
+
+
+def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
+    """One evaluation, in a worker process of its own (one torch thread: two run side by side on two cores)."""
+    import torch
+    torch.set_num_threads(1)
+    from trainer.evaluate import EvalConfig, evaluate as eval_run
+    plan = Plan(**{k: tuple(v) if isinstance(v, list) else v for k, v in plan_d.items()})
+    r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
+                                                     max_seconds=plan.eval_max_seconds, seed=10_000 + 100 * job.seed),
+                 quiet=True)
+    o = r["overall"]
+    return f"  {job.name} ({dist}): " + ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())
+
+
+def run_jobs(out: Path, plan: Plan, jobs: list[Job]):
+    """Train the jobs one after another (each on every core), then evaluate them two at a time."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    for job in jobs:
+        train_job(out, plan, job)
+    todo = [(j, d) for j in jobs for d in distributions(j.task, j) if results(out, j, d) is None]
+    if not todo:
+        return
+    with progress() as bar, ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        t = bar.add_task("closed-loop evaluations", total=len(todo), status="")
+        futures = [pool.submit(eval_one, str(out), asdict(plan), j, d) for j, d in todo]
+        for f in as_completed(futures):
+            line = f.result()
+            print(line, flush=True)
+            bar.update(t, advance=1, status=line.split(":")[0].strip())
 
 
 def first(out: Path, plan: Plan):
-    for job in first_jobs(plan):
-        do_job(out, plan, job)
+    run_jobs(out, plan, first_jobs(plan))
 
 
 def score(out: Path, job: Job, dist: str = "in") -> float:
@@ -242,8 +265,7 @@ def best_baselines(out: Path) -> dict:
 def seeds(out: Path, plan: Plan):
     best = best_baselines(out)
     print("  best baselines (seed 0, in distribution): " + ", ".join(f"{t} {LABELS[m]}" for t, m in best.items()))
-    for job in seed_jobs(plan, best):
-        do_job(out, plan, job)
+    run_jobs(out, plan, seed_jobs(plan, best))
 
 
 PHASES = (("collect", collect), ("label", label), ("build", build), ("first", first), ("seeds", seeds))
@@ -407,8 +429,17 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="a tiny end-to-end check: 3 demos per setting, 1 epoch "
                                                         "of 3 batches, 1 evaluation episode per setting")
     ap.add_argument("--plan", action="store_true", help="print the plan and the time estimate, run nothing")
+    ap.add_argument("--episodes", type=int, help="closed-loop episodes per setting (default 10)")
+    ap.add_argument("--seeds", type=int, help="training seeds of MS-Bot and the best baseline (default 3)")
+    ap.add_argument("--epochs", type=int, help="training epochs (default 5)")
     a = ap.parse_args(argv)
     plan = Plan.quick() if a.quick else Plan()
+    for k, v in (("eval_episodes", a.episodes), ("seeds", a.seeds), ("epochs", a.epochs)):
+        if v is not None:
+            if v < 1:
+                print(f"paper_table: error: --{k.split('_')[-1]} must be at least 1", file=sys.stderr)
+                return 2
+            setattr(plan, k, v)
     out = Path(a.out)
     saved = out / "plan.json"
     if saved.exists() and json.loads(saved.read_text()) != json.loads(json.dumps(asdict(plan))):

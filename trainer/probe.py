@@ -48,7 +48,9 @@ def probe_pose(trainset, modality: str, axis: int, steps: int = 300, downsample:
         loss.backward()
         opt.step()
     net.eval()
-    with torch.no_grad():
-        pred = torch.cat([net(x[va[i:i + 256]]).squeeze(1) for i in range(0, len(va), 256)]) * sd + mu
-    err = pred - y[va]
-    return {"rmse": float(err.pow(2).mean().sqrt()), "std": float(y[va].std()), "n_train": len(tr), "n_val": len(va)}
+
+    def rmse(rows):
+        with torch.no_grad():
+            pred = torch.cat([net(x[rows[i:i + 256]]).squeeze(1) for i in range(0, len(rows), 256)]) * sd + mu
+        return float((pred - y[rows]).pow(2).mean().sqrt())
+    return {"rmse": rmse(va), "std": float(y[va].std()), "train_rmse": rmse(tr), "n_train": len(tr), "n_val": len(va)}

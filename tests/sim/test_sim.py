@@ -182,3 +182,24 @@ def test_paper_rule_labels_follow_physics_stages(task, rule):
     if task == "pouring":   # one unbroken -phi run from the first tilt until the beads flow
         first = [n for n, _ in tilt].index("-phi")
         assert {n for n, flowing in tilt[first:] if not flowing} == {"-phi"}
+
+
+def test_peg_depth_camera_shows_the_lateral_offset_as_position():
+    """The depth camera faces the base along x: a y step moves the peg across its image by ~0.86 px at 160 px
+    (28 cm across), where a side view showed it only as 3.75 mm of depth."""
+    env = sim.make("peg_insertion", sensors=sim.SensorConfig(enabled=("depth",), **SMALL), expert_noise=0.0)
+    env.reset(0)
+
+    def peg_columns():
+        d = env.render("depth").astype(int)
+        near = d[:40] < 1400                                       # peg and arm against the far wall, above the base
+        cols = np.flatnonzero(near.any(0))
+        return cols.mean()
+    c0 = peg_columns()
+    y_step = env.scale[0] * env.step_sizes[1] * 100                  # cm
+    for _ in range(12):
+        env.step(env.move_for(np.array([0, 1.0, 0, 0])))
+    shift = peg_columns() - c0
+    from sim.peg import CAM_D
+    perspective = CAM_D / (CAM_D + env.peg.position.x - env.bx)       # nearer than the base looks bigger
+    assert abs(shift - 12 * y_step * 160 / 28 * perspective) < 1.5

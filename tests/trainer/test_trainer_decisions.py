@@ -113,3 +113,24 @@ def test_checkpoint_choice_prefers_timely_decisions_over_frame_accuracy():
     decides = {"val_acc": 0.86, "val_onset_err": 2.0, "val_balanced_acc": 0.8, "train_acc": 0.9}
     assert selection_score(decides, "onset") > selection_score(repeat, "onset")
     assert selection_score(decides, "acc") < selection_score(repeat, "acc")
+
+
+def test_peg_lateral_offset_is_recoverable_from_the_depth_view(tmp_path):
+    """Observability probe (trainer/probe.py): a small CNN reads the peg's lateral position y from the newest depth
+    frame as the policy gets it (crop, half resolution, foreground depth window), to a fraction of its spread; with
+    average pooling alone (no keypoints) the same probe does worse."""
+    from collector import Dataset, load_task
+    from collector.record.scripted import record_scripted
+    from trainer.probe import probe_pose
+    from trainer.trainset import BuildOptions, build
+    spec = load_task("peg_insertion")
+    sensors = {"rgb_size": [160, 120], "depth_size": [160, 120], "tactile_size": [100, 75]}
+    with Dataset(tmp_path / "peg", create=True) as ds:
+        for k in range(10):   # fewer episodes and the probe tells them apart instead of reading y
+            record_scripted(ds, spec, spec.resolve_params({}), seed=k, sim_params={"sensors": sensors})
+    build(tmp_path / "peg", tmp_path / "ts", BuildOptions(split=(7, 3), labels=("truth",)))
+    ts = TrainSet(tmp_path / "ts")
+    kp = probe_pose(ts, "depth", 1, steps=300)
+    avg = probe_pose(ts, "depth", 1, steps=300, keypoints=False)
+    assert kp["rmse"] < 0.3 * kp["std"], kp                      # measured: 0.23 of the spread, 0.42 cm
+    assert kp["rmse"] < 0.5 * avg["rmse"], (kp, avg)             # average pooling: no better than the spread
