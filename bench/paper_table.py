@@ -184,7 +184,7 @@ def build(out: Path, plan: Plan):
     for task in TASKS:
         ts = out / "trainsets" / task
         if not (ts / "manifest.json").exists():
-            m = build_trainset(out / "data" / task, ts, BuildOptions(split=tuple(plan.split), seed=plan.seed))
+            m = build_trainset(out / "data" / task, ts, BuildOptions(split=tuple(plan.split), seed=0))
             print(f"  {task}: {m['samples']} samples (train {m['counts']['train']}, val {m['counts']['val']})")
 
 

@@ -31,6 +31,15 @@ def register(sub):
     p.add_argument("--gate-lambda", type=float, help="weight of the gate penalty λ (default 5)")
     p.add_argument("--gamma-before", type=int, help="soft window before a stage boundary, steps (default 15)")
     p.add_argument("--gamma-after", type=int, help="soft window after a stage boundary, steps (default 15; code: 5)")
+    p.add_argument("--onset-weight", type=float,
+                   help="loss weight of the samples that begin a stage, the rare stage-ending decisions "
+                        "(default 1; small config 10)")
+    p.add_argument("--balance", type=float, help="draw samples with probability ~ frequency(action)^-BALANCE "
+                                                 "(default 0: uniform; small config 0.5)")
+    p.add_argument("--logit-adjust", type=float, help="tau of logit-adjusted cross-entropy (default 0: off)")
+    p.add_argument("--select", help="best.pt by onset (validation onset error of the stage-ending actions, "
+                                    "default) | acc (validation accuracy)")
+    p.add_argument("--precision", help="training arithmetic: auto (bf16 autocast where native, default) | fp32 | bf16")
     p.add_argument("--pretrained", help="torchvision ResNet-18 state-dict file to start the encoders from")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu); torchrun for several GPUs")
     p.add_argument("--seed", type=int, default=0)
@@ -63,6 +72,10 @@ def cmd_train(args):
             raise UserError(f"--{name.replace('_', '-')} {v}: must be at least 1")
     if args.lr is not None and args.lr <= 0:
         raise UserError(f"--lr {args.lr}: must be positive")
+    for name in ("onset_weight", "balance", "logit_adjust"):
+        v = getattr(args, name)
+        if v is not None and v < 0:
+            raise UserError(f"--{name.replace('_', '-')} {v}: must not be negative")
     if args.pretrained:
         from pathlib import Path
         if not Path(args.pretrained).is_file():
@@ -71,7 +84,9 @@ def cmd_train(args):
                       train__batch_size=args.batch_size, train__lr=args.lr, train__device=args.device,
                       train__seed=args.seed, train__threads=args.threads, train__max_batches=args.max_batches,
                       loss__gate_lambda=args.gate_lambda, loss__gamma_before=args.gamma_before,
-                      loss__gamma_after=args.gamma_after, model__pretrained=args.pretrained)
+                      loss__gamma_after=args.gamma_after, model__pretrained=args.pretrained,
+                      loss__onset_weight=args.onset_weight, loss__logit_adjust=args.logit_adjust,
+                      train__balance=args.balance, train__select=args.select, train__precision=args.precision)
     m = train(args.trainset, args.out, cfg, resume=args.resume)
     print(json.dumps(m))
     return 0

@@ -13,8 +13,8 @@ exactly what an uninterrupted one does.
 from __future__ import annotations
 
 import io
-import math
 import json
+import math
 import os
 import random
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -76,8 +76,10 @@ class RunConfig:
 PRESETS = {
     # paper: ResNet-18 encoders, 75 epochs (a GPU job)
     "paper": {"model": {"encoder": "resnet18"}, "train": {"epochs": 75}},
-    # small: a small CNN and a few epochs, for dry runs on a CPU
-    "small": {"model": {"encoder": "small", "downsample": 2, "keypoints": True}, "train": {"epochs": 8}},
+    # small: a small CNN with keypoints at half resolution, a few epochs, a faster learning rate and the rare
+    # stage-ending decisions weighted and sampled more often: a CPU stand-in (README, "deviates from the paper")
+    "small": {"model": {"encoder": "small", "downsample": 2, "keypoints": True},
+              "train": {"epochs": 8, "lr": 5e-4, "balance": 0.5}, "loss": {"onset_weight": 10.0}},
 }
 
 
@@ -314,8 +316,9 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         if not len(train_idx):
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
+        resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
         if tc.select not in ("onset", "acc"):
-            raise UserError(f"select {tc.select!r}: choose onset or acc")
+            raise UserError(f"--select {tc.select!r}: choose onset or acc")
         prior = log_prior(ts, train_idx, ts.info.num_actions).to(device)
         sample_weights = None
         if tc.balance:
