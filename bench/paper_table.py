@@ -55,7 +55,7 @@ COST = {"record": {"pouring": 3.0, "peg_insertion": 1.3},     # per scripted epi
         "steps": {"pouring": 145, "peg_insertion": 150},       # control steps per demonstration
         "build": 0.008,                                        # per sample (decode, resize, log-mel)
         "batch": {"msbot": 0.19, "concat": 0.15, "du": 0.16, "mulsa": 0.16},   # per training batch of 32
-        "val": 0.002,                                          # per validation sample (forward only)
+        "val": 0.006,                                          # per validation sample (forward only)
         "eval_step": {"pouring": 0.062, "peg_insertion": 0.03},   # per closed-loop step (sim, policy, recording)
         "eval_parallel": 1.8}                                   # two evaluations side by side: throughput gain
 
@@ -69,6 +69,8 @@ class Plan:
     lr: float = 5e-4                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
     onset_weight: float = 10.0            # loss weight of the stage-ending decisions (trainer/model.py LossConfig)
     balance: float = 0.5                  # action-balanced sampling exponent (trainer/train.py TrainConfig)
+    val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
+    #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
     seeds: int = 3                        # MS-Bot and the best baseline of each task; the others get seed 0
     ablations: tuple = ("no_blur", "no_stage", "no_state")   # on pouring, seed 0, in distribution
@@ -126,12 +128,12 @@ def estimate(plan: Plan) -> dict:
         est["collect"] += demos * COST["record"][task]
         est["label"] += demos * 0.05
         est["build"] += demos * steps * COST["build"]
-        val = demos * plan.split[1] / sum(plan.split) * steps
+        val = min(plan.val_episodes, n_set * plan.split[1]) * steps
         eval_steps = steps * 1.2 if plan.eval_max_seconds is None else plan.eval_max_seconds * 5
         for m in METHODS:
             train_s = plan.epochs * (plan.batches * COST["batch"][m] + val * COST["val"])
             if m == "msbot":
-                train_s += (demos * steps - val) * COST["val"]   # stage tokens: one pass over the training set
+                train_s += demos * plan.split[0] / sum(plan.split) * steps * COST["val"]   # stage tokens: a pass
             eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task] / COST["eval_parallel"]
             per_job[(task, m)] = (train_s, eval_s)
     for j in first_jobs(plan):
@@ -210,6 +212,7 @@ def train_job(out: Path, plan: Plan, job: Job):
     print(f"  training {job.name}", flush=True)
     cfg = make_config(job.method, job.ablate, plan.config, train__epochs=plan.epochs, train__max_batches=plan.batches,
                       train__seed=job.seed, train__lr=plan.lr, train__balance=plan.balance,
+                      train__val_episodes=plan.val_episodes,
                       loss__onset_weight=plan.onset_weight)
     m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists())
     print(f"    epoch {m['epoch']}: train acc {m['train_acc']:.2f}"

@@ -235,7 +235,7 @@ class SmallCNN(nn.Module):
         ys = torch.linspace(-1, 1, h, device=f.device)
         xs = torch.linspace(-1, 1, w, device=f.device)
         kx, ky = (p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)
-        return torch.cat([mean.float(), kx, ky], 1)
+        return torch.cat([mean.float(), kx, ky], 1).to(f.dtype)   # the layer after runs in f's precision
 
 
 class Encoder(nn.Module):

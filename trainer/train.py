@@ -45,6 +45,7 @@ class TrainConfig:
     precision: str = "auto"       # autocast: auto (bf16 where native: CUDA, AVX512-BF16/AMX CPUs) | fp32 | bf16
     max_batches: int | None = None   # per epoch (dry runs, tests)
     eval_batch_size: int = 64
+    val_episodes: int | None = None   # validate on this many validation episodes, evenly spread (None: all)
     select: str = "onset"         # best.pt by: onset (validation onset error, lower) | acc (validation accuracy)
     balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
     #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch
@@ -313,6 +314,10 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
             write_text(out / "config.json", json.dumps(run_config_json(cfg, ts), indent=1))
             _trim_metrics(out / "metrics.jsonl", start)
         train_idx, val_idx = ts.indices("train"), ts.indices("val")
+        if tc.val_episodes and len(val_idx):
+            eps = np.unique(np.asarray(ts.a["episode"][val_idx]))
+            keep = eps[np.linspace(0, len(eps) - 1, min(tc.val_episodes, len(eps))).round().astype(int)]
+            val_idx = val_idx[np.isin(np.asarray(ts.a["episode"][val_idx]), keep)]
         if not len(train_idx):
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
