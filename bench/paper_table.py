@@ -22,7 +22,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -110,7 +110,8 @@ def distributions(task: str, job: Job) -> list[str]:
 
 
 def first_jobs(plan: Plan) -> list[Job]:
-    return [Job(t, m, None, 0) for t in TASKS for m in METHODS] + [Job("pouring", "msbot", a, 0) for a in plan.ablations]
+    return ([Job(t, m, None, 0) for t in TASKS for m in METHODS]
+            + [Job("pouring", "msbot", a, 0) for a in plan.ablations])
 
 
 def seed_jobs(plan: Plan, best: dict) -> list[Job]:
@@ -182,7 +183,8 @@ def label(out: Path, plan: Plan):
 
 
 def build(out: Path, plan: Plan):
-    from trainer.trainset import BuildOptions, build as build_trainset
+    from trainer.trainset import BuildOptions
+    from trainer.trainset import build as build_trainset
     for task in TASKS:
         ts = out / "trainsets" / task
         if not (ts / "manifest.json").exists():
@@ -205,7 +207,8 @@ def results(out: Path, job: Job, dist: str) -> dict | None:
 
 
 def train_job(out: Path, plan: Plan, job: Job):
-    from trainer.train import make_config, train as train_run
+    from trainer.train import make_config
+    from trainer.train import train as train_run
     run = run_dir(out, job)
     if trained(run, plan):
         return
@@ -224,13 +227,15 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
     """One evaluation, in a worker process of its own (one torch thread: two run side by side on two cores)."""
     import torch
     torch.set_num_threads(1)
-    from trainer.evaluate import EvalConfig, evaluate as eval_run
+    from trainer.evaluate import EvalConfig
+    from trainer.evaluate import evaluate as eval_run
     plan = Plan(**{k: tuple(v) if isinstance(v, list) else v for k, v in plan_d.items()})
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
                                                      max_seconds=plan.eval_max_seconds, seed=10_000 + 100 * job.seed),
                  quiet=True)
     o = r["overall"]
-    return f"  {job.name} ({dist}): " + ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())
+    scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())
+    return f"  {job.name} ({dist}): {scores}"
 
 
 def run_jobs(out: Path, plan: Plan, jobs: list[Job]):
@@ -346,7 +351,8 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
     for dist, title in (("in", "In distribution (as demonstrated: pouring target 0-3 cm off)"),
                         ("test", "Test range (pouring target 0-6 cm off; the peg task has no other range)")):
         lines += [f"## {title}", "",
-                  "| Method | seeds (pour/peg) | initial 90 g | initial 120 g | target 40 g | target 60 g | Insertion |",
+                  "| Method | seeds (pour/peg) | initial 90 g | initial 120 g | target 40 g | target 60 g "
+                  "| Insertion |",
                   "|---|---|---|---|---|---|---|"]
         for row in METHODS:
             peg = stats.get((row, "peg_insertion", "in"), {}).get("insertion")
@@ -403,7 +409,8 @@ def targets(stats: dict, plan: Plan) -> list[str]:
     out.append(f"MS-Bot insertion >= 8/{plan.eval_episodes}: {'met' if n >= 0.8 * plan.eval_episodes else 'NOT met'} "
                f"({n:.1f})")
     top = max(peg(b) for b in BASELINES)
-    out.append(f"MS-Bot insertion count highest: {'met' if n >= top else 'NOT met'} ({n:.1f} vs best baseline {top:.1f})")
+    out.append(f"MS-Bot insertion count highest: {'met' if n >= top else 'NOT met'} "
+               f"({n:.1f} vs best baseline {top:.1f})")
     return out
 
 

@@ -41,6 +41,7 @@ def main():
     args = ap.parse_args()
     import numpy as np
     import torch
+
     from trainer.probe import probe_pose
     from trainer.trainset import TrainSet
     torch.set_num_threads(2)

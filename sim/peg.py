@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pymunk
 
-from .core import Env, PHYSICS_HZ
+from .core import PHYSICS_HZ, Env
 from .sensors import View, box
 
 PEG, KEY, BASE, SHOULDER, LID = 1, 2, 4, 8, 16     # collision types, also used as filter category bits

@@ -77,6 +77,7 @@ def test_live_frames_pass_through_the_recording_codec():
     rng = np.random.default_rng(0)
     img = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
     import cv2
+
     from collector.format.episode import CompressedImage
     msg = CompressedImage()
     msg.ParseFromString(encode_image(img, 0))
