@@ -52,6 +52,9 @@ def main():
             box.press("Enter")
             page.get_by_text(re.compile(rf"step {step} / \d+")).first.wait_for()
             page.wait_for_timeout(1500)
+            for close in page.locator(".mantine-Notification-closeButton").all():   # "software WebGL" notice
+                close.click()
+            page.wait_for_timeout(500)
             a.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(a.out))
             b.close()
