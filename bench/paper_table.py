@@ -406,10 +406,11 @@ def targets(stats: dict, plan: Plan) -> list[str]:
                            f"{'met' if worse else 'NOT met'} ({sum(x['mean'] for x in ab) / 4:.2f} vs "
                            f"{sum(x['mean'] for x in ms) / 4:.2f} g)")
     n = peg("msbot")
-    out.append(f"MS-Bot insertion >= 8/{plan.eval_episodes}: {'met' if n >= 0.8 * plan.eval_episodes else 'NOT met'} "
-               f"({n:.1f})")
+    out.append(f"MS-Bot insertion >= 80 % (8 of 10): {'met' if n >= 0.8 * plan.eval_episodes else 'NOT met'} "
+               f"({n:.1f} of {plan.eval_episodes})")
     top = max(peg(b) for b in BASELINES)
-    out.append(f"MS-Bot insertion count highest: {'met' if n >= top else 'NOT met'} "
+    highest = n > top or (n == top and n > 0)   # a tie at zero insertions says nothing
+    out.append(f"MS-Bot insertion count highest: {'met' if highest else 'NOT met'} "
                f"({n:.1f} vs best baseline {top:.1f})")
     return out
 

@@ -74,6 +74,21 @@ def build_trainset(tmp: Path) -> dict[str, Path]:
     return out
 
 
+def for_older_checkout(ts: Path) -> Path:
+    """The same training set for an older checkout: the arrays linked, the manifest without the preprocessing
+    fields older code does not know (it would refuse them)."""
+    import json
+    old = ts.with_name(ts.name + ".old")
+    if not old.exists():
+        old.mkdir()
+        for f in ts.glob("*.npy"):
+            (old / f.name).symlink_to(f)
+        m = json.loads((ts / "manifest.json").read_text())
+        m["preprocess"].pop("downsample", None)
+        (old / "manifest.json").write_text(json.dumps(m))
+    return old
+
+
 def measure(src: Path, ts: Path, method: str, args) -> list[float]:
     r = subprocess.run([sys.executable, "-c", TIMER, str(src), str(ts), method, str(args.batches),
                         str(args.repeats), str(args.threads)], capture_output=True, text=True,
@@ -100,7 +115,8 @@ def main():
                 line = f"{task:14s} {method:7s} {statistics.median(rates):7.1f} samples/s " \
                        f"(runs {', '.join(f'{x:.1f}' for x in rates)})"
                 if args.baseline_src:
-                    base = statistics.median(measure(args.baseline_src.resolve(), ts, method, args))
+                    base = statistics.median(measure(args.baseline_src.resolve(), for_older_checkout(ts), method,
+                                                     args))
                     line += f"; baseline {base:.1f} samples/s, {statistics.median(rates) / base:.2f}x"
                 print(line, flush=True)
 
