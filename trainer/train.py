@@ -223,6 +223,11 @@ def log_prior(ts: TrainSet, idx, num_actions: int) -> torch.Tensor:
     return torch.from_numpy(np.log(counts / counts.sum())).float()
 
 
+def balanced_weights(ts: TrainSet, idx, prior: torch.Tensor, balance: float) -> torch.Tensor:
+    """Per training sample: frequency(its action)^-balance, the drawing weights of balanced sampling."""
+    return torch.exp(-balance * prior)[torch.from_numpy(np.asarray(ts.a["action"][idx], np.int64))].double()
+
+
 def selection_score(metrics: dict, select: str) -> float:
     """Higher is better: the negated validation onset error, or the validation accuracy (training accuracy
     without a validation split)."""
@@ -325,10 +330,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         if tc.select not in ("onset", "acc"):
             raise UserError(f"--select {tc.select!r}: choose onset or acc")
         prior = log_prior(ts, train_idx, ts.info.num_actions).to(device)
-        sample_weights = None
-        if tc.balance:
-            sample_weights = torch.exp(-tc.balance * prior.cpu())[torch.from_numpy(
-                np.asarray(ts.a["action"][train_idx], np.int64))].double()
+        sample_weights = balanced_weights(ts, train_idx, prior.cpu(), tc.balance) if tc.balance else None
         metrics = {}
         with progress(enabled=dist.main and not quiet) as bar:
             task = bar.add_task("training", total=max(0, tc.epochs - start), status="")

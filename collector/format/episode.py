@@ -114,11 +114,15 @@ def _stamp(msg, ns: int):
 IMAGE_QUALITY = 90   # JPEG quality of every recorded image stream
 
 
-def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quality: int = IMAGE_QUALITY) -> bytes:
+def _jpeg(rgb: np.ndarray, quality: int = IMAGE_QUALITY) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise ValueError("JPEG encoding failed")
-    return encode_jpeg(buf.tobytes(), stamp_ns, frame_id)
+    return buf
+
+
+def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quality: int = IMAGE_QUALITY) -> bytes:
+    return encode_jpeg(_jpeg(rgb, quality).tobytes(), stamp_ns, frame_id)
 
 
 def as_stored(kind: str, frame: np.ndarray) -> np.ndarray:
@@ -126,11 +130,7 @@ def as_stored(kind: str, frame: np.ndarray) -> np.ndarray:
     trained on recorded episodes must see the same artefacts live); depth and the rest are stored losslessly."""
     if kind != "image":
         return frame
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.asarray(frame, np.uint8), cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, IMAGE_QUALITY])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(cv2.imdecode(_jpeg(np.asarray(frame, np.uint8)), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def encode_jpeg(jpeg: bytes, stamp_ns: int, frame_id: str = "camera") -> bytes:

@@ -91,10 +91,9 @@ def test_balanced_sampling_draws_rare_actions_more_and_checkpoints_by_onset(pour
     ts = TrainSet(pouring_ts / "ts")
     train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=1, train__balance=1.0, train__max_batches=1),
           quiet=True)
-    from trainer.train import Dist, _order, epoch_generator, log_prior
+    from trainer.train import Dist, _order, balanced_weights, epoch_generator, log_prior
     idx = ts.indices("train")
-    prior = log_prior(ts, idx, ts.info.num_actions)
-    w = torch.exp(-1.0 * prior)[torch.from_numpy(np.asarray(ts.a["action"][idx], np.int64))].double()
+    w = balanced_weights(ts, idx, log_prior(ts, idx, ts.info.num_actions), 1.0)
     drawn = _order(idx, epoch_generator(0, 0), Dist("cpu"), 0, 0, w)
     counts = np.bincount(np.asarray(ts.a["action"])[np.resize(drawn, 20 * len(drawn))], minlength=ts.info.num_actions)
     natural = np.bincount(np.asarray(ts.a["action"])[idx], minlength=ts.info.num_actions)
