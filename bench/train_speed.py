@@ -6,7 +6,8 @@ set, augmentation, forward, loss, backward, Adam step) on this machine, small co
 
 The training set is built once from simulated demonstrations (2 per task) at the default preprocessing (images
 140x105, six 64x48 log-mel pieces). Target (issue 16): >= 4x the baseline for MS-Bot small. Figures are medians of
---repeats timed runs of --batches batches of 32, after two warm-up batches.
+--repeats timed runs of --batches batches of 32, after two warm-up batches, each run in its own process;
+with --baseline-src the runs alternate with the baseline's and the ratio is the median of the paired ratios.
 """
 from __future__ import annotations
 
@@ -91,7 +92,7 @@ def for_older_checkout(ts: Path) -> Path:
 
 def measure(src: Path, ts: Path, method: str, args) -> list[float]:
     r = subprocess.run([sys.executable, "-c", TIMER, str(src), str(ts), method, str(args.batches),
-                        str(args.repeats), str(args.threads)], capture_output=True, text=True,
+                        "1", str(args.threads)], capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": str(src)})
     if r.returncode != 0:
         raise SystemExit(f"{method} at {src}: {r.stderr.strip().splitlines()[-1]}")
@@ -111,15 +112,20 @@ def main():
         print(f"{args.batches} batches of 32 x {args.repeats} runs per method, {args.threads} threads, small config")
         for task, ts in sets.items():
             for method in args.methods.split(","):
-                rates = measure(ROOT, ts, method, args)
+                # One timed run per process, ours and the baseline's alternating, so that a spell of load on this
+                # shared machine falls on both sides of a pair; the ratio is the median of the pairs' ratios.
+                rates, base, ratios = [], [], []
+                for _ in range(args.repeats):
+                    rates += measure(ROOT, ts, method, args)
+                    if args.baseline_src:
+                        base += measure(args.baseline_src.resolve(), for_older_checkout(ts), method, args)
+                        ratios.append(rates[-1] / base[-1])
                 line = f"{task:14s} {method:7s} {statistics.median(rates):7.1f} samples/s " \
                        f"(runs {', '.join(f'{x:.1f}' for x in rates)})"
                 if args.baseline_src:
-                    base = statistics.median(measure(args.baseline_src.resolve(), for_older_checkout(ts), method,
-                                                     args))
-                    line += f"; baseline {base:.1f} samples/s, {statistics.median(rates) / base:.2f}x"
+                    line += f"; baseline {statistics.median(base):.1f} samples/s, {statistics.median(ratios):.2f}x " \
+                            f"(paired runs {', '.join(f'{x:.2f}' for x in ratios)})"
                 print(line, flush=True)
-
 
 if __name__ == "__main__":
     main()

@@ -1,8 +1,10 @@
 """The dataset catalog: SQLite (WAL), append-only, an index of the journal.
 
 Tables: `episodes` (one row per registered MCAP file), `reviews` (accept/reject decisions; the newest is the
-episode's status), `revisions` (stage labels: per-step stage indices from a source, with author and parent) and
-`journal_applied` (which journal lines the tables hold). Triggers refuse every UPDATE and DELETE, so no revision,
+episode's status), `revisions` (stage labels: per-step stage indices from a source, with author and parent),
+`assignments` (which annotator's queue holds an episode, in rounds: the newest round of an episode counts),
+`quality` (an episode file's quality flags, computed once; a newer row supersedes) and `journal_applied` (which
+journal lines the tables hold). Triggers refuse every UPDATE and DELETE, so no revision,
 review or registration is ever changed or lost; what looks like an edit is a new row.
 
 Every write goes through the journal (journal.py) first: under the journal's lock and SQLite's write lock, the
@@ -62,6 +64,19 @@ CREATE TABLE IF NOT EXISTS revisions (
     parent_id INTEGER REFERENCES revisions(id),
     info TEXT NOT NULL DEFAULT '{}'
 );
+CREATE TABLE IF NOT EXISTS assignments (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    round INTEGER NOT NULL,
+    episode_id TEXT NOT NULL REFERENCES episodes(id),
+    annotator TEXT NOT NULL,
+    created_at TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS quality (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    episode_id TEXT NOT NULL REFERENCES episodes(id),
+    flags TEXT NOT NULL,
+    created_at TEXT NOT NULL
+);
 CREATE TABLE IF NOT EXISTS journal_applied (
     seq INTEGER PRIMARY KEY,
     start INTEGER NOT NULL,
@@ -69,11 +84,13 @@ CREATE TABLE IF NOT EXISTS journal_applied (
 );
 CREATE INDEX IF NOT EXISTS revisions_by_episode ON revisions(episode_id, source, id);
 CREATE INDEX IF NOT EXISTS reviews_by_episode ON reviews(episode_id, id);
+CREATE INDEX IF NOT EXISTS assignments_by_round ON assignments(round, annotator);
+CREATE INDEX IF NOT EXISTS quality_by_episode ON quality(episode_id, id);
 """
 APPEND_ONLY = "".join(
     f"CREATE TRIGGER IF NOT EXISTS {t}_no_{op.lower()} BEFORE {op} ON {t} "
     f"BEGIN SELECT RAISE(ABORT, '{t} are append-only'); END;\n"
-    for t in ("episodes", "reviews", "revisions", "journal_applied") for op in ("UPDATE", "DELETE"))
+    for t in ("episodes", "reviews", "revisions", "assignments", "quality", "journal_applied") for op in ("UPDATE", "DELETE"))
 
 
 def now_iso() -> str:
@@ -282,6 +299,13 @@ class Catalog:
             self.db.execute("INSERT INTO reviews(id, episode_id, status, note, author, created_at)"
                             " VALUES (?,?,?,?,?,?)",
                             (e["id"], e["episode"], e["status"], e.get("note", ""), e["author"], e["created_at"]))
+        elif op == "assign":
+            self.db.executemany("INSERT INTO assignments(round, episode_id, annotator, created_at) VALUES (?,?,?,?)",
+                                [(e["round"], eid, who, e["created_at"]) for eid, who in e["pairs"]])
+        elif op == "quality":
+            self.db.executemany("INSERT INTO quality(episode_id, flags, created_at) VALUES (?,?,?)",
+                                [(eid, json.dumps(flags, sort_keys=True), e["created_at"])
+                                 for eid, flags in e["flags"].items()])
         else:
             raise JournalError(f"journal line {e.get('seq')}: unknown operation {op!r}")
 
@@ -427,6 +451,57 @@ class Catalog:
                                                f" WHERE episode_id IN ({marks}) ORDER BY episode_id, source", ids):
                 out.setdefault(eid, []).append(source)
         return out
+
+    # -- annotators' queues
+    def assign(self, pairs: list[tuple[str, str]]) -> int:
+        """Start a new round of assignments: (episode id, annotator) pairs; an episode may go to several
+        annotators (overlap, for agreement). Episodes of the round replace their earlier queues; others keep theirs.
+        Returns the round's number."""
+        with self._writing():
+            known = {e.id for e in self.episodes()}
+            for eid, who in pairs:
+                if eid not in known:
+                    raise CatalogError(f"{self.path}: no episode {eid!r}")
+                if not who.strip():
+                    raise CatalogError("an assignment needs an annotator's name")
+            rnd = self.db.execute("SELECT COALESCE(MAX(round), 0) + 1 FROM assignments").fetchone()[0]
+            self._write({"op": "assign", "round": rnd, "pairs": [list(p) for p in pairs], "created_at": now_iso()})
+        return rnd
+
+    def assignments(self) -> dict[str, list[str]]:
+        """Episode id -> its annotators, from the newest round that names the episode."""
+        with self._lock:
+            rows = self.db.execute(
+                "SELECT episode_id, annotator FROM assignments a WHERE round ="
+                " (SELECT MAX(round) FROM assignments b WHERE b.episode_id = a.episode_id) ORDER BY id").fetchall()
+        out: dict[str, list[str]] = {}
+        for eid, who in rows:
+            out.setdefault(eid, []).append(who)
+        return out
+
+    def human_authors(self) -> dict[str, set[str]]:
+        """Episode id -> the annotators who saved a human revision or a review of it (their done work)."""
+        out: dict[str, set[str]] = {}
+        with self._lock:
+            for eid, who in self.db.execute("SELECT episode_id, author FROM revisions WHERE source='human'"
+                                            " UNION SELECT episode_id, author FROM reviews"):
+                out.setdefault(eid, set()).add(who)
+        return out
+
+    # -- quality flags
+    def set_quality(self, flags: dict[str, dict]):
+        """Store episodes' quality flags (episode id -> flags), one journal line for all of them."""
+        if not flags:
+            return
+        with self._writing():
+            self._write({"op": "quality", "flags": flags, "created_at": now_iso()})
+
+    def quality(self) -> dict[str, dict]:
+        """Episode id -> its newest stored quality flags."""
+        with self._lock:
+            rows = self.db.execute("SELECT episode_id, flags FROM quality q WHERE id ="
+                                   " (SELECT MAX(id) FROM quality p WHERE p.episode_id = q.episode_id)").fetchall()
+        return {eid: json.loads(f) for eid, f in rows}
 
     # -- human work as JSON
     def export_human(self) -> list[dict]:
