@@ -1,4 +1,4 @@
-"""The `msbot label ...` subcommands: rules, llm, changepoint, prompt, eval."""
+"""The `msbot label ...` subcommands: rules, llm, changepoint, prompt, eval, agreement."""
 from __future__ import annotations
 
 import json
@@ -6,8 +6,6 @@ import sys
 from pathlib import Path
 
 from collector.errors import UserError
-
-SOURCES = ("rule", "llm", "human", "truth", "changepoint")
 
 
 def register(sub):
@@ -63,13 +61,22 @@ def register(sub):
     q.add_argument("--json", action="store_true", help="print the chat messages and schema as JSON")
     q.set_defaults(func=cmd_prompt)
 
-    q = lsub.add_parser("eval", help="score one label source against another (frame accuracy, boundary errors)")
+    q = lsub.add_parser("eval", help="score one label source against another (frame accuracy, segmental F1, Edit, "
+                                     "boundary errors)")
     q.add_argument("dataset")
-    q.add_argument("--source", required=True, choices=SOURCES, help="labels to score")
-    q.add_argument("--against", required=True, choices=SOURCES, help="reference labels (rule, truth, human, ...)")
+    q.add_argument("--source", required=True, metavar="S",
+                   help="labels to score: rule, llm, human, truth, changepoint, or human:NAME (one annotator's)")
+    q.add_argument("--against", required=True, metavar="R", help="reference labels, same choices as --source")
     q.add_argument("--episode", action="append", help="only this episode (repeatable)")
     q.add_argument("--json", action="store_true", help="print the summary and per-episode rows as JSON")
     q.set_defaults(func=cmd_eval)
+
+    q = lsub.add_parser("agreement", help="agreement between annotators, and of each annotator with each source")
+    q.add_argument("dataset")
+    q.add_argument("--episode", action="append", help="only this episode (repeatable; default: all)")
+    q.add_argument("--png", metavar="OUT.png", help="also draw the F1@25 matrix of all labellers as a picture")
+    q.add_argument("--json", action="store_true", help="print the pairs and the matrix as JSON")
+    q.set_defaults(func=cmd_agreement)
 
 
 def _common(q, spec=True):
@@ -249,25 +256,91 @@ def _row_for(ds, eid, ep):
 
 
 def cmd_eval(args):
-    from .evaluate import evaluate
+    from .evaluate import evaluate, parse_source
+    source, against = parse_source(args.source, "--source"), parse_source(args.against, "--against")
     with _open(args.dataset) as ds:
-        r = evaluate(ds, args.source, args.against, args.episode)
+        for flag, s in (("--source", source), ("--against", against)):
+            _known_annotator(ds, flag, s)
+        r = evaluate(ds, source, against, args.episode)
     if not r["episodes"]:
-        raise UserError(f"{args.dataset}: no episode has both {args.source} and {args.against} labels")
+        raise UserError(f"{args.dataset}: no episode has both {source} and {against} labels")
     if args.json:
         print(json.dumps(r, indent=1))
         return 0
     from rich.console import Console
-    from rich.table import Table
-    t = Table("episode", "steps", "accuracy", "mean boundary err", "worst", "fallback")
+    from rich.markup import escape
+    t = _metric_table(["episode", "steps"], ["max", "fallback"])
     for row in r["rows"]:
-        t.add_row(row["episode"], str(row["n_steps"]), f"{100 * row['accuracy']:.2f}%",
-                  f"{row['mean_boundary_error']:.1f}", str(row["worst_boundary_error"]), "yes" if row["fallback"] else "")
+        t.add_row(escape(row["episode"]), str(row["n_steps"]), f"{100 * row['accuracy']:.2f}",
+                  *(f"{row['f1'][k]:.1f}" for k in ("10", "25", "50")), f"{row['edit']:.1f}",
+                  f"{row['mean_boundary_error']:.2f}", str(row["worst_boundary_error"]),
+                  "yes" if row["fallback"] else "")
     c = Console()
     c.print(t)
-    c.print(f"[bold]{args.source} vs {args.against}[/]: frame accuracy {100 * r['accuracy']:.2f}% "
-            f"({r['matching']} / {r['steps']} steps, {r['episodes']} episodes); boundary error mean "
-            f"{r['mean_boundary_error']:.2f}, worst {r['worst_boundary_error']} steps"
+    f, m = r["f1"], r["f1_episode_mean"]
+    c.print(f"[bold]{escape(source)} vs {escape(against)}[/]: frame accuracy {100 * r['accuracy']:.2f}% "
+            f"({r['matching']} / {r['steps']} steps, {r['episodes']} episodes); "
+            f"F1@{{10,25,50}} {f['10']:.1f} / {f['25']:.1f} / {f['50']:.1f} "
+            f"(episode mean {m['10']:.1f} / {m['25']:.1f} / {m['50']:.1f}); edit {r['edit']:.1f}; "
+            f"boundary error mean {_num(r['mean_boundary_error'], '.2f')}, worst {_num(r['worst_boundary_error'])} steps"
             + (f"; {r['fallbacks']} rule fallbacks" if r["fallbacks"] else "")
-            + (f"; {len(r['skipped'])} episodes skipped (missing labels)" if r["skipped"] else ""))
+            + (f"; {len(r['skipped'])} episodes skipped (missing labels)" if r["skipped"] else ""), highlight=False)
+    c.print("; ".join(f"boundary {b['boundary']}: mean {b['mean']:.1f}, max {b['max']} steps" for b in r["boundaries"]),
+            highlight=False)
+    return 0
+
+
+def _num(v, fmt: str = "") -> str:
+    return "-" if v is None else format(v, fmt)   # one-stage tasks have no boundaries
+
+
+def _metric_table(lead: list[str], tail=(), title=None):
+    """Names first (never cut), then accuracy, F1@{10,25,50}, Edit and mean boundary error: fits 80 columns."""
+    from rich import box
+    from rich.table import Table
+    t = Table(box=box.SIMPLE_HEAD, title=title, show_edge=False, pad_edge=False, collapse_padding=True)
+    for name in lead:
+        t.add_column(name, no_wrap=True)
+    for name in ("acc %", "F1@10", "F1@25", "F1@50", "edit", "bnd err", *tail):
+        t.add_column(name, justify="right")
+    return t
+
+
+def _known_annotator(ds, flag: str, source: str):
+    """human:NAME must name someone who saved a human revision: a typo should not read as 'no labels'."""
+    if not source.startswith("human:"):
+        return
+    authors = sorted({r.author for r in ds.catalog.revisions(source="human")})
+    if source[len("human:"):] not in authors:
+        raise UserError(f"{flag} {source}: no human revisions by {source[len('human:'):]!r} in {ds.root} "
+                        f"(annotators: {', '.join(authors) or 'none'})")
+
+
+def cmd_agreement(args):
+    from .agreement import agreement, draw_matrix, png_target
+    png = png_target(args.png) if args.png else None
+    with _open(args.dataset) as ds:
+        r = agreement(ds, args.episode)
+    if png:
+        draw_matrix(r["matrix"], png)
+    if args.json:
+        print(json.dumps(r, indent=1))
+        return 0
+    from rich.console import Console
+    from rich.markup import escape
+    t = _metric_table(["labels", "reference", "episodes"], title="agreement over the episodes both labelled")
+    kind = None
+    for p in r["pairs"]:
+        if kind is not None and p["kind"] != kind:
+            t.add_section()   # annotator pairs above, sources against annotators below
+        kind = p["kind"]
+        t.add_row(escape(p["source"]), escape(p["against"]), str(p["episodes"]), f"{100 * p['accuracy']:.2f}",
+                  *(f"{p['f1'][k]:.1f}" for k in ("10", "25", "50")), f"{p['edit']:.1f}",
+                  _num(p["mean_boundary_error"], ".2f"))
+    c = Console()
+    c.print(t)
+    who = [f"{a['name'][len('human:'):]} ({a['episodes']} episode{'s' * (a['episodes'] != 1)})"
+           for a in r["annotators"]]
+    c.print(f"annotators: {', '.join(who)}; sources: {', '.join(r['sources']) or 'none'}"
+            + (f"; matrix written to {png}" if png else ""), highlight=False, markup=False)
     return 0
