@@ -282,7 +282,8 @@ def cmd_eval(args):
             f"({r['matching']} / {r['steps']} steps, {r['episodes']} episodes); "
             f"F1@{{10,25,50}} {f['10']:.1f} / {f['25']:.1f} / {f['50']:.1f} "
             f"(episode mean {m['10']:.1f} / {m['25']:.1f} / {m['50']:.1f}); edit {r['edit']:.1f}; "
-            f"boundary error mean {_num(r['mean_boundary_error'], '.2f')}, worst {_num(r['worst_boundary_error'])} steps"
+            f"boundary error mean {_num(r['mean_boundary_error'], '.2f')}, "
+            f"worst {_num(r['worst_boundary_error'])} steps"
             + (f"; {r['fallbacks']} rule fallbacks" if r["fallbacks"] else "")
             + (f"; {len(r['skipped'])} episodes skipped (missing labels)" if r["skipped"] else ""), highlight=False)
     c.print("; ".join(f"boundary {b['boundary']}: mean {b['mean']:.1f}, max {b['max']} steps" for b in r["boundaries"]),

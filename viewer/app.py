@@ -22,13 +22,15 @@ from collector.format.analysis import read_analysis
 from collector.format.catalog import STATUSES
 
 from .guard import Guard, guarding
-from .labels import Draft
+from .labels import Draft, boundaries_of, describe_changes
 from .media import EpisodeMedia, MediaConfig
 from .timelines import MODALITY_COLOURS, STAGE_COLOURS, action_chart, colour, legend_html, score_chart, stage_chart
+from .workbench import SORTS, Bridge, layout, sort_rows, state_html, table_html
 
 ROW_SOURCES = ("human", "llm", "rule", "changepoint", "truth")   # stage-label rows, top to bottom
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 PAGE_ROWS = 40          # episodes a page of the episode table
+SHOW = ("all episodes", "my queue", "my queue: left", "flagged")
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 NO_EPISODE = "(no episode)"
 DRAG_MERGE_S = 1.0      # slider updates closer than this are one drag: one undo step
@@ -50,8 +52,12 @@ class Viewer:
         import viser
         self.config = config
         self.ds = Dataset(dataset)
-        self.catalog_lock = threading.Lock()
+        self.catalog_lock = threading.RLock()
         self.sessions: dict[int, Session] = {}
+        self._table: list[dict] | None = None
+        self.annotators: list[str] = []
+        from collector.format.quality import ensure_quality
+        ensure_quality(self.ds)   # once per dataset: stored in the catalog
         loopback = config.host in LOOPBACK
         names = [a for a in (config.annotators or (config.annotator,)) if a]
         if not loopback and not names:
@@ -95,8 +101,31 @@ class Viewer:
     def catalog(self):
         return self.ds.catalog
 
+    def table(self) -> list[dict]:
+        """Every episode as a row of the episode table (recording order), with its annotators and quality issues;
+        kept until a save or review changes it."""
+        with self.catalog_lock:
+            if self._table is None:
+                from collector.format.quality import quality_table
+                cat = self.catalog()
+                episodes = cat.episodes()
+                sources = cat.sources_by_episode(e.id for e in episodes)
+                assigned, done = cat.assignments(), cat.human_authors()
+                quality = quality_table(self.ds)
+                self._table = [
+                    {"id": e.id, "order": i, "task": e.task, "duration": e.duration_s, "status": e.status,
+                     "labels": sources.get(e.id, []), "annotators": assigned.get(e.id, []),
+                     "done": sorted(done.get(e.id, ())),
+                     "issues": quality[e.id].issues if e.id in quality else [],
+                     "score": quality[e.id].score if e.id in quality else 0.0}
+                    for i, e in enumerate(episodes)]
+                self.annotators = sorted({a for r in self._table for a in r["annotators"] + r["done"]})
+            return self._table
+
     def episode_changed(self, episode_id: str, by: "Session", message: str):
         """Tell the other sessions showing this episode that its labels or review changed."""
+        with self.catalog_lock:
+            self._table = None
         for s in list(self.sessions.values()):
             s.refresh_browser()
             if s is not by and s.episode_id == episode_id:
@@ -128,6 +157,10 @@ class Session:
         self._shown: int | None = None    # the step the picture shows
         self._charts: dict[str, object] = {}
         self._timeline_widgets: list = []
+        self.sort, self.descending = "recorded", False
+        self._bar = {"Save revision": self.save, "Undo": self.undo, "Accept": lambda: self.review("accepted"),
+                     "Reject": lambda: self.review("rejected"), "Next to do": self.open_unreviewed}
+        self.bridge = Bridge()
         self._build()
         threading.Thread(target=self._render_loop, daemon=True, name=f"render-{client.client_id}").start()
         threading.Thread(target=self._play_loop, daemon=True, name=f"play-{client.client_id}").start()
@@ -138,14 +171,20 @@ class Session:
         g = self.client.gui
         g.configure_theme(control_width="large", show_logo=False, show_share_button=False)
         g.main_panel.dock_left()
-        g.main_panel.set_width(380)
+        g.main_panel.set_width(layout(1600, 1000).control)
+        # the workbench script and its bridge (workbench.py); the bridge input hides itself
+        g.add_html(self.bridge.boot_html())
+        self.state = g.add_html(state_html(0, (), ()))
         with g.add_folder("Episodes"):
             tasks = sorted({e.task for e in self._episodes()})
             self.status_filter = g.add_dropdown("Status", ("all",) + STATUSES)
             self.task_filter = g.add_dropdown("Task", ("all", *tasks))
+            self.show_filter = g.add_dropdown("Show", SHOW, hint="every episode, your queue (what is left of it "
+                                                                 "first), or the ones with quality issues")
             self.page = g.add_dropdown("Page", ("1",), hint=f"{PAGE_ROWS} episodes a page")
             self.episode_menu = g.add_dropdown("Episode", (NO_EPISODE,))
-            self.table = g.add_markdown("")
+            self.progress_info = g.add_markdown("")
+            self.table = g.add_html("")
         with g.add_folder("Playback"):
             self.step_slider = g.add_slider("Step", 0, 1, 1, 0, disabled=True)
             self.play_button = g.add_button("Play", hint="play / pause (K)")
@@ -160,17 +199,15 @@ class Session:
                                                  hint="drag a boundary: the first step of the next stage")
             self.boundary_menu = g.add_dropdown("Boundary", ("-",))
             self.move_button = g.add_button("Move boundary to current step", hint="B")
-            self.undo_button = g.add_button("Undo", hint="Z")
             who = self.viewer.annotator_of(self.client)
             # signed in by token: saves carry that name, which the page cannot change
-            self.annotator = g.add_text("Annotator", who or self.viewer.config.annotator, disabled=who is not None)
-            self.save_button = g.add_button("Save revision", color="green", hint="Ctrl+S")
+            self.annotator = g.add_text("Annotator", who or "", disabled=who is not None)
+            self.changes_info = g.add_markdown("")
             self.save_info = g.add_markdown("")
         with g.add_folder("Review"):
             self.review_info = g.add_markdown("")
-            self.note = g.add_text("Note", "")
-            self.accept_button = g.add_button("Accept", color="teal")
-            self.reject_button = g.add_button("Reject", color="red")
+            self.note = g.add_text("Note", "", hint="saved with Accept or Reject (under the stage timeline)")
+        self._bridge_input = g.add_text("bridge", self.bridge.nonce)
 
         self.streams_panel = g.add_panel()
         self._streams_tab = self.streams_panel.add_tab("Streams")
@@ -185,6 +222,9 @@ class Session:
 
         self.status_filter.on_update(lambda _: self.refresh_browser())
         self.task_filter.on_update(lambda _: self.refresh_browser())
+        self.show_filter.on_update(lambda _: self.refresh_browser())
+        self._bridge_input.on_update(lambda e: self._from_page(e.target.value))
+        self.annotator.on_update(lambda _: self.refresh_browser())
         self.page.on_update(lambda _: None if getattr(self, "_menu_syncing", False) else self.refresh_browser())
         self.episode_menu.on_update(lambda e: self._menu_opened(e.target.value))
         self.step_slider.on_update(lambda e: self._on_step(int(e.target.value)))
@@ -193,33 +233,109 @@ class Session:
         self.next_button.on_click(lambda _: self.nudge(+1))
         self.boundaries.on_update(lambda e: self._dragged(e.target.value))
         self.move_button.on_click(lambda _: self.move_boundary_here())
-        self.undo_button.on_click(lambda _: self.undo())
-        self.save_button.on_click(lambda _: self.save())
-        self.accept_button.on_click(lambda _: self.review("accepted"))
-        self.reject_button.on_click(lambda _: self.review("rejected"))
         for label, key, mod, fn in (("Play / pause", "K", None, self.toggle_play),
                                     ("Previous step", "J", None, lambda: self.nudge(-1)),
                                     ("Next step", "L", None, lambda: self.nudge(+1)),
                                     ("Move boundary to current step", "B", None, self.move_boundary_here),
                                     ("Undo label edit", "Z", None, self.undo),
-                                    ("Save label revision", "S", "cmd/ctrl", self.save)):
+                                    ("Save label revision", "S", "cmd/ctrl", self.save),
+                                    ("Next episode", "N", None, lambda: self.open_next(+1)),
+                                    ("Previous episode", "P", None, lambda: self.open_next(-1)),
+                                    ("Next unreviewed episode (of your queue)", "U", None, self.open_unreviewed),
+                                    ("Accept episode (saves edits first)", "A", None, lambda: self.review("accepted")),
+                                    ("Reject episode", "R", None, lambda: self.review("rejected"))):
             g.add_command(label, hotkey=key, modifier=mod).on_trigger(lambda _, fn=fn: fn())
+        if who is None:
+            self._ask_who()
+
+    def _ask_who(self):
+        """No anonymous saves: a browser not signed in by token says who is annotating first."""
+        g = self.client.gui
+        self.viewer.table()
+        known = tuple(self.viewer.annotators)
+        default = self.viewer.config.annotator
+        modal = g.add_modal("Who is annotating?")
+        with modal:
+            g.add_markdown("Your name goes with every label revision and review you save"
+                           + (", and opens your queue." if known else "."))
+            mine = [g.add_button(f"I am {who}", color="green") for who in known[:12]]
+            name = g.add_text("New name", "" if default in known else default)
+            start = g.add_button("Start annotating", color="gray" if known else "green")
+            note = g.add_markdown("")
+
+        def begin(who: str):
+            who = who.strip()
+            if not who:
+                note.content = "**Enter your name.**"
+                return
+            modal.close()
+            self.annotator.value = who
+            if who in self.viewer.annotators:
+                self.show_filter.value = "my queue: left"
+            self.refresh_browser()
+
+        for who, button in zip(known, mine):
+            button.on_click(lambda _, who=who: begin(who))
+        start.on_click(lambda _: begin(name.value))
+
+    # ---------------------------------------------------------------- the page's own messages (workbench.js)
+    def _from_page(self, value: str):
+        for m in self.bridge.take(value):
+            cmd = m["cmd"]
+            if cmd == "open":
+                if any(r["id"] == m["id"] for r in self.viewer.table()):
+                    self.open(m["id"])
+            elif cmd == "sort" and m["key"] in SORTS:
+                if self.sort == m["key"]:
+                    self.descending = not self.descending
+                else:
+                    self.sort, self.descending = m["key"], SORTS[m["key"]][2]
+                self.refresh_browser()
+            elif cmd == "seek" and self.media is not None and self.media.n_steps:
+                self.playing = False
+                self.step_slider.value = min(max(m["step"], 0), self.media.n_steps - 1)
+            elif cmd == "move":
+                with self.lock:
+                    if self.draft is not None and 0 <= m["k"] < len(self.draft.boundaries) \
+                            and self.draft.move(m["k"], m["step"]):
+                        self._sync_boundary_widgets()
+            elif cmd == "size":
+                self._fit(m["w"], m["h"])
+
+    def _fit(self, width: int, height: int):
+        """Size the panels to the browser window."""
+        lay = layout(width, height)
+        self.client.gui.main_panel.set_width(lay.control)
+        self.streams_panel.set_width(lay.streams)
+        x, y, w, h = lay.timeline
+        self.timeline_panel.float(x=x, y=y, width=w, height=h)
 
     # ---------------------------------------------------------------- episode browser
     def _episodes(self):
         with self.viewer.catalog_lock:
             return self.viewer.catalog().episodes()
 
+    def _listed(self) -> list[dict]:
+        """The episode table's rows as filtered and sorted on this page."""
+        status = None if self.status_filter.value == "all" else self.status_filter.value
+        task = None if self.task_filter.value == "all" else self.task_filter.value
+        me, show = self.annotator.value.strip(), self.show_filter.value
+        rows = [r for r in self.viewer.table() if (status is None or r["status"] == status)
+                and (task is None or r["task"] == task)]
+        if show == "flagged":
+            rows = [r for r in rows if r["score"] > 0]
+        elif show.startswith("my queue"):
+            rows = [r for r in rows if me in r["annotators"]]
+            if show == "my queue: left":
+                rows = [r for r in rows if me not in r["done"]]
+        return sort_rows(rows, self.sort, self.descending)
+
     def refresh_browser(self, follow: bool = False):
         """Redraw one page of the episode table (a large dataset is never sent whole); `follow` turns to the page
         of the open episode."""
-        status = None if self.status_filter.value == "all" else self.status_filter.value
-        task = None if self.task_filter.value == "all" else self.task_filter.value
-        with self.viewer.catalog_lock:
-            cat = self.viewer.catalog()
-            rows = cat.episodes(task=task, status=status)
+        rows = self._listed()
         pages = max(1, -(-len(rows) // PAGE_ROWS))
-        ids = [e.id for e in rows]
+        ids = [r["id"] for r in rows]
         page = int(self.page.value)
         if follow and self.episode_id in ids:
             page = ids.index(self.episode_id) // PAGE_ROWS + 1
@@ -234,20 +350,27 @@ class Session:
         finally:
             self._menu_syncing = False
         shown = rows[(page - 1) * PAGE_ROWS:page * PAGE_ROWS]
-        with self.viewer.catalog_lock:
-            sources = self.viewer.catalog().sources_by_episode(e.id for e in shown)
-        lines = [f"Episodes {(page - 1) * PAGE_ROWS + 1}–{(page - 1) * PAGE_ROWS + len(shown)} of {len(rows)}",
-                 "", "| episode | task | parameters | s | labels | review |", "|---|---|---|---|---|---|"]
-        for e in shown:
-            params = ", ".join(f"{k}={v}" for k, v in e.parameters.items())
-            mark = "**" if e.id == self.episode_id else ""
-            lines.append(f"| {mark}{e.id}{mark} | {e.task} | {params} | {e.duration_s:.1f} | "
-                         f"{', '.join(sources.get(e.id, [])) or '-'} | {e.status} |")
-        content = "\n".join(lines) if rows else "No episodes match."
+        me = self.annotator.value.strip()
+        head = (f"Episodes {(page - 1) * PAGE_ROWS + 1}–{(page - 1) * PAGE_ROWS + len(shown)} of {len(rows)} · "
+                "click a row to open, a column to sort" if rows else "No episodes match.")
+        mine = [r for r in self.viewer.table() if me and me in r["annotators"]]
+        others = {}
+        for r in self.viewer.table():
+            for a in r["annotators"]:
+                d = others.setdefault(a, [0, 0])
+                d[0] += 1
+                d[1] += a in r["done"]
+        progress = (f"**Your queue ({me})**: {sum(me in r['done'] for r in mine)} of {len(mine)} done · "
+                    if mine else (f"**{me}** has no queue · " if me else "")) + \
+            (" · ".join(f"{a} {d}/{n}" for a, (n, d) in sorted(others.items())) or "no queues (msbot assign)")
+        content = f'<div style="font-size:12px;margin:0 0 4px 2px">{head}</div>' + \
+            (table_html(shown, self.episode_id, self.sort, self.descending, me) if rows else "")
         if self.table.content != content:
             self.table.content = content
-        on_page = tuple(e.id for e in shown)
-        keep = self.episode_id if self.episode_id in ids else None
+        if self.progress_info.content != progress:
+            self.progress_info.content = progress
+        on_page = tuple(r["id"] for r in shown)
+        keep = self.episode_id
         options = (NO_EPISODE,) + on_page if keep is None else on_page + ((keep,) if keep not in on_page else ())
         self._menu_syncing = True
         try:
@@ -257,6 +380,32 @@ class Session:
                 self.episode_menu.value = keep
         finally:
             self._menu_syncing = False
+
+    def open_next(self, delta: int):
+        """The next (or previous) episode of the table as filtered and sorted."""
+        ids = [r["id"] for r in self._listed()]
+        if not ids:
+            return
+        k = ids.index(self.episode_id) + delta if self.episode_id in ids else (0 if delta > 0 else len(ids) - 1)
+        if 0 <= k < len(ids):
+            self.open(ids[k])
+
+    def open_unreviewed(self):
+        """The next episode of your queue you have not done; without a queue, the next unreviewed episode."""
+        me = self.annotator.value.strip()
+        rows = sort_rows(self.viewer.table(), self.sort, self.descending)
+        mine = [r for r in rows if me and me in r["annotators"]]
+        todo = [r["id"] for r in mine if me not in r["done"]] if mine else \
+            [r["id"] for r in rows if r["status"] == "unreviewed"]
+        ids = [r["id"] for r in rows]
+        here = ids.index(self.episode_id) if self.episode_id in ids else -1
+        later = [i for i in todo if ids.index(i) > here and i != self.episode_id] or \
+            [i for i in todo if i != self.episode_id]
+        if later:
+            self.open(later[0])
+        else:
+            self.client.add_notification("Nothing left", "Every episode of your queue is done." if mine else
+                                         "No unreviewed episode left.", auto_close_seconds=5)
 
     def _menu_opened(self, value: str):
         if getattr(self, "_menu_syncing", False) or value == NO_EPISODE or value == self.episode_id:
@@ -341,10 +490,18 @@ class Session:
         self._timeline_widgets, self._charts = [], {}
         spec = self.media.spec
         with self._timeline_tab:
-            self._charts["actions"] = g.add_uplot(**action_chart(self.media.actions, [a.name for a in spec.actions], 0))
+            # stages first: their boundary handles are where the annotator works (workbench.js)
             self._charts["stages"] = g.add_uplot(**stage_chart(self._stage_rows(), spec.stages, 0))
             self._legend = g.add_html(legend_html(spec.stages, [name for name, _ in self._stage_rows()]))
-            self._timeline_widgets += [self._charts["actions"], self._charts["stages"], self._legend]
+            # the correction loop under the stage chart: what changes, then save / undo / accept / reject / next
+            self._changes = g.add_markdown(self.changes_info.content)
+            bar = g.add_button_group("Labels", tuple(self._bar))
+            bar.on_click(lambda e: self._bar[e.target.value]())
+            keys = g.add_markdown("<small>keys: J / L step · K play · B boundary to here · Z undo · Ctrl+S save · "
+                                  "A accept · R reject · N / P next / previous episode · U next to do</small>")
+            self._charts["actions"] = g.add_uplot(**action_chart(self.media.actions, [a.name for a in spec.actions], 0))
+            self._timeline_widgets += [self._charts["stages"], self._legend, self._changes, bar, keys,
+                                       self._charts["actions"]]
             a = self.analysis
             if a is None:
                 self._timeline_widgets.append(g.add_markdown(
@@ -519,6 +676,17 @@ class Session:
         self.base_info.content = (
             f"Editing from **{seed.source} #{seed.id}** by {seed.author}" if seed else "No labels yet: editing a guess"
         ) + f" · boundaries {', '.join(map(str, d.boundaries))}" + (" · **unsaved**" if d.dirty else "")
+        before = boundaries_of(seed.labels, d.num_stages) if seed else None
+        changes = describe_changes(before, d.boundaries, spec.stages, d.n_steps)
+        text = (f"**Changes from {seed.source} #{seed.id}** (unsaved):\n" + "\n".join(f"- {c}" for c in changes)
+                if seed and changes else f"No changes from {seed.source} #{seed.id}." if seed else
+                "**Changes**: " + changes[0])
+        for widget in (self.changes_info, getattr(self, "_changes", None)):
+            if widget is not None and widget.content != text:
+                widget.content = text
+        state = state_html(d.n_steps, d.boundaries, spec.stages)
+        if self.state.content != state:
+            self.state.content = state
         if "stages" in self._charts:
             rows = self._stage_rows()
             chart, new = self._charts["stages"], stage_chart(rows, spec.stages, self.step)
@@ -560,14 +728,14 @@ class Session:
             if self.draft is not None and self.draft.undo():
                 self._sync_boundary_widgets()
 
-    def save(self):
+    def save(self) -> bool:
         with self.lock:
             if self.draft is None:
-                return
+                return False
             author = self.annotator.value.strip()
             if not author:
                 self._say("Not saved: enter your name in **Annotator** first.")
-                return
+                return False
             d = self.draft
             info = {"tool": "msbot view", "boundaries": list(d.boundaries)}
             try:
@@ -577,16 +745,19 @@ class Session:
                                                              expect_newest=d.base_id)
             except StaleRevision as e:
                 self._offer_reload(str(e))
-                return
+                return False
             except Exception as e:   # read-only dataset, full disk, a damaged catalog: say so on the page
                 self._failed("Not saved", e)
-                return
+                return False
             d.base_id = d.seed_id = rev.id
             d.saved = d.boundaries
             self._load_labels(start_new_draft=False)
             self._sync_boundary_widgets()
             self._say(f"Saved revision **#{rev.id}** (human, {author}).")
+            self.client.add_notification("Saved", f"{self.episode_id}: revision #{rev.id} by {author}",
+                                         color="green", auto_close_seconds=3)
         self.viewer.episode_changed(self.episode_id, self, f"{author} saved revision #{rev.id}")
+        return True
 
     def _offer_reload(self, why: str):
         self._say(f"**Not saved**: {why}.")
@@ -648,6 +819,8 @@ class Session:
         if not author:
             self._failed("Review not saved", UserError("enter your name in Annotator first"))
             return
+        if status == "accepted" and self.draft is not None and self.draft.dirty and not self.save():
+            return   # accepting accepts the labels on screen: they are saved first, or nothing is accepted
         try:
             with self.viewer.catalog_lock:
                 cat = self.viewer.catalog()

@@ -107,3 +107,18 @@ class Draft:
         if new != mine:
             self.history.append(mine)
         self.boundaries = new
+
+
+def describe_changes(before, after, stages, n_steps: int) -> list[str]:
+    """The draft's differences from the revision it started from, one line per moved boundary, then the number of
+    steps whose stage changes (what an annotator checks before saving)."""
+    if before is None:
+        return ["new labels (no revision to start from)"]
+    lines = []
+    for k, (a, b) in enumerate(zip(before, after)):
+        if a != b:
+            lines.append(f"boundary {k + 1} ({stages[k]} > {stages[k + 1]}): step {a} → {b} ({b - a:+d})")
+    if lines:
+        changed = int((np.asarray(labels_of(before, n_steps)) != np.asarray(labels_of(after, n_steps))).sum())
+        lines.append(f"{changed} of {n_steps} steps change stage")
+    return lines

@@ -14,6 +14,11 @@ def register(sub):
     p = sub.add_parser("info", help="describe a dataset or one episode file")
     p.add_argument("path", help="dataset directory or episode .mcap file")
     p.add_argument("--json", action="store_true", help="print JSON (keys documented in the README)")
+    p.add_argument("--sort", choices=("score", "recorded", "duration"), default="score",
+                   help="dataset: order of the episodes (score: the ones needing a look first; recorded: oldest "
+                        "first; duration: longest first)")
+    p.add_argument("--flag", metavar="NAME",
+                   help="dataset: only the episodes with this quality flag raised (see the README for the names)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("recover", help="make a valid indexed copy of an episode whose writer died")
@@ -60,14 +65,29 @@ def episode_info(ep) -> dict:
 def cmd_info(args):
     from ..format.dataset import Dataset
     from ..format.episode import Episode
+    from ..format.quality import FLAGS, ensure_quality, quality_table
     path = Path(args.path)
+    if args.flag is not None and args.flag not in FLAGS:
+        raise UserError(f"--flag {args.flag!r}: unknown quality flag (known: {', '.join(FLAGS)})")
     if path.is_dir():
         with Dataset(path) as ds:
+            table = quality_table(ds, ensure_quality(ds, progress=_stderr_bar() if args.json else True))
+            episodes = {e.id: e for e in ds.catalog.episodes()}
+            order = list(table)   # worst first
+            if args.sort == "recorded":
+                order = list(episodes)
+            elif args.sort == "duration":
+                order = sorted(episodes, key=lambda i: -episodes[i].duration_s)
+            if args.flag:
+                order = [i for i in order if args.flag in table[i].raised]
             rows = []
-            for e in ds.catalog.episodes():
+            for eid in order:
+                e, q = episodes[eid], table[eid]
                 row = {"id": e.id, "task": e.task, "parameters": e.parameters, "duration_s": round(e.duration_s, 3),
                        "n_steps": e.n_steps, "path": e.path, "status": e.status, "note": e.note,
-                       "recording_status": e.recording_status, "label_sources": ds.catalog.sources(e.id)}
+                       "recording_status": e.recording_status, "label_sources": ds.catalog.sources(e.id),
+                       "quality": {"score": q.score, "issues": q.issues, "flags": q.raised,
+                                   "details": {k: v for k, v in q.flags.items() if k in FLAGS}}}
                 try:
                     with Episode(ds.path_of(e)) as ep:
                         row["streams"] = episode_info(ep)["streams"]
@@ -76,6 +96,7 @@ def cmd_info(args):
                 rows.append(row)
             info = {"path": str(path), "episodes": rows, "count": len(rows),
                     "duration_s": round(sum(r["duration_s"] for r in rows), 3),
+                    "sort": args.sort, "flag": args.flag, "total": len(episodes),
                     "unfinished": [str(p) for p in ds.unfinished()]}
         if args.json:
             print(json.dumps(info, indent=2))
@@ -93,6 +114,14 @@ def cmd_info(args):
     return 0
 
 
+def _stderr_bar():
+    """The usual progress bar, on stderr: stdout carries the JSON."""
+    from rich.console import Console
+    from rich.progress import Progress
+    from ..progress import progress
+    return Progress(*progress().columns, console=Console(stderr=True))
+
+
 def _print_episode(info: dict):
     from rich.console import Console
     from rich.table import Table
@@ -107,14 +136,20 @@ def _print_episode(info: dict):
 
 def _print_dataset(info: dict):
     from rich.console import Console
-    from rich.table import Table
-    c = Console()
-    c.print(f"[bold]{info['path']}[/]: {info['count']} episodes, {info['duration_s'] / 60:.1f} min")
-    t = Table("episode", "task", "parameters", "s", "steps", "labels", "review")
+    from rich.table import Column, Table
+    c = Console() if sys.stdout.isatty() else Console(width=max(Console().width, 160))   # piped: a file, no cuts
+    shown = f"{info['count']} episodes" if info["flag"] is None else \
+        f"{info['count']} of {info['total']} episodes flagged {info['flag']}"
+    c.print(f"[bold]{info['path']}[/]: {shown}, {info['duration_s'] / 60:.1f} min; "
+            f"sorted by {info['sort']}", highlight=False)
+    t = Table("task", "parameters", "s", "steps", "labels", "review", "score", "issues")
+    t.columns.insert(0, Column("episode", no_wrap=True))   # an id is what one copies: never cut
     for r in info["episodes"]:
+        q = r["quality"]
         t.add_row(r["id"] + (" [red](unreadable)[/]" if "error" in r else ""), r["task"],
                   " ".join(f"{k}={v}" for k, v in r["parameters"].items()), f"{r['duration_s']:.1f}",
-                  str(r["n_steps"]), ",".join(r["label_sources"]), r["status"])
+                  str(r["n_steps"]), ",".join(r["label_sources"]), r["status"], f"{q['score']:g}",
+                  "; ".join("unreadable" if i.startswith("unreadable") else i for i in q["issues"]) or "-")
     c.print(t)
     for r in info["episodes"]:
         if "error" in r:

@@ -35,6 +35,7 @@ from ..format.episode import (
     encode_pose,
     episode_meta,
 )
+from ..format.quality import store_flags
 from .clock import Clock
 from .devices.base import Frame, Robot, Sensor, StepResult
 
@@ -538,7 +539,9 @@ class Take:
             path = self.writer.close(recording)
         except OSError as e:
             raise disk_error(self.writer.path, e) from None
-        return s.ds.register(path)
+        row = s.ds.register(path)
+        store_flags(s.ds, row)   # never raises: the episode is registered; missing flags come with ensure_quality
+        return row
 
     def discard(self):
         s = self.session
@@ -556,7 +559,7 @@ class Take:
             recording = self.rec.finish(end_ns, 0.5)
             recording.update(status="interrupted", steps=self.steps)
             s.recorder.end()
-            s.ds.register(self.writer.close(recording))
+            store_flags(s.ds, s.ds.register(self.writer.close(recording)))
         except UserError:
             raise
         except Exception:

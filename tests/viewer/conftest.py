@@ -31,3 +31,11 @@ def dataset(tmp_path):
     make_episode(ds, peg, [a.id for a in peg.actions] * 5, truth=staged(35, peg.num_stages), episode_id="peg-0")
     ds.close()
     return tmp_path / "ds"
+
+
+@pytest.fixture
+def viewer(dataset):
+    from viewer.app import Viewer, ViewerConfig
+    v = Viewer(dataset, ViewerConfig(host="127.0.0.1", port=0, annotator="alice"))
+    yield v
+    v.stop()

@@ -5,93 +5,15 @@ from pathlib import Path
 import pytest
 
 from collector import Dataset
+from viewer_testkit import (ARTIFACTS, TIMEOUT, choose, human_revisions, image_sources, launch_browser, newest_id,
+                            open_episode, page_for, scrub, text_field, wait_for)
 
 pytestmark = pytest.mark.browser
-
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
-ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
-TIMEOUT = 20_000
-STREAM_IMG = "img[src^='blob:']"     # frames viser sends; the logo and icons are data: URLs
 
 
 @pytest.fixture(scope="module")
 def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.skip("Debian chromium is not installed")
-    from playwright.sync_api import sync_playwright
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def viewer(dataset):
-    from viewer.app import Viewer, ViewerConfig
-    v = Viewer(dataset, ViewerConfig(host="127.0.0.1", port=0, annotator="alice"))
-    yield v
-    v.stop()
-
-
-def page_for(browser, viewer, annotator=None):
-    page = browser.new_context(viewport={"width": 1600, "height": 1000}).new_page()
-    page.set_default_timeout(TIMEOUT)
-    page.goto(viewer.url)
-    page.get_by_text("Episodes", exact=True).wait_for()
-    if annotator:
-        text_field(page, "Annotator").fill(annotator)
-    return page
-
-
-def text_field(page, label):
-    """Viser's text inputs carry no id for their label: take the input in the label's row."""
-    return page.locator("label", has_text=re.compile(f"^{label}$")).locator(
-        "xpath=ancestor::*[.//input][1]//input").first
-
-
-def choose(page, label, option):
-    page.get_by_label(label, exact=True).click()
-    page.get_by_role("option", name=option, exact=True).click()
-
-
-def open_episode(page, episode_id):
-    choose(page, "Episode", episode_id)
-    page.get_by_text(re.compile(r"step 0 / \d+")).first.wait_for()
-    page.locator(STREAM_IMG).first.wait_for()
-
-
-def image_sources(page):
-    return page.eval_on_selector_all(STREAM_IMG, "els => els.map(e => e.src)")
-
-
-def scrub(page, step):
-    box = page.locator("input.mantine-NumberInput-input").first
-    box.fill(str(step))
-    box.press("Enter")
-    page.get_by_text(re.compile(rf"step {step} / \d+")).first.wait_for()
-
-
-def wait_for(predicate, timeout=10.0):
-    import time
-    end = time.time() + timeout
-    while time.time() < end:
-        got = predicate()
-        if got:
-            return got
-        time.sleep(0.05)
-    raise AssertionError("condition not met in time")
-
-
-def human_revisions(dataset, episode_id):
-    with Dataset(dataset) as ds:
-        return ds.catalog.revisions(episode_id, "human")
-
-
-def newest_id(dataset, episode_id):
-    with Dataset(dataset) as ds:
-        return ds.catalog.revisions(episode_id)[-1].id
+    yield from launch_browser()
 
 
 def test_open_scrub_move_boundary_and_save(browser, viewer, dataset):
@@ -186,7 +108,7 @@ def test_review_and_filters(browser, viewer, dataset):
         row = ds.catalog.episode("peg-0")
     assert (row.status, row.note) == ("rejected", "peg slipped")
     choose(page, "Status", "rejected")
-    table = page.locator("table", has_text="parameters").first
+    table = page.locator(".msbot-episodes").first
     wait_for(lambda: "pour-0" not in table.inner_text())
     assert "peg-0" in table.inner_text()
     choose(page, "Status", "all")

@@ -152,3 +152,41 @@ def test_view_serves_on_loopback_and_prints_the_url(dataset):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_bridge_runs_each_well_formed_message_once():
+    import json
+
+    from viewer.workbench import Bridge
+    b = Bridge()
+
+    def value(*messages, nonce=None):
+        return json.dumps({"nonce": nonce or b.nonce, "messages": list(messages)})
+    assert b.take(value({"seq": 1, "cmd": "open", "id": "pour-0"})) == [{"seq": 1, "cmd": "open", "id": "pour-0"}]
+    # the value carries recent messages again (Viser keeps the last update): only the new one runs
+    got = b.take(value({"seq": 1, "cmd": "open", "id": "pour-0"}, {"seq": 2, "cmd": "move", "k": 1, "step": 30}))
+    assert [m["seq"] for m in got] == [2]
+    assert b.take(value({"seq": 3, "cmd": "move", "k": "1", "step": 30})) == []        # a field of the wrong type
+    assert b.take(value({"seq": 4, "cmd": "move", "k": True, "step": 30})) == []       # bools are not steps
+    assert b.take(value({"seq": 5, "cmd": "rm -rf"})) == []                           # unknown command
+    assert b.take(value({"seq": 6, "cmd": "seek", "step": 3}, nonce="another page")) == []
+    assert b.take("not json") == [] and b.take(json.dumps([1, 2])) == []
+    assert [m["cmd"] for m in b.take(value({"seq": 7, "cmd": "seek", "step": 3}))] == ["seek"]
+
+
+def test_panels_fill_the_window_from_a_laptop_to_a_wide_screen():
+    from viewer.workbench import layout
+    for w, h in ((1280, 800), (1600, 1000), (2560, 1440)):
+        lay = layout(w, h)
+        x, y, tw, th = lay.timeline
+        assert lay.control + 8 + tw + 8 + lay.streams == w          # no empty band
+        assert th == h - 16 and tw >= 0.4 * w - 50 and lay.streams >= 300
+
+
+def test_changes_before_saving_name_each_moved_boundary():
+    from viewer.labels import describe_changes
+    stages = ("a", "b", "c", "d")
+    lines = describe_changes((5, 10, 15), (5, 12, 14), stages, 20)
+    assert lines == ["boundary 2 (b > c): step 10 → 12 (+2)", "boundary 3 (c > d): step 15 → 14 (-1)",
+                     "3 of 20 steps change stage"]
+    assert describe_changes((5, 10, 15), (5, 10, 15), stages, 20) == []
