@@ -15,6 +15,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run"]
@@ -31,6 +32,7 @@ def main():
 
     from collector import Dataset
     from viewer.app import Viewer, ViewerConfig
+    from viewer_speed import sign_in
     with Dataset(a.dataset) as ds:
         rows = ds.catalog.episodes()
         row = next(r for r in rows if r.id == a.episode) if a.episode else rows[0]
@@ -43,6 +45,7 @@ def main():
             page.set_default_timeout(30_000)
             page.goto(v.url)
             page.get_by_text("Episodes", exact=True).wait_for()
+            sign_in(page, "viewer")
             page.get_by_label("Episode", exact=True).click()
             page.get_by_role("option", name=row.id, exact=True).click()
             page.get_by_text(re.compile(r"step 0 / \d+")).first.wait_for()

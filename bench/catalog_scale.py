@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from collector import Dataset, load_task  # noqa: E402
 from collector.progress import progress  # noqa: E402
 from collector.record.synthetic import make_episode  # noqa: E402
-from viewer_speed import ARGS, CHROMIUM, PROBE  # noqa: E402
+from viewer_speed import ARGS, CHROMIUM, PROBE, sign_in  # noqa: E402
 
 
 def build(root: Path, n: int) -> list[str]:
@@ -94,11 +94,12 @@ def browser_times(root: Path, ids: list[str], repeats: int) -> dict[str, list[fl
                 page.get_by_text("Episodes", exact=True).wait_for(timeout=60_000)
                 gui = time.perf_counter() - start
                 page.get_by_text(f"of {len(ids)}", exact=False).first.wait_for(timeout=60_000)
-                page.locator("table", has_text="parameters").first.wait_for(timeout=60_000)
+                page.locator(".msbot-episodes").first.wait_for(timeout=60_000)
                 table = time.perf_counter() - start
                 t["load"].append(gui)
                 t["table"].append(table)
                 t["after_gui"].append(table - gui)
+                sign_in(page, "bench")
                 page.evaluate("window.__msbot.expect = 1")
                 page.get_by_label("Episode", exact=True).click()
                 page.get_by_role("option", name=ids[3 + k], exact=True).click()

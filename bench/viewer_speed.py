@@ -110,8 +110,14 @@ def correct(page, eid: str, n_steps: int) -> tuple[int, float]:
 
 
 def sign_in(page, name: str):
+    """Answer the viewer's "Who is annotating?": a known name's button, or a new name."""
     page.get_by_text("Who is annotating?").wait_for()
-    page.get_by_role("button", name=f"I am {name}").click()
+    known = page.get_by_role("button", name=f"I am {name}")
+    if known.count():
+        known.click()
+    else:
+        page.locator("label", has_text="New name").locator("xpath=ancestor::*[.//input][1]//input").first.fill(name)
+        page.get_by_role("button", name="Start annotating").click()
     page.get_by_text("Who is annotating?").wait_for(state="hidden")
     notice = page.locator(".mantine-Notification-root", has_text="WebGL")   # headless Chromium's software WebGL
     if notice.count():

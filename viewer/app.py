@@ -30,7 +30,7 @@ from .workbench import SORTS, Bridge, layout, sort_rows, state_html, table_html
 ROW_SOURCES = ("human", "llm", "rule", "changepoint", "truth")   # stage-label rows, top to bottom
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 PAGE_ROWS = 40          # episodes a page of the episode table
-SHOW = ("all episodes", "my queue", "my queue: left", "flagged")
+SHOW = ("all episodes", "my queue", "my queue: left", "flagged")   # then "flag: NAME" for each quality flag
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 NO_EPISODE = "(no episode)"
 DRAG_MERGE_S = 1.0      # slider updates closer than this are one drag: one undo step
@@ -117,7 +117,8 @@ class Viewer:
                      "labels": sources.get(e.id, []), "annotators": assigned.get(e.id, []),
                      "done": sorted(done.get(e.id, ())),
                      "issues": quality[e.id].issues if e.id in quality else [],
-                     "score": quality[e.id].score if e.id in quality else 0.0}
+                     "score": quality[e.id].score if e.id in quality else 0.0,
+                     "raised": quality[e.id].raised if e.id in quality else []}
                     for i, e in enumerate(episodes)]
                 self.annotators = sorted({a for r in self._table for a in r["annotators"] + r["done"]})
             return self._table
@@ -179,8 +180,10 @@ class Session:
             tasks = sorted({e.task for e in self._episodes()})
             self.status_filter = g.add_dropdown("Status", ("all",) + STATUSES)
             self.task_filter = g.add_dropdown("Task", ("all", *tasks))
-            self.show_filter = g.add_dropdown("Show", SHOW, hint="every episode, your queue (what is left of it "
-                                                                 "first), or the ones with quality issues")
+            from collector.format.quality import FLAGS
+            self.show_filter = g.add_dropdown("Show", SHOW + tuple(f"flag: {f}" for f in FLAGS),
+                                              hint="every episode, your queue (or what is left of it), the ones with "
+                                                   "any quality issue, or with one kind of issue")
             self.page = g.add_dropdown("Page", ("1",), hint=f"{PAGE_ROWS} episodes a page")
             self.episode_menu = g.add_dropdown("Episode", (NO_EPISODE,))
             self.progress_info = g.add_markdown("")
@@ -324,6 +327,8 @@ class Session:
                 and (task is None or r["task"] == task)]
         if show == "flagged":
             rows = [r for r in rows if r["score"] > 0]
+        elif show.startswith("flag: "):
+            rows = [r for r in rows if show[len("flag: "):] in r["raised"]]
         elif show.startswith("my queue"):
             rows = [r for r in rows if me in r["annotators"]]
             if show == "my queue: left":

@@ -115,10 +115,11 @@ def table_html(rows: list[dict], current: str | None, sort: str, descending: boo
             who.append(f"<b>{html.escape(a)}</b>{mark}" if a == me else html.escape(a) + mark)
         issues = "; ".join(r["issues"])
         dot = "#e03131" if r["score"] >= 2 else "#f08c00" if r["score"] > 0 else "#ced4da"
-        short = r["id"] if len(r["id"]) <= 20 else "…" + r["id"][-18:]
+        # ids are TASK-DATE-TIME-NNN: the task has its own column
+        short = r["id"][len(r["task"]) + 1:] if r["id"].startswith(r["task"] + "-") else r["id"]
         body.append(
             f'<tr data-episode="{html.escape(r["id"])}" style="{style}" title="{html.escape(r["id"])}: click to open">'
-            f'<td style="padding:2px 4px;font-family:monospace">{html.escape(short)}</td>'
+            f'<td style="padding:2px 4px;font-family:monospace;white-space:nowrap">{html.escape(short)}</td>'
             f'<td style="padding:2px 4px">{html.escape(r["task"])}</td>'
             f'<td style="padding:2px 4px;text-align:right">{r["duration"]:.0f}</td>'
             f'<td style="padding:2px 4px;color:{STATUS_COLOURS.get(r["status"], "#000")}">{r["status"]}</td>'
