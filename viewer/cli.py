@@ -17,7 +17,8 @@ def register(sub):
                    help="interface to serve on (default loopback; another host exposes the labels to the network)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if taken)")
     p.add_argument("--annotator", default=os.environ.get("USER", ""),
-                   help="name saved with your label revisions (default $USER; editable in the page on loopback)")
+                   help="the name the page offers when it asks who is annotating (default $USER; on loopback "
+                        "each browser tab answers for itself)")
     p.add_argument("--annotators", help="beyond loopback: comma-separated names, each given a URL with a token of "
                                         "their own; saves carry the name of the token's annotator")
     p.set_defaults(func=cmd_view)
