@@ -109,12 +109,11 @@ class Viewer:
                 from collector.format.quality import quality_table
                 cat = self.catalog()
                 episodes = cat.episodes()
-                sources = cat.sources_by_episode(e.id for e in episodes)
                 assigned, done = cat.assignments(), cat.human_authors()
                 quality = quality_table(self.ds)
                 self._table = [
                     {"id": e.id, "order": i, "task": e.task, "duration": e.duration_s, "status": e.status,
-                     "labels": sources.get(e.id, []), "annotators": assigned.get(e.id, []),
+                     "annotators": assigned.get(e.id, []),
                      "done": sorted(done.get(e.id, ())),
                      "issues": quality[e.id].issues if e.id in quality else [],
                      "score": quality[e.id].score if e.id in quality else 0.0,

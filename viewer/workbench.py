@@ -98,7 +98,7 @@ def sort_rows(rows: list[dict], key: str, descending: bool) -> list[dict]:
 
 
 def table_html(rows: list[dict], current: str | None, sort: str, descending: bool, me: str) -> str:
-    """Rows: dicts with id, order, task, duration, labels, status, annotators, done (by whom), issues, score."""
+    """Rows: dicts with id, order, task, duration, status, annotators, done (by whom), issues, score."""
     th = "position:sticky;top:0;background:#f1f3f5;padding:3px 4px;text-align:left;cursor:pointer;" \
          "white-space:nowrap;border-bottom:1px solid #ced4da"
     heads = ""
