@@ -1,0 +1,87 @@
+"""Colour streams as video (issue 18, not yet used by the recorder): one h264 access unit per frame, in the layout
+`foxglove.CompressedVideo` asks for (Annex B, no B-frames, SPS and PPS with every keyframe), so Foxglove plays it
+and Rerun's `VideoStream` takes it.
+
+Every GOP is closed and one second long: a reader decodes any frame from the nearest keyframe before it (at most one
+second of frames), and a file cut by a crash loses at most the GOP being written. x264 runs at preset ultrafast with
+zerolatency (one packet out per frame in, nothing held back) on one thread; bench/encodings.py has the figures.
+"""
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+
+from ..errors import EpisodeError
+
+START_CODE = b"\x00\x00\x00\x01"
+
+
+class VideoEncoder:
+    """RGB frames in, (access unit, is keyframe) out, one for one."""
+
+    def __init__(self, width: int, height: int, rate_hz: float, crf: int = 23, gop_s: float = 1.0):
+        import av
+        self.gop = max(1, round(rate_hz * gop_s))
+        ctx = av.CodecContext.create("libx264", "w")
+        ctx.width, ctx.height, ctx.pix_fmt = int(width), int(height), "yuv420p"
+        ctx.time_base = Fraction(1, 1000)
+        ctx.framerate = Fraction(rate_hz).limit_denominator(1000)
+        ctx.thread_count = 1
+        ctx.options = {"preset": "ultrafast", "tune": "zerolatency", "crf": str(crf),
+                       "x264-params": f"keyint={self.gop}:min-keyint={self.gop}:scenecut=0:bframes=0:open-gop=0:"
+                                      "repeat-headers=1"}
+        self._ctx, self._n = ctx, 0
+
+    def encode(self, rgb: np.ndarray) -> tuple[bytes, bool]:
+        import av
+        if rgb.shape[:2] != (self._ctx.height, self._ctx.width) or rgb.dtype != np.uint8:
+            raise EpisodeError(f"video frame {rgb.shape} {rgb.dtype}: expected {self._ctx.height}x{self._ctx.width}x3 "
+                               "uint8")
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24").reformat(format="yuv420p")
+        frame.pts = self._n
+        self._n += 1
+        packets = self._ctx.encode(frame)
+        if len(packets) != 1:   # zerolatency: never holds a frame back
+            raise EpisodeError(f"h264 encoder returned {len(packets)} packets for one frame")
+        return bytes(packets[0]), bool(packets[0].is_keyframe)
+
+
+class VideoDecoder:
+    """Access units in order (the first a keyframe) -> RGB frames."""
+
+    def __init__(self):
+        import av
+        self._ctx = av.CodecContext.create("h264", "r")
+        self._ctx.thread_count = 1
+
+    def decode(self, unit: bytes) -> np.ndarray:
+        import av
+        try:
+            frames = self._ctx.decode(av.Packet(unit))
+        except av.error.FFmpegError as e:
+            raise EpisodeError(f"h264 frame does not decode ({e})") from None
+        if len(frames) != 1:
+            raise EpisodeError("h264 frame does not decode on its own: decode from its keyframe")
+        return frames[0].to_ndarray(format="rgb24")
+
+
+def decode_at(units: list[bytes], keyframes: list[bool], index: int) -> np.ndarray:
+    """Frame `index` of a stream, decoded from the nearest keyframe at or before it (what a window read or a
+    viewer scrub does)."""
+    start = max((k for k in range(index + 1) if keyframes[k]), default=None)
+    if start is None:
+        raise EpisodeError(f"video frame {index}: no keyframe before it")
+    dec = VideoDecoder()
+    for k in range(start, index):
+        dec.decode(units[k])
+    return dec.decode(units[index])
+
+
+def nal_types(unit: bytes) -> list[int]:
+    """The NAL unit types in an Annex B access unit (7 SPS, 8 PPS, 5 IDR slice, 1 other slice)."""
+    out, i = [], unit.find(b"\x00\x00\x01")
+    while i >= 0:
+        out.append(unit[i + 3] & 0x1F)
+        i = unit.find(b"\x00\x00\x01", i + 3)
+    return out
