@@ -29,6 +29,7 @@ from rich.console import Console
 from rich.table import Table
 
 import sim
+from collector.format.depth_codec import max_error_mm, pack, unpack
 from collector.format.episode import IMAGE_QUALITY, _jpeg
 from collector.progress import progress
 from collector.record.synthetic import AUDIO_RATE, SyntheticSource
@@ -131,27 +132,11 @@ def colour(frames, hz, name, reps):
     return {**r, "psnr": float(np.mean(ps)), "psnr_min": min(ps)}
 
 
-def pack(d):         # left-neighbour residual (column 0: the pixel above), wrapping, +128 so |r| < 128 leaves the
-    r = d.copy()     # high byte 0; then byte planes (all low bytes, then the nearly all-zero high bytes) and zstd-1
-    r[:, 1:] -= d[:, :-1]
-    r[1:, 0] -= d[:-1, 0]
-    return Z1.compress((r + np.uint16(128)).view(np.uint8).reshape(-1, 2).T.tobytes())
-
-
-def unpack(buf, shape):
-    r = np.ascontiguousarray(np.frombuffer(ZD.decompress(buf), np.uint8).reshape(2, -1).T).view("<u2").reshape(shape)
-    r -= np.uint16(128)
-    r[:, 0] = np.cumsum(r[:, 0], dtype=np.uint16)
-    return np.cumsum(r, axis=1, dtype=np.uint16)
-
-
 DEPTH = {   # name: (encode(frame) -> bytes, decode(bytes, shape) -> frame, max error allowed in mm)
     "zstd-1 raw (today)": (lambda d: Z1.compress(d.tobytes()),
                            lambda b, s: np.frombuffer(ZD.decompress(b), "<u2").reshape(s), 0),
-    "resid zstd-1 (lossless)": (pack, unpack, 0),
-    # 3 mm steps, rounded: 3 * ((d + 1) // 3) is within 1 mm of d and still fits uint16
-    "q3 resid zstd-1": (lambda d: pack(((d.astype(np.uint32) + 1) // 3).astype(np.uint16)),
-                        lambda b, s: unpack(b, s) * np.uint16(3), 1),
+    "resid zstd-1 (lossless)": (pack, unpack, 0),                  # collector/format/depth_codec.py
+    "q3 resid zstd-1": (lambda d: pack(d, 3), lambda b, s: unpack(b, s, 3), max_error_mm(3)),
     "PNG 16-bit (cv2 level 1)": (lambda d: cv2.imencode(".png", d, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1].tobytes(),
                                  lambda b, s: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED), 0)}
 
