@@ -189,3 +189,30 @@ def test_quality_issues_sort_first_and_queues_show_progress(browser, viewer, que
     page.get_by_text(re.compile(r"alice 0/2 · bob 0/2")).first.wait_for()
     page.screenshot(path=str(ARTIFACTS / "workbench-queue-and-flags.png"))
     page.context.close()
+
+
+def test_rows_and_handles_still_work_after_the_viewer_restarts(browser, queued):
+    """The page reconnects to a restarted viewer by itself: the new session's bridge takes over, and nothing the
+    page sent the old session is replayed to the new one."""
+    from viewer.app import Viewer, ViewerConfig
+    first = Viewer(queued, ViewerConfig(host="127.0.0.1", port=0))
+    port, second = first.port, None
+    try:
+        page = page_for(browser, first, "alice", size=LAPTOP)
+        page.locator("tr[data-episode='pour-0']").click()
+        page.get_by_text(re.compile(r"step 0 / 59")).first.wait_for()
+        first.stop()
+        second = Viewer(queued, ViewerConfig(host="127.0.0.1", port=port))
+        page.get_by_text("Who is annotating?").wait_for(timeout=30_000)
+        page.get_by_role("button", name="I am alice").click()
+        close_webgl_notice(page)
+        assert page.get_by_text(re.compile(r"step 0 / 59")).count() == 0      # the old "open" was not replayed
+        page.locator("tr[data-episode='pour-1']").click()
+        page.get_by_text(re.compile(r"step 0 / 59")).first.wait_for()
+        wait_for(lambda: page.locator(".msbot-boundary").count() == 3)
+        seed = boundaries_text(page)
+        drag_boundary(page, 0, seed[0] + 3, 60)
+        page.get_by_text(re.compile(rf"boundary 1 \(.*\): step {seed[0]} → {seed[0] + 3}")).first.wait_for()
+        page.context.close()
+    finally:
+        (second or first).stop()

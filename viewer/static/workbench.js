@@ -13,15 +13,17 @@
 (() => {
   if (window.__msbotWorkbench) return;
   const W = (window.__msbotWorkbench = { seq: 0, recent: [], sent: [] });
-  const nonce = document.querySelector(".msbot-boot")?.dataset.bridge;
+  // read each time: after a reconnect the server's new session puts a new nonce in a new bridge
+  const nonceNow = () => document.querySelector(".msbot-boot")?.dataset.bridge;
 
   let bridge = null;
   function findBridge() {
-    if (bridge && bridge.isConnected) return bridge;
+    const nonce = nonceNow();
+    if (bridge && bridge.isConnected && bridge.dataset.msbotBridge === nonce) return bridge;
     bridge = Array.from(document.querySelectorAll("input")).find(
-      (i) => i.value === nonce || i.dataset.msbotBridge === "1");
+      (i) => i.value === nonce || i.dataset.msbotBridge === nonce);
     if (!bridge) return null;
-    bridge.dataset.msbotBridge = "1";
+    bridge.dataset.msbotBridge = nonce;
     // hide the bridge's row: the highest ancestor that holds no other input
     let box = bridge;
     while (box.parentElement && box.parentElement.querySelectorAll("input").length === 1) box = box.parentElement;
@@ -32,12 +34,17 @@
   W.send = (msg) => {
     const input = findBridge();
     if (!input) return false;
+    if (W.nonce !== nonceNow()) {       // a new session: nothing of the old one's is replayed to it
+      W.nonce = nonceNow();
+      W.recent = [];
+      if (msg.cmd !== "size") sized = null;
+    }
     msg.seq = ++W.seq;
     W.recent.push(msg);
     W.recent = W.recent.slice(-16);
     W.sent.push(msg);
     const set = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, "value").set;
-    set.call(input, JSON.stringify({ nonce, messages: W.recent }));
+    set.call(input, JSON.stringify({ nonce: nonceNow(), messages: W.recent }));
     input.dispatchEvent(new Event("input", { bubbles: true }));
     return true;
   };
@@ -144,7 +151,8 @@
   let sized = null;
   function size() {
     const s = `${window.innerWidth}x${window.innerHeight}`;
-    if (s !== sized && W.send({ cmd: "size", w: window.innerWidth, h: window.innerHeight })) sized = s;
+    if ((s !== sized || W.nonce !== nonceNow()) && W.send({ cmd: "size", w: window.innerWidth, h: window.innerHeight }))
+      sized = s;
   }
   window.addEventListener("resize", () => { sized = null; setTimeout(size, 150); });
 
@@ -152,7 +160,11 @@
   new MutationObserver(() => {
     if (queued) return;
     queued = true;
-    requestAnimationFrame(() => { queued = false; sync(); if (sized === null) size(); });
+    requestAnimationFrame(() => {
+      queued = false;
+      sync();
+      if (sized === null || W.nonce !== nonceNow()) size();
+    });
   }).observe(document.body, { subtree: true, childList: true, attributes: true,
                               attributeFilter: ["data-boundaries", "data-steps", "style"] });
   sync();
