@@ -88,6 +88,7 @@ def test_keyboard_loop_needs_no_mouse(browser, viewer, queued):
     page = page_for(browser, viewer, "alice", size=LAPTOP)
     choose(page, "Show", "my queue: left")
     page.get_by_text("Your queue (alice)").first.wait_for()
+    wait_for(lambda: page.locator("tr[data-episode]").count() == 2)                # alice's two, not peg-0
     page.get_by_text(re.compile(r"^keys:|Episodes 1")).first.click()                 # focus the page, not an input
     page.keyboard.press("U")                                                         # next to do: pour-0
     page.get_by_text(re.compile(r"step 0 / 59")).first.wait_for()
@@ -111,6 +112,7 @@ def test_keyboard_loop_needs_no_mouse(browser, viewer, queued):
     page.keyboard.press("U")                                                         # nothing left
     page.get_by_text("Every episode of your queue is done.").first.wait_for()
     choose(page, "Show", "all episodes")
+    wait_for(lambda: page.locator("tr[data-episode]").count() == 3)                # the filter reached the server
     page.get_by_text(re.compile(r"^keys:|Episodes 1")).first.click()
     page.keyboard.press("P")                                                         # previous: pour-0
     wait_for(lambda: page.locator("tr[data-episode='pour-0'][style*='d0ebff']").count() == 1)
