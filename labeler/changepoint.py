@@ -33,8 +33,8 @@ import cv2
 import numpy as np
 
 from collector import Episode
+from collector.format.stages import labels_from_boundaries
 
-from .stages import labels_from_boundaries
 from .store import label_each, load_target, select_rows
 
 SENSOR_KINDS = ("audio", "image", "depth")

@@ -11,8 +11,7 @@ import numpy as np
 
 from collector.errors import UserError
 from collector.format.catalog import SOURCES
-
-from .stages import boundaries_from_labels
+from collector.format.stages import boundaries_from_labels
 
 TAUS = (0.10, 0.25, 0.50)   # IoU thresholds of F1@10, F1@25, F1@50
 

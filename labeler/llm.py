@@ -17,6 +17,7 @@ import numpy as np
 
 from collector import Episode, UserError
 from collector.format.atomic import write_text
+from collector.format.stages import labels_from_boundaries
 
 from .backends import BackendConfig, BackendError, ModelCrashed, Reply, make_backend, price_of
 from .prompt import (
@@ -30,7 +31,6 @@ from .prompt import (
     retry_messages,
 )
 from .rules import rule_labels
-from .stages import labels_from_boundaries
 from .store import Target, load_target, select_rows, store
 
 CACHE_DIR = "labels/llm-cache"

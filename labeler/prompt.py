@@ -12,8 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from collector.format.stages import boundaries_from_labels
+
 from .runs import encode, format_runs, format_steps, run_starts
-from .stages import boundaries_from_labels
 
 SYSTEM = "You divide robot demonstrations into task stages. You answer with JSON only."
 

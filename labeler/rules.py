@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .stages import labels_from_boundaries
+from collector.format.stages import labels_from_boundaries
+
 from .store import label_each, load_target, select_rows
 
 

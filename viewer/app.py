@@ -19,6 +19,7 @@ import numpy as np
 
 from collector import Dataset, StaleRevision, UserError
 from collector.format.analysis import read_analysis
+from collector.format.assign import Progress, tally
 from collector.format.catalog import STATUSES
 
 from .guard import Guard, guarding
@@ -56,6 +57,7 @@ class Viewer:
         self.sessions: dict[int, Session] = {}
         self._table: list[dict] | None = None
         self.annotators: list[str] = []
+        self.progress: dict[str, Progress] = {}   # annotator -> their queue's progress (with the table)
         from collector.format.quality import ensure_quality
         ensure_quality(self.ds)   # once per dataset: stored in the catalog
         loopback = config.host in LOOPBACK
@@ -120,6 +122,7 @@ class Viewer:
                      "raised": quality[e.id].raised if e.id in quality else []}
                     for i, e in enumerate(episodes)]
                 self.annotators = sorted({a for r in self._table for a in r["annotators"] + r["done"]})
+                self.progress = {q.annotator: q for q in tally(assigned, done)}
             return self._table
 
     def episode_changed(self, episode_id: str, by: "Session", message: str):
@@ -357,22 +360,17 @@ class Session:
         me = self.annotator.value.strip()
         head = (f"Episodes {(page - 1) * PAGE_ROWS + 1}–{(page - 1) * PAGE_ROWS + len(shown)} of {len(rows)} · "
                 "click a row to open, a column to sort" if rows else "No episodes match.")
-        mine = [r for r in self.viewer.table() if me and me in r["annotators"]]
-        others = {}
-        for r in self.viewer.table():
-            for a in r["annotators"]:
-                d = others.setdefault(a, [0, 0])
-                d[0] += 1
-                d[1] += a in r["done"]
-        progress = (f"**Your queue ({me})**: {sum(me in r['done'] for r in mine)} of {len(mine)} done · "
-                    if mine else (f"**{me}** has no queue · " if me else "")) + \
-            (" · ".join(f"{a} {d}/{n}" for a, (n, d) in sorted(others.items())) or "no queues (msbot assign)")
+        queues = self.viewer.progress
+        mine = queues.get(me)
+        line = (f"**Your queue ({me})**: {mine.done} of {mine.assigned} done · " if mine else
+                (f"**{me}** has no queue · " if me else "")) + \
+            (" · ".join(f"{q.annotator} {q.done}/{q.assigned}" for q in queues.values()) or "no queues (msbot assign)")
         content = f'<div style="font-size:12px;margin:0 0 4px 2px">{head}</div>' + \
             (table_html(shown, self.episode_id, self.sort, self.descending, me) if rows else "")
         if self.table.content != content:
             self.table.content = content
-        if self.progress_info.content != progress:
-            self.progress_info.content = progress
+        if self.progress_info.content != line:
+            self.progress_info.content = line
         on_page = tuple(r["id"] for r in shown)
         keep = self.episode_id
         options = (NO_EPISODE,) + on_page if keep is None else on_page + ((keep,) if keep not in on_page else ())

@@ -9,22 +9,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from collector.format.stages import boundaries_from_labels, labels_from_boundaries
+
 
 def boundaries_of(labels, num_stages: int) -> tuple[int, ...]:
     """Boundary k = the first step whose stage is above k (labels that go back and forth are read as ordered)."""
-    labels = np.asarray(labels)
-    n = len(labels)
-    out = []
-    for k in range(num_stages - 1):
-        above = np.flatnonzero(labels > k)
-        out.append(int(above[0]) if len(above) else n)
-    return tuple(np.maximum.accumulate(out).tolist()) if out else ()
+    return tuple(np.maximum.accumulate(boundaries_from_labels(labels, num_stages)).tolist()) if num_stages > 1 else ()
 
 
 def labels_of(boundaries, n_steps: int) -> list[int]:
-    steps = np.arange(n_steps)
-    return (steps[:, None] >= np.asarray(boundaries, np.int64)[None, :]).sum(1).astype(int).tolist() \
-        if len(boundaries) else [0] * n_steps
+    return labels_from_boundaries(boundaries, n_steps).tolist()
 
 
 def disagreements(label_sets) -> np.ndarray:

@@ -61,8 +61,11 @@ def queue(catalog, annotator: str, order: list[str] | None = None) -> list[tuple
 
 def progress(catalog) -> list[Progress]:
     """Per annotator with a queue: assigned, done and shared episodes."""
-    assigned = catalog.assignments()
-    done = catalog.human_authors()
+    return tally(catalog.assignments(), catalog.human_authors())
+
+
+def tally(assigned: dict[str, list[str]], done: dict[str, set[str]]) -> list[Progress]:
+    """`progress` from the catalog's assignments and human authors, already read."""
     out: dict[str, list[int]] = {}
     for eid, names in assigned.items():
         for who in names:

@@ -541,6 +541,29 @@ class Episode:
             v.sort(key=lambda m: m.t_ns)
         return out
 
+    def scan(self, streams, chunks_of: str | None = None):
+        """(stream, log time, data) of the given streams' messages in the chunks that hold stream `chunks_of`
+        (None: any of them), chunk by chunk in time order, a few chunks at a time: memory stays bounded whatever
+        the episode's length (the quality flags' one pass over an episode)."""
+        streams = set(streams)
+        cids = {cid: t[1:] for cid, t in self._topic_of.items() if t[1:] in streams}
+        if not self._summary.chunk_indexes:   # an unchunked file from another writer
+            got = self.read_many(sorted(streams))
+            yield from sorted(((n, s.t_ns, s.data) for n, v in got.items() for s in v), key=lambda x: x[1])
+            return
+        need = {cid for cid, n in cids.items() if n == chunks_of} if chunks_of else set(cids)
+        chunks = [ci for ci in self._summary.chunk_indexes if not ci.message_index_offsets
+                  or need & ci.message_index_offsets.keys()]
+        try:
+            for i in range(0, len(chunks), 8):
+                part = chunks[i:i + 8]
+                big = sum(ci.uncompressed_size for ci in part) > PARALLEL_BYTES
+                for records in (_pool().map if big else map)(self._chunk_records, part):
+                    yield from sorted(((cids[cid], t, data) for cid, t, _, data in _messages(records) if cid in cids),
+                                      key=lambda x: x[1])
+        except (McapError, struct.error, ValueError, zstandard.ZstdError) as e:
+            raise EpisodeError(f"{self.path}: damaged data ({type(e).__name__}: {e})") from None
+
     def _chunk_records(self, ci) -> bytes:
         """One chunk's records, decompressed. Runs in a thread pool: zstd releases the GIL, so the chunks of a
         window decompress in parallel (os.pread needs no shared file position)."""

@@ -32,15 +32,14 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 import threading
 from dataclasses import dataclass, field
 
 import numpy as np
-import zstandard
 
-from ..errors import EpisodeError, UserError
+from ..errors import UserError
 from .episode import Episode
+from .stages import boundaries_from_labels
 
 VERSION = 1
 STALL_PERIODS, STALL_S = 3.0, 0.5   # a gap longer than max(3 periods, 0.5 s) is a stall
@@ -200,7 +199,7 @@ def _one_pass(episode: Episode, spec, control_hz: float):
     runs = {n: _Run() for n in images}
     best: dict[str, dict] = {}
     actions, action_t = [], []
-    for name, t, data in _messages_of(episode, want, "action" if "action" in streams else None):
+    for name, t, data in episode.scan(want, "action" if "action" in streams else None):
         if name == "action":
             try:
                 m = json.loads(bytes(data))
@@ -218,31 +217,6 @@ def _one_pass(episode: Episode, spec, control_hz: float):
         idle = _longest(np.isin(np.array(actions), list(holds)), np.array(action_t, np.int64), 1.0 / control_hz,
                         start)
     return dict(sorted(best.items())), idle
-
-
-def _messages_of(episode: Episode, streams: set[str], key: str | None):
-    """(stream, log time, data) of the given streams' messages in the chunks that hold stream `key` (None: any of
-    them), in time order. Reads the chunk index directly (the Episode reader's own helpers), a few chunks at a
-    time, so memory stays bounded whatever the episode's length."""
-    from .episode import _messages, _pool
-    summary = episode._summary
-    cids = {cid: topic.lstrip("/") for cid, topic in episode._topic_of.items() if topic.lstrip("/") in streams}
-    if not summary.chunk_indexes:   # an unchunked file from another writer
-        got = episode.read_many(sorted(streams))
-        yield from sorted(((n, s.t_ns, s.data) for n, v in got.items() for s in v), key=lambda x: x[1])
-        return
-    need = {cid for cid, n in cids.items() if n == key} if key else set(cids)
-    chunks = [ci for ci in summary.chunk_indexes if not ci.message_index_offsets
-              or need & ci.message_index_offsets.keys()]
-    try:
-        for i in range(0, len(chunks), 8):
-            part = chunks[i:i + 8]
-            big = sum(ci.uncompressed_size for ci in part) > (4 << 20)
-            for records in (_pool().map if big else map)(episode._chunk_records, part):
-                yield from sorted(((cids[cid], t, data) for cid, t, _, data in _messages(records) if cid in cids),
-                                  key=lambda x: x[1])
-    except (struct.error, ValueError, zstandard.ZstdError) as e:
-        raise EpisodeError(f"{episode.path}: damaged data ({type(e).__name__}: {e})") from None
 
 
 class _Run:
@@ -383,17 +357,6 @@ _BOUNDS: dict[tuple[str, int], np.ndarray] = {}   # (dataset, revision id) -> it
 _BOUNDS_LOCK = threading.Lock()
 
 
-def boundaries(labels, num_stages: int) -> np.ndarray:
-    """Boundary k (k = 0 .. num_stages-2): the first step whose stage is greater than k (len(labels) if none)."""
-    arr = np.asarray(labels, dtype=np.int64)
-    out = np.full(max(num_stages - 1, 0), len(arr), np.int64)
-    for k in range(len(out)):
-        idx = np.flatnonzero(arr > k)
-        if len(idx):
-            out[k] = idx[0]
-    return out
-
-
 def _label_disagreement(ds, rows) -> dict[str, dict]:
     """Per episode: the largest boundary difference between the newest revisions of any two sources, where it is
     more than LABEL_STEPS."""
@@ -410,7 +373,8 @@ def _label_disagreement(ds, rows) -> dict[str, dict]:
         with cat._lock:
             got = cat.db.execute(f"SELECT id, episode_id, labels FROM revisions WHERE id IN "
                                  f"({','.join('?' * len(part))})", part).fetchall()
-        computed = {(key, rid): boundaries(json.loads(labels), stages.get(eid, 0)) for rid, eid, labels in got}
+        computed = {(key, rid): np.asarray(boundaries_from_labels(json.loads(labels), stages.get(eid, 0)))
+                    for rid, eid, labels in got}
         with _BOUNDS_LOCK:
             _BOUNDS.update(computed)
     per: dict[str, dict[str, np.ndarray]] = {}

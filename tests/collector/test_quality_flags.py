@@ -10,9 +10,9 @@ from collector import Dataset, load_task
 from collector.cli.app import main
 from collector.format import quality
 from collector.format.catalog import Catalog
-from collector.format.episode import (EpisodeWriter, encode_audio, encode_image, encode_pose, episode_meta,
-                                      recover)
-from collector.format.quality import boundaries, compute_flags, ensure_quality, quality_table
+from collector.format.episode import EpisodeWriter, encode_audio, encode_image, encode_pose, episode_meta, recover
+from collector.format.quality import compute_flags, ensure_quality, quality_table
+from collector.format.stages import boundaries_from_labels as boundaries
 from collector.record.devices.base import Frame
 from collector.record.devices.synthetic import SyntheticRobot
 from collector.record.recorder import Session, Take

@@ -13,8 +13,8 @@ from labeler_testkit import ids, seq
 
 from collector import Dataset, load_task
 from collector.cli import main
+from collector.format.stages import labels_from_boundaries
 from collector.record.synthetic import make_episode
-from labeler.stages import labels_from_boundaries
 
 TRUTH = {"pour-0": ((11, 17, 29), 35), "pour-1": ((4, 7, 12), 15), "pour-2": ((3, 7, 16), 19)}
 

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 from collector import Dataset
+from collector.format.stages import labels_from_boundaries
 from labeler.backends import BackendConfig, make_backend, price_of
 from labeler.llm import CACHE_DIR, ExamplePicker, LLMConfig, label_dataset
 from labeler.prompt import PromptConfig, build_prompt
 from labeler.rules import label_dataset as rule_label_dataset
 from labeler.rules import rule_labels
-from labeler.stages import labels_from_boundaries
 from labeler.store import load_target
 
 

@@ -1,13 +1,13 @@
 import numpy as np
-from labeler_testkit import PEG, PEG_TRUTH, POURING, POURING_TRUTH, ids, seq
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from labeler_testkit import PEG, PEG_TRUTH, POURING, POURING_TRUTH, ids, seq
 
 from collector import UserError, load_task
+from collector.format.stages import boundaries_from_labels, labels_from_boundaries
 from labeler.evaluate import evaluate, score
 from labeler.rules import label_dataset, rule_labels
 from labeler.runs import decode, encode, format_runs, format_steps, parse_runs
-from labeler.stages import boundaries_from_labels, labels_from_boundaries
 
 
 def test_pouring_paper_rules_on_a_hand_built_sequence(pouring):

@@ -2,9 +2,9 @@
 import pytest
 
 from collector import Dataset, load_task
+from collector.format.stages import boundaries_from_labels
 from labeler.evaluate import evaluate
 from labeler.rules import label_dataset
-from labeler.stages import boundaries_from_labels
 
 pytest.importorskip("sim", reason="the simulator package is not importable")
 from collector.record.scripted import record_scripted  # noqa: E402

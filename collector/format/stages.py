@@ -1,7 +1,8 @@
 """Stage labels as boundaries: boundary k is the first step of stage k+1.
 
-Every labeler produces S-1 boundaries (weakly increasing, within 0..n) and turns them into per-step stage indices
-here, so the stored labels are monotonic by construction.
+A label revision stores per-step stage indices; labellers produce S-1 boundaries (weakly increasing, within 0..n)
+and turn them into per-step indices here, so their labels are monotonic by construction. The viewer edits
+boundaries, and the quality flags compare sources by them.
 """
 from __future__ import annotations
 
