@@ -90,7 +90,8 @@ CREATE INDEX IF NOT EXISTS quality_by_episode ON quality(episode_id, id);
 APPEND_ONLY = "".join(
     f"CREATE TRIGGER IF NOT EXISTS {t}_no_{op.lower()} BEFORE {op} ON {t} "
     f"BEGIN SELECT RAISE(ABORT, '{t} are append-only'); END;\n"
-    for t in ("episodes", "reviews", "revisions", "assignments", "quality", "journal_applied") for op in ("UPDATE", "DELETE"))
+    for t in ("episodes", "reviews", "revisions", "assignments", "quality", "journal_applied")
+    for op in ("UPDATE", "DELETE"))
 
 
 def now_iso() -> str:
@@ -427,6 +428,20 @@ class Catalog:
                                 " FROM revisions WHERE episode_id=? AND source=? ORDER BY id DESC LIMIT 1",
                                 (episode_id, source)).fetchone()
         return Revision(r[0], r[1], r[2], json.loads(r[3]), r[4], r[5], r[6], json.loads(r[7])) if r else None
+
+    def newest_revision_ids(self) -> list[tuple[str, str, int]]:
+        """(episode id, source, id of its newest revision) for every episode and source, in one query."""
+        with self._lock:
+            return self.db.execute("SELECT episode_id, source, MAX(id) FROM revisions GROUP BY episode_id, source"
+                                   ).fetchall()
+
+    def labels_of(self, revision_ids) -> list[tuple[int, str, str]]:
+        """(revision id, episode id, labels as stored JSON) of the given revisions: the caller parses only what it
+        has not cached."""
+        ids = list(revision_ids)
+        with self._lock:
+            return self.db.execute("SELECT id, episode_id, labels FROM revisions WHERE id IN "
+                                   f"({','.join('?' * len(ids))})", ids).fetchall()
 
     def current(self, episode_id: str, prefer=DEFAULT_PREFERENCE) -> Revision | None:
         """The newest revision of the most preferred source present."""

@@ -362,17 +362,13 @@ def _label_disagreement(ds, rows) -> dict[str, dict]:
     more than LABEL_STEPS."""
     cat = ds.catalog
     key = str(ds.root.resolve())
-    with cat._lock:
-        newest = cat.db.execute("SELECT episode_id, source, MAX(id) FROM revisions GROUP BY episode_id, source"
-                                ).fetchall()
+    newest = cat.newest_revision_ids()
     stages = {r.id: r.num_stages for r in rows}
     with _BOUNDS_LOCK:
         missing = [rid for _, _, rid in newest if (key, rid) not in _BOUNDS]
     for i in range(0, len(missing), 500):
         part = missing[i:i + 500]
-        with cat._lock:
-            got = cat.db.execute(f"SELECT id, episode_id, labels FROM revisions WHERE id IN "
-                                 f"({','.join('?' * len(part))})", part).fetchall()
+        got = cat.labels_of(part)
         computed = {(key, rid): np.asarray(boundaries_from_labels(json.loads(labels), stages.get(eid, 0)))
                     for rid, eid, labels in got}
         with _BOUNDS_LOCK:
