@@ -99,12 +99,15 @@ def _frame_change(samples, kind: str) -> np.ndarray:
     """Mean absolute change from the previous frame, on a reduced image (cheap decode)."""
     prev, out = None, []
     for s in samples:
-        m = s.message
-        if kind == "image":
-            f = cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+        if s.codec == "jpeg":   # JPEG decodes straight to an eighth of its size
+            f = cv2.imdecode(np.frombuffer(s.message.data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
             f = f.astype(np.float32) if f is not None else prev
+        elif kind == "image":   # video: every frame decodes anyway (from the one before); averaged like JPEG's
+            g = cv2.cvtColor(s.decode(), cv2.COLOR_RGB2GRAY)
+            f = cv2.resize(g, (max(1, g.shape[1] // 8), max(1, g.shape[0] // 8)),
+                           interpolation=cv2.INTER_AREA).astype(np.float32)
         else:
-            f = np.frombuffer(m.data, "<u2").reshape(m.height, m.width)[::8, ::8].astype(np.float32)
+            f = np.asarray(s.decode())[::8, ::8].astype(np.float32)
         out.append(0.0 if prev is None or f is None or f.shape != prev.shape else float(np.abs(f - prev).mean()))
         prev = f
     return np.asarray(out)

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from collector import UserError, parse_task
+from collector.format.codecs import StoredLook, parse_encoding
 from collector.format.episode import as_stored
 
 from .model import FusionModel, InferenceEncoder, modality_attention, prepare_frames, resolve_precision
@@ -49,6 +50,14 @@ class StepAnalysis:
     encoded: int                   # frames (and audio pieces) encoded this step
 
 
+def stored_looks(pre: Preprocess, kinds: dict[str, str]) -> dict:
+    """Per image and depth modality, what recording does to a frame, as the training set's episodes stored it
+    (pre.stored_as); training sets built before encodings were chosen hold JPEG q90 images and exact depth."""
+    chosen = dict(item.split("=", 1) for item in pre.stored_as)
+    return {m: StoredLook(parse_encoding(chosen[m])) if m in chosen else (lambda f, k=k: as_stored(k, f))
+            for m, k in kinds.items() if k in ("image", "depth")}
+
+
 class Policy:
     def __init__(self, model: FusionModel, info: TaskInfo, pre: Preprocess, spec=None, device="cpu",
                  cache: bool = True, precision: str = "auto"):
@@ -64,6 +73,7 @@ class Policy:
         # live frames (simulator, robot) go through the recording codec, as the training frames did; frames read
         # back from an episode (replay) have been through it already
         self.live = True
+        self.looks = stored_looks(pre, self.kinds)
         self.reset()
 
     @classmethod
@@ -177,7 +187,7 @@ class Policy:
 
     def _encode(self, m: str, kind: str, frames: list) -> torch.Tensor:
         if self.live:
-            frames = [as_stored(kind, np.asarray(f)) for f in frames]
+            frames = [self.looks[m](np.asarray(f)) for f in frames]
         x = torch.from_numpy(np.stack([resize_image(np.asarray(f), self.pre) for f in frames]))
         if kind == "depth":
             x = x.to(torch.int32)

@@ -36,7 +36,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -68,6 +68,8 @@ class Preprocess:
     #   inference encodes one new piece per step (pieces 0.6 s apart at 5 Hz: 0.1 s gaps, 3.5 s span)
     downsample: int = 1                  # the crop average-pooled by this factor before the encoder; set by the
     #   run's model configuration (the small one: 2, a 64x48 input), so one training set serves every configuration
+    stored_as: tuple = ()                # ("rgb=h264:crf=23,gop_s=1", ...): how the episodes stored each image and
+    #   depth stream (the first episode's), so that live frames at inference pass through the same codec
 
     def stride(self, control_hz: float) -> int:
         return max(1, round(self.window_s * control_hz / max(1, self.frames - 1)))
@@ -305,6 +307,8 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
         with ds.open(chosen[0].episode.id) as ep:
             spec = ep.spec
             kinds = {m: ep.kind(m) for m in spec.modalities if m in ep.streams}
+            pre = replace(pre, stored_as=tuple(f"{m}={ep.encoding(m)}" for m, k in kinds.items()
+                                                           if k in ("image", "depth")))
         info = TaskInfo.from_spec(spec, kinds, pre)
         tmp = out.with_name(out.name + ".tmp")
         if tmp.exists():

@@ -1,7 +1,7 @@
 """`msbot export rrd`: one episode as a Rerun recording, with a blueprint laid out like the viewer.
 
-Entities: streams/<name> (JPEG frames passed through undecoded; depth as lossless 16-bit PNG at the control rate;
-audio as its per-chunk RMS level), actions (a state lane), labels/<source> (stage lanes, one per label source),
+Entities: streams/<name> (h264 video as a VideoStream and JPEG frames, both passed through undecoded; depth as
+lossless 16-bit PNG at the control rate; audio as its per-chunk RMS level), actions (a state lane), labels/<source> (stage lanes, one per label source),
 attention/<modality> and gate/<stage> (the trained model's scores, when an analysis exists). Two timelines:
 `time` (seconds since the episode start) and `step` (the control step in effect).
 """
@@ -76,6 +76,12 @@ def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list
                     ok, png = cv2.imencode(".png", sample.value)
                     at(sample.t_ns)
                     rec.log(entity, rr.EncodedDepthImage(png.tobytes(), media_type="image/png", meter=1000.0))
+                elif s.kind == "image" and sample.codec == "h264":   # the recorded video as video, not re-encoded
+                    if last_step == -1:
+                        rec.log(entity, rr.VideoStream(codec=rr.VideoCodec.H264), static=True)
+                        last_step = 0
+                    at(sample.t_ns)
+                    rec.log(entity, rr.VideoStream.from_fields(sample=bytes(sample.message.data)))
                 elif s.kind == "image":
                     m = sample.message
                     at(sample.t_ns)

@@ -29,6 +29,10 @@ def register(sub):
     p.add_argument("--param", action="append", metavar="KEY=VALUE", help="task parameter (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="first episode's seed (simulator)")
     p.add_argument("--recover", action="store_true", help="recover unfinished episode files found at start")
+    p.add_argument("--encode", action="append", metavar="STREAM=ENCODING",
+                   help="how a camera or depth stream is stored (repeatable): h264[:crf=23] or jpeg[:quality=90] for "
+                        "images, delta[:step_mm=1] (lossless; 3 = within 1 mm) or raw for depth. Default: rgb "
+                        "h264:crf=23, tactile h264:crf=18, depth delta:step_mm=3 (see README, Episode format)")
     hw = p.add_argument_group("hardware (--robot xarm)")
     hw.add_argument("--xarm-ip", default=os.environ.get("MSBOT_XARM_IP"), help="the arm's address ($MSBOT_XARM_IP)")
     hw.add_argument("--camera", default=None, help="RealSense serial number (default: the only one connected)")
@@ -44,6 +48,11 @@ def cmd_collect(args):
         raise UserError("--episodes must be at least 1")
     if args.max_seconds <= 0:
         raise UserError("--max-seconds must be positive")
+    encodings = parse_params(args.encode, "--encode")
+    from ..format.codecs import parse_encoding
+    for stream, text in encodings.items():
+        parse_encoding(text, None, f"--encode {stream}")   # the stream's kind is checked once the sensors are known
+    args.encodings = encodings
     ds = Dataset(args.dataset, create=True)
     try:
         _handle_unfinished(ds, args.recover)
@@ -57,7 +66,7 @@ def cmd_collect(args):
                 task = bar.add_task(f"recording {spec.name}", total=args.episodes, status="")
                 for k in range(args.episodes):
                     row = record_scripted(ds, spec, params, seed=args.seed + k, operator=args.operator,
-                                          max_seconds=args.max_seconds)
+                                          max_seconds=args.max_seconds, encodings=encodings)
                     bar.update(task, advance=1, status=f"{row.id} {row.duration_s:.0f} s")
             print(f"{args.episodes} episode(s) in {ds.root}")
         else:

@@ -25,11 +25,11 @@ def subgroup(sub, name: str, help: str):
     return GROUPS[name]
 
 
-def parse_params(items) -> dict[str, str]:
+def parse_params(items, flag: str = "--param") -> dict[str, str]:
     out = {}
     for item in items or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise UserError(f"--param {item!r}: expected KEY=VALUE")
+            raise UserError(f"{flag} {item!r}: expected KEY=VALUE")
         out[key] = value
     return out

@@ -1,7 +1,7 @@
-"""Depth (uint16 millimetres) predicted before zstd (issue 18, not yet used by the recorder).
+"""Depth (uint16 millimetres) predicted before zstd: the "delta" encoding of collector.format.codecs.
 
 Each pixel is stored as its difference from its left neighbour (the first column: from the pixel above), plus 128
-so that small differences leave the high byte 0; the low bytes and then the high bytes go to zstd-1 as two planes.
+so that small differences leave the high byte 0; the low bytes and then the high bytes go to zstd as two planes.
 On sensor noise that halves the bytes of plain zstd (bench/encodings.py: 4.9x vs 1.9x on the synthetic source).
 `step_mm` > 1 stores depth in steps of that size, rounded: with 3 mm steps every pixel is within 1 mm of the
 original and the ratio rises to 7.8x. Frames stay independent (no keyframes needed).
@@ -13,7 +13,9 @@ import zstandard
 
 from ..errors import EpisodeError
 
-_C = zstandard.ZstdCompressor(level=1)
+# zstd-1 for exact depth; on steps zstd-3 packs 6 % smaller at the same speed (measured on simulator and synthetic depth),
+# while on exact depth level 3 is both slower and larger
+_C = {1: zstandard.ZstdCompressor(level=1), 3: zstandard.ZstdCompressor(level=3)}
 _D = zstandard.ZstdDecompressor()
 
 
@@ -31,7 +33,7 @@ def pack(depth_mm: np.ndarray, step_mm: int = 1) -> bytes:
     r[:, 1:] -= d[:, :-1]           # uint16 arithmetic wraps, and unwraps the same way on decoding
     r[1:, 0] -= d[:-1, 0]
     planes = (r + np.uint16(128)).astype("<u2").view(np.uint8).reshape(-1, 2).T
-    return _C.compress(np.ascontiguousarray(planes).tobytes())
+    return _C[3 if step_mm > 1 else 1].compress(np.ascontiguousarray(planes).tobytes())
 
 
 def unpack(data: bytes, shape: tuple[int, int], step_mm: int = 1) -> np.ndarray:

@@ -1,8 +1,10 @@
 """The episode format: one MCAP file per episode, in Foxglove's protobuf schemas.
 
-Streams (topic "/<name>"):
-  image  foxglove.CompressedImage (jpeg)      rgb, tactile, any other camera
-  depth  foxglove.RawImage 16UC1, millimetres depth
+Streams (topic "/<name>"; the image and depth encodings are chosen per stream, see collector.format.codecs):
+  image  foxglove.CompressedVideo (h264)      rgb, tactile, any other camera
+         or foxglove.CompressedImage (jpeg)
+  depth  msbot.CompressedDepth (delta-zstd)   depth, millimetres
+         or foxglove.RawImage 16UC1
   audio  foxglove.RawAudio pcm-s16 chunks     audio
   pose   foxglove.PoseInFrame                 pose (x, y, z in metres; phi as a rotation about z)
   json   JSON with a named JSON schema        action, truth, stage
@@ -47,6 +49,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from ..errors import EpisodeError, UserError
 from ..version import __version__
+from .codecs import CODEC_OF_SCHEMA, CODECS, LEGACY, StreamEncoder, delta_value, is_keyframe, jpeg_bytes
 
 
 class _Zstd1:
@@ -87,7 +90,8 @@ PARALLEL_BYTES = 4 << 20     # a read decompresses its chunks in threads when th
 FLUSH_EVERY_NS = 500_000_000  # end a chunk at least twice a second: a crash loses at most ~0.5 s
 
 PROTO = {"image": CompressedImage, "depth": RawImage, "audio": RawAudio, "pose": PoseInFrame, "log": Log}
-KIND_OF_SCHEMA = {cls.DESCRIPTOR.full_name: kind for kind, cls in PROTO.items()}
+KIND_OF_SCHEMA = {**{cls.DESCRIPTOR.full_name: kind for kind, cls in PROTO.items()},
+                  **{cls.DESCRIPTOR.full_name: kind for kind, cls, _ in CODECS.values()}}
 # Named JSON schemas so that Foxglove shows the JSON channels' fields.
 JSON_SCHEMAS = {
     "action": ("msbot.Action", {"type": "object", "properties": {
@@ -115,10 +119,7 @@ IMAGE_QUALITY = 90   # JPEG quality of every recorded image stream
 
 
 def _jpeg(rgb: np.ndarray, quality: int = IMAGE_QUALITY) -> np.ndarray:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf
+    return jpeg_bytes(rgb, quality)
 
 
 def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quality: int = IMAGE_QUALITY) -> bytes:
@@ -126,8 +127,8 @@ def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quali
 
 
 def as_stored(kind: str, frame: np.ndarray) -> np.ndarray:
-    """A live frame as it reads back after recording: images pass through JPEG at the recording quality (a policy
-    trained on recorded episodes must see the same artefacts live); depth and the rest are stored losslessly."""
+    """A live frame as it reads back from a JPEG/raw recording (the encodings before 0.2): images pass through JPEG at
+    the recording quality; depth and the rest are stored losslessly. codecs.StoredLook does this for any encoding."""
     if kind != "image":
         return frame
     return cv2.cvtColor(cv2.imdecode(_jpeg(np.asarray(frame, np.uint8)), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
@@ -200,6 +201,7 @@ class EpisodeWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._seq: dict[str, int] = {}
+        self._encoders: dict[str, StreamEncoder] = {}
         self._last_flush_ns: int | None = None
         self.counts: dict[str, int] = {}
         self.bytes_written = 0
@@ -208,6 +210,10 @@ class EpisodeWriter:
         self._mcap.add_metadata("msbot.episode", _strings({"format_version": FORMAT_VERSION,
                                                             "software_version": __version__, **meta}))
         self._mcap.flush()
+
+    def declare(self, stream: str, encoder: StreamEncoder):
+        """The stream's payloads come from this encoder: its channel gets the encoding's schema and metadata."""
+        self._encoders[stream] = encoder
 
     def channel(self, stream: str, kind: str | None = None) -> int:
         kind = kind or DEFAULT_KINDS.get(stream)
@@ -220,12 +226,14 @@ class EpisodeWriter:
             sid = self._schema(schema_name, "jsonschema", json.dumps(schema).encode())
             encoding = "json"
         else:
-            cls = PROTO[kind]
+            enc = self._encoders.get(stream)
+            cls = enc.encoding.schema if enc else PROTO[kind]
             sid = self._schema(cls.DESCRIPTOR.full_name, "protobuf",
                                build_file_descriptor_set(cls).SerializeToString())
             encoding = "protobuf"
+        extra = self._encoders[stream].channel_metadata() if stream in self._encoders else {}
         cid = self._mcap.register_channel(topic=f"/{stream}", message_encoding=encoding, schema_id=sid,
-                                          metadata={"msbot.kind": kind})
+                                          metadata={"msbot.kind": kind, **extra})
         self._channels[stream] = (cid, kind)
         return cid
 
@@ -292,12 +300,16 @@ def _fsync_dir(path: Path):
 
 @dataclass
 class Sample:
-    """One message of a stream. `value` decodes lazily: a window read never decodes JPEG it does not show."""
+    """One message of a stream. `value` decodes lazily: a window read never decodes a frame it does not show.
+    A video frame decodes through its read's `_VideoRun`, which starts at the keyframe before it."""
     stream: str
     kind: str
     t_ns: int        # capture time on the recorder's clock (log_time)
     stamp_ns: int    # the sensor's own stamp (publish_time)
     data: bytes | memoryview = field(repr=False)
+    codec: str = ""  # collector.format.codecs name ("jpeg", "h264", "raw", "delta"); "" for the other kinds
+    run: "_VideoRun | None" = field(default=None, repr=False, compare=False)
+    index: int = -1  # this frame's place in `run`
 
     @cached_property
     def message(self):
@@ -305,7 +317,7 @@ class Sample:
         try:
             if self.kind == "json":
                 return json.loads(data)
-            msg = PROTO[self.kind]()
+            msg = (CODECS[self.codec][1] if self.codec in CODECS else PROTO[self.kind])()
             msg.ParseFromString(data)
             return msg
         except (ValueError, DecodeError) as e:   # json's and protobuf's: bytes that are not a message
@@ -313,7 +325,18 @@ class Sample:
 
     @cached_property
     def value(self):
+        """The decoded frame (image RGB uint8, depth uint16 mm, audio int16, pose [x, y, z, phi]), kept."""
+        return self.decode()
+
+    def decode(self):
+        """The decoded value, not kept (a pass over a whole stream holds one frame at a time)."""
+        if self.codec == "h264":
+            if self.run is None:
+                raise EpisodeError(f"/{self.stream}: a video frame at {self.t_ns} read without its keyframe")
+            return self.run.frame(self.index)
         m = self.message
+        if self.codec == "delta":
+            return delta_value(m)
         if self.kind == "image":
             img = cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR)
             if img is None:
@@ -386,12 +409,21 @@ class Episode:
                                f"run: msbot recover {self.path}")
         self._summary = summary
         self._topic_of = {cid: ch.topic for cid, ch in summary.channels.items()}
-        self._kind = {}
+        self._kind, self._codec, self._gop, self._size = {}, {}, {}, {}
         for cid, ch in summary.channels.items():
             schema = summary.schemas.get(ch.schema_id)
             kind = ch.metadata.get("msbot.kind") or (
                 "json" if ch.message_encoding == "json" else KIND_OF_SCHEMA.get(schema.name if schema else "", "raw"))
-            self._kind[ch.topic.lstrip("/")] = kind
+            name = ch.topic.lstrip("/")
+            self._kind[name] = kind
+            if kind in LEGACY:   # the codec follows the schema (files of other writers carry no msbot.encoding)
+                self._codec[name] = CODEC_OF_SCHEMA.get(schema.name if schema else "", LEGACY[kind])
+            gop, size = ch.metadata.get("msbot.gop", ""), ch.metadata.get("msbot.size", "")
+            if gop.isdigit() and int(gop) > 0:
+                self._gop[name] = int(gop)
+            w, _, h = size.partition("x")
+            if w.isdigit() and h.isdigit():
+                self._size[name] = (int(w), int(h))
 
     def close(self):
         self._file.close()
@@ -496,6 +528,13 @@ class Episode:
         self._check(stream)
         return self._kind[stream]
 
+    def encoding(self, stream: str) -> str:
+        """How the stream's frames are stored ("h264:crf=23,gop_s=1", "jpeg", "raw", ...; "" for the other
+        kinds): the channel's own record of it, else the codec its schema implies."""
+        self._check(stream)
+        cid = next(c for c, t in self._topic_of.items() if t[1:] == stream)
+        return self._summary.channels[cid].metadata.get("msbot.encoding") or self._codec.get(stream, "")
+
     def _check(self, stream: str):
         if stream not in self._kind:
             raise EpisodeError(f"{self.path}: no stream {stream!r} (has {', '.join(sorted(self._kind))})")
@@ -510,6 +549,40 @@ class Episode:
             self._check(s)
         start = 0 if start_ns is None else start_ns
         end = (1 << 64) if end_ns is None else end_ns
+        # a video stream is read from the keyframe before `start`: its frames decode from there
+        first = {s: self._keyframe_before(s, start) if self._codec.get(s) == "h264" else start for s in streams}
+        got = self._read_raw(streams, min(first.values(), default=start), end, first)
+        out = {}
+        for name, items in got.items():
+            items.sort(key=lambda x: x[0])
+            codec = self._codec.get(name, "")
+            samples = [Sample(name, self._kind[name], t, p, d, codec) for t, p, d in items]
+            if codec == "h264":
+                if samples and first[name] > int(self._times[name][0]) and not is_keyframe(samples[0].message.data):
+                    # not where the GOP arithmetic says (a recovered file with a chunk skipped, another writer):
+                    # decode from the stream's first frame
+                    samples = [Sample(name, self._kind[name], t, p, d, codec)
+                               for t, p, d in sorted(self._read_raw([name], 0, end, {name: 0})[name])]
+                run = _VideoRun(name, samples, self._size.get(name))
+                for i, x in enumerate(samples):
+                    x.run, x.index = run, i
+                samples = [x for x in samples if x.t_ns >= start]
+            out[name] = samples
+        return out
+
+    def _keyframe_before(self, stream: str, t_ns: int) -> int:
+        """The log time of the keyframe at or before the stream's first frame at or after t_ns: frame i's GOP
+        starts at i - i % gop (the recorder never drops a frame it has encoded). Without a GOP length: the
+        stream's first frame."""
+        times = self._times[stream]
+        i = int(np.searchsorted(times, np.uint64(max(t_ns, 0)), side="left"))
+        if i == 0 or not len(times):
+            return t_ns
+        gop = self._gop.get(stream)
+        return int(times[i - i % gop]) if gop else int(times[0])
+
+    def _read_raw(self, streams, start: int, end: int, first: dict) -> dict[str, list]:
+        """(log time, publish time, data) of each stream's messages with first[stream] <= t < end."""
         wanted = {cid: t[1:] for cid, t in self._topic_of.items() if t[1:] in streams}
         out = {s: [] for s in streams}
         try:
@@ -520,25 +593,24 @@ class Episode:
                 return out
             if not self._summary.chunk_indexes:   # an unchunked file from another writer
                 for _, channel, m in self._reader.iter_messages(topics=[f"/{s}" for s in streams],
-                                                                starting_at=start_ns, ending_before=end_ns):
+                                                                starting_at=start, ending_before=end):
                     name = channel.topic[1:]
-                    out[name].append(Sample(name, self._kind[name], m.log_time, m.publish_time, m.data))
+                    if m.log_time >= first[name]:
+                        out[name].append((m.log_time, m.publish_time, m.data))
                 return out
             # in parallel only where there is enough to decompress: for small chunks the hand-off costs more
             big = len(chunks) > 1 and sum(ci.uncompressed_size for ci in chunks) > PARALLEL_BYTES
             for records in (_pool().map if big else map)(self._chunk_records, chunks):
                 taken = [(wanted[cid], t, p, data) for cid, t, p, data in _messages(records)
-                         if cid in wanted and start <= t < end]
+                         if cid in wanted and first[wanted[cid]] <= t < end]
                 # Views into the chunk avoid copying ~20 MB per second of depth, but keep the whole chunk alive:
                 # copy instead when the samples taken are a small part of it (reading one stream of a long episode).
                 if 2 * sum(len(x[3]) for x in taken) < len(records):
                     taken = [(n, t, p, bytes(d)) for n, t, p, d in taken]
                 for name, t, p, data in taken:
-                    out[name].append(Sample(name, self._kind[name], t, p, data))
+                    out[name].append((t, p, data))
         except (McapError, struct.error, ValueError, zstandard.ZstdError) as e:
             raise EpisodeError(f"{self.path}: damaged data ({type(e).__name__}: {e})") from None
-        for v in out.values():
-            v.sort(key=lambda m: m.t_ns)
         return out
 
     def scan(self, streams, chunks_of: str | None = None):
@@ -634,6 +706,48 @@ class Episode:
             return None
         got = self.read(stream, int(t[i]), int(t[i]) + 1)
         return got[-1] if got else None
+
+
+class _VideoRun:
+    """The frames of one video stream that one read returned, from the keyframe before the first one asked for.
+    A frame decodes forward from the nearest keyframe, or from the last frame decoded when that is nearer: reading a
+    stream in order decodes each frame once."""
+
+    def __init__(self, stream: str, samples: list[Sample], size: tuple[int, int] | None):
+        self.stream, self.samples, self.size = stream, samples, size
+        self._keys: dict[int, bool] = {}
+        self._decoder = None
+        self._pos = -1
+        self._lock = threading.Lock()   # a viewer's prefetch thread and its page may ask at once
+
+    def _is_key(self, j: int) -> bool:
+        if j not in self._keys:
+            self._keys[j] = is_keyframe(self.samples[j].message.data)
+        return self._keys[j]
+
+    def frame(self, i: int) -> np.ndarray:
+        from .video import VideoDecoder
+        with self._lock:
+            floor = self._pos + 1 if self._decoder is not None and i > self._pos else 0
+            key = next((j for j in range(i, floor - 1, -1) if self._is_key(j)), None)
+            if key is None and floor == 0:
+                raise EpisodeError(f"/{self.stream}: video frame at {self.samples[i].t_ns} has no keyframe before "
+                                   "it in the file")
+            if key is not None:
+                self._decoder, start = VideoDecoder(), key
+            else:
+                start = floor
+            try:
+                for j in range(start, i):
+                    self._decoder.decode(self.samples[j].message.data, convert=False)
+                img = self._decoder.decode(self.samples[i].message.data)
+            except EpisodeError as e:
+                self._decoder, self._pos = None, -1
+                raise EpisodeError(f"/{self.stream}: frame at {self.samples[i].t_ns}: {e}") from None
+            self._pos = i
+        if self.size and img.shape[:2] != (self.size[1], self.size[0]):
+            img = img[:self.size[1], :self.size[0]]   # the padding to even sides
+        return img
 
 
 _POOL = None

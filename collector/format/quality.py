@@ -36,8 +36,11 @@ import threading
 from dataclasses import dataclass, field
 
 import numpy as np
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+from google.protobuf.message import DecodeError
 
 from ..errors import UserError
+from .codecs import is_keyframe
 from .episode import Episode
 from .stages import boundaries_from_labels
 
@@ -196,7 +199,7 @@ def _one_pass(episode: Episode, spec, control_hz: float):
     if not want:
         return {}, None
     start = episode.start_ns
-    runs = {n: _Run() for n in images}
+    runs = {n: _Run(episode.encoding(n).partition(":")[0] == "h264") for n in images}
     best: dict[str, dict] = {}
     actions, action_t = [], []
     for name, t, data in episode.scan(want, "action" if "action" in streams else None):
@@ -220,13 +223,26 @@ def _one_pass(episode: Episode, spec, control_hz: float):
 
 
 class _Run:
-    """The current run of identical frames of one stream."""
-    def __init__(self):
+    """The current run of identical frames of one stream. In a video stream a frame that repeats the previous one
+    is a P-frame whose every macroblock is skipped (x264: 9-15 bytes at any size; the faintest sensor noise costs
+    over a hundred), and a keyframe inside a run carries it on (a frozen image is still frozen at the GOP's start)."""
+    def __init__(self, video: bool = False):
+        self.video = video
         self.prev = None
         self.first_ns = self.last_ns = 0
         self.count = 0   # frames seen equal to the run's first
 
     def see(self, name, t, body, best, start):
+        if self.video:
+            unit = _video_unit(body)
+            key = is_keyframe(unit)
+            if (not key and len(unit) <= REPEAT_BYTES) or (key and self.count > 1):
+                self.count += 1
+                self.last_ns = t
+                return
+            self.close(name, best, start)
+            self.first_ns, self.count, self.prev, self.last_ns = t, 1, body, t
+            return
         if self.prev is not None and _same(body, self.prev):
             self.count += 1
         else:
@@ -251,6 +267,19 @@ def _same(a: memoryview, b: memoryview) -> bool:
     x, y = np.frombuffer(a, np.uint8), np.frombuffer(b, np.uint8)
     stride = max(len(x) // 64, 1)
     return bool(np.array_equal(x[::stride], y[::stride]) and np.array_equal(x, y))
+
+
+REPEAT_BYTES = 32   # a video frame this small repeats the one before it
+
+
+def _video_unit(body) -> bytes:
+    """The access unit of a foxglove.CompressedVideo message given without its timestamp (see _payload)."""
+    msg = CompressedVideo()
+    try:
+        msg.ParseFromString(bytes(body))
+    except DecodeError:
+        return b""
+    return msg.data
 
 
 def _payload(data) -> memoryview:

@@ -1,5 +1,5 @@
-"""Colour streams as video (issue 18, not yet used by the recorder): one h264 access unit per frame, in the layout
-`foxglove.CompressedVideo` asks for (Annex B, no B-frames, SPS and PPS with every keyframe), so Foxglove plays it
+"""Colour streams as video (the "h264" encoding of collector.format.codecs): one h264 access unit per frame, in the
+layout `foxglove.CompressedVideo` asks for (Annex B, no B-frames, SPS and PPS with every keyframe), so Foxglove plays it
 and Rerun's `VideoStream` takes it.
 
 Every GOP is closed and one second long: a reader decodes any frame from the nearest keyframe before it (at most one
@@ -55,15 +55,17 @@ class VideoDecoder:
         self._ctx = av.CodecContext.create("h264", "r")
         self._ctx.thread_count = 1
 
-    def decode(self, unit: bytes) -> np.ndarray:
+    def decode(self, unit: bytes, convert: bool = True) -> np.ndarray | None:
+        """The frame of one access unit as RGB; convert=False only advances the decoder (frames before the one
+        wanted, from its keyframe on)."""
         import av
         try:
-            frames = self._ctx.decode(av.Packet(unit))
+            frames = self._ctx.decode(av.Packet(bytes(unit)))
         except av.error.FFmpegError as e:
             raise EpisodeError(f"h264 frame does not decode ({e})") from None
         if len(frames) != 1:
             raise EpisodeError("h264 frame does not decode on its own: decode from its keyframe")
-        return frames[0].to_ndarray(format="rgb24")
+        return frames[0].to_ndarray(format="rgb24") if convert else None
 
 
 def decode_at(units: list[bytes], keyframes: list[bool], index: int) -> np.ndarray:

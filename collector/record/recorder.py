@@ -6,7 +6,10 @@
 
 Live recording (hardware, or the simulator at wall-clock pace) never blocks a sensor: when its queue is full the
 frame is dropped and counted. Offline recording (the simulator at full speed) blocks instead, so nothing is dropped.
-Encoding runs in the sensor threads: cv2 and zstd release the GIL, so it runs beside the writer.
+Encoding runs in the sensor threads: cv2, x264 and zstd release the GIL, so it runs beside the writer. Each image and
+depth stream is encoded as RecorderConfig.encodings says (collector.format.codecs; video keeps state, so every
+episode gets fresh encoders). A live frame is dropped before it is encoded, never after: the video stream never
+loses a frame that later frames refer to.
 A live sensor that stops delivering for `stall_after_s`, or any sensor whose read raises, is reported in /log and the
 status line, and the episode is kept and marked.
 """
@@ -25,11 +28,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import UserError
+from ..format import codecs
 from ..format.episode import (
     EpisodeWriter,
     encode_audio,
-    encode_depth,
-    encode_image,
     encode_json,
     encode_log,
     encode_pose,
@@ -53,14 +55,13 @@ class RecorderConfig:
     stall_after_s: float = 1.0    # no frame for this long (at least 5 periods) = stalled
     end_wait_s: float = 2.0       # live: how long saving waits for the sensors' frames up to the end
     rate_window_s: float = 2.0    # the status line's measured rate is over this window
+    encodings: dict = field(default_factory=dict)   # stream -> encoding ("h264:crf=20"); others: codecs.DEFAULTS
 
 
-def encode(kind: str, name: str, frame: Frame, sample_rate: float) -> bytes:
+def encode(kind: str, name: str, frame: Frame, sample_rate: float, encoder: codecs.StreamEncoder | None) -> bytes:
     stamp = frame.t_ns if frame.stamp_ns is None else frame.stamp_ns
-    if kind == "image":
-        return encode_image(frame.value, stamp, name)
-    if kind == "depth":
-        return encode_depth(frame.value, stamp, name)
+    if encoder is not None:
+        return encoder.encode(frame.value, stamp, name)
     if kind == "audio":
         return encode_audio(frame.value, stamp, int(sample_rate))
     if kind == "pose":
@@ -75,27 +76,32 @@ def units(kind: str, value) -> int:
 
 # ---------------------------------------------------------------- disk space
 
-BYTES_PER_UNIT = {"image": 0.15, "depth": 0.5}   # JPEG q90 / zstd-1 of depth, per raw byte (measured, generous)
+# Bytes written per raw byte, measured and rounded up generously (bench/encodings.py): JPEG q90, h264 on a noisy
+# camera, depth through chunk zstd-1 alone and through the residual coding.
+BYTES_PER_UNIT = {"jpeg": 0.15, "h264": 0.05, "raw": 0.5, "delta": 0.35}
 
 
-def bytes_per_second(sensor: Sensor) -> float:
+def bytes_per_second(sensor: Sensor, encoding: codecs.Encoding | None = None) -> float:
     """A generous estimate of what a sensor writes per second, for the free-disk check."""
     d = sensor.describe()
-    if sensor.kind in BYTES_PER_UNIT:
+    if sensor.kind in codecs.LEGACY:
         shape = d.get("shape") or (480, 640, 3)
         raw = math.prod(int(s) for s in shape) * (2 if sensor.kind == "depth" else 1)
-        return raw * BYTES_PER_UNIT[sensor.kind] * sensor.rate_hz
+        codec = encoding.codec if encoding else codecs.LEGACY[sensor.kind]
+        return raw * BYTES_PER_UNIT[codec] * sensor.rate_hz
     if sensor.kind == "audio":
         return 2.0 * sensor.rate_hz + 200
     return 150.0 * sensor.rate_hz
 
 
-def check_disk(directory: Path, sensors: list[Sensor], max_seconds: float, control_hz: float):
+def check_disk(directory: Path, sensors: list[Sensor], max_seconds: float, control_hz: float,
+               encodings: dict | None = None):
     """Refuse to start when the directory is unwritable or lacks room for one episode of the configured streams."""
     directory = Path(directory)
     if not os.access(directory, os.W_OK | os.X_OK):
         raise DiskError(f"{directory}: not writable (check its permissions)")
-    need = (sum(bytes_per_second(s) for s in sensors) + 300 * control_hz) * max_seconds
+    encodings = encodings or {}
+    need = (sum(bytes_per_second(s, encodings.get(s.name)) for s in sensors) + 300 * control_hz) * max_seconds
     free = shutil.disk_usage(directory).free
     if free < need:
         raise DiskError(f"{directory}: only {human_bytes(free)} free, but one episode of up to {max_seconds:.0f} s "
@@ -170,6 +176,10 @@ class EpisodeRecording:
         self.error: OSError | None = None
         self._closing = False
         self._lock = threading.Lock()
+        self.encoders = {s.name: codecs.StreamEncoder(recorder.encodings[s.name], recorder.frame_rate(s))
+                         for s in recorder.sensors if s.name in recorder.encodings}
+        for name, enc in self.encoders.items():
+            writer.declare(name, enc)
         self._thread = threading.Thread(target=self._write_loop, name="episode-writer", daemon=True)
         self._thread.start()
 
@@ -189,16 +199,15 @@ class EpisodeRecording:
         if frame.seq is not None and st.last_seq is not None and frame.seq > st.last_seq + 1:
             st.dropped += frame.seq - st.last_seq - 1          # frames the device itself lost
         st.last_seq = frame.seq
-        payload = encode(sensor.kind, sensor.name, frame, sensor.rate_hz)
+        q = self.queues[sensor.name]
+        if self.recorder.live and q.full():   # this thread is the queue's only producer: not full stays not full
+            st.dropped += 1
+            return
+        payload = encode(sensor.kind, sensor.name, frame, sensor.rate_hz, self.encoders.get(sensor.name))
         item = (frame.t_ns, sensor.name, payload, frame.t_ns if frame.stamp_ns is None else frame.stamp_ns,
                 sensor.kind)
-        q = self.queues[sensor.name]
         if self.recorder.live:
-            try:
-                q.put_nowait(item)
-            except queue.Full:
-                st.dropped += 1
-                return
+            q.put_nowait(item)
         else:
             while not self._put_blocking(q, item):
                 if self.error or self._closing:
@@ -349,6 +358,7 @@ class Recorder:
             raise UserError(f"two sensors record the same stream: {', '.join(names)}")
         self.sensors, self.clock, self.live = list(sensors), clock, live
         self.config = config or RecorderConfig()
+        self.encodings = codecs.choose({s.name: s.kind for s in self.sensors}, self.config.encodings)
         self.current: EpisodeRecording | None = None
         self.on_notice = on_notice
         self.notices: deque = deque(maxlen=4)
@@ -431,12 +441,14 @@ class Session:
         self.meta = meta or {}
         self.clock = Clock()
         self.sensors = list(robot.sensors()) + list(extra_sensors)
+        # a bad --encode is one line before any device is touched
+        self.encodings = codecs.choose({s.name: s.kind for s in self.sensors}, (config or RecorderConfig()).encodings)
         try:
             robot.connect(self.clock)
             for s in extra_sensors:
                 s.connect(self.clock)
             if check_space:
-                check_disk(ds.episodes_dir, self.sensors, max_seconds, spec.control_hz)
+                check_disk(ds.episodes_dir, self.sensors, max_seconds, spec.control_hz, self.encodings)
         except BaseException:
             for s in extra_sensors:
                 try:
@@ -449,7 +461,9 @@ class Session:
         self.recorder.start()
 
     def sensor_meta(self) -> dict:
-        return {s.name: {"kind": s.kind, **s.describe()} for s in self.sensors}
+        return {s.name: {"kind": s.kind, **s.describe(),
+                         **({"encoding": str(self.encodings[s.name])} if s.name in self.encodings else {})}
+                for s in self.sensors}
 
     def begin(self, seed: int = 0, **meta) -> "Take":
         episode_id, path = self.ds.new_episode_path(self.spec.name)

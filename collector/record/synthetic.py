@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..format.codecs import LEGACY, StreamEncoder, parse_encoding
 from ..format.episode import EpisodeWriter, encode_audio, encode_depth, encode_image, encode_pose, episode_meta
 
 PAPER_SENSORS = {"rgb": (30.0, 640, 480), "depth": (30.0, 640, 480), "tactile": (15.0, 400, 300)}
@@ -42,9 +43,18 @@ class SyntheticSource:
 
 
 def write_synthetic(writer: EpisodeWriter, seconds: float, t0_ns: int = 0, source: SyntheticSource | None = None,
-                    actions=(0, 1, 2, 3, 4), encode_pool=None):
-    """Write `seconds` of every stream of the paper's sensor set in capture order. Returns the number of steps."""
+                    actions=(0, 1, 2, 3, 4), encode_pool=None, encodings: dict | None = None):
+    """Write `seconds` of every stream of the paper's sensor set in capture order. Returns the number of steps.
+    `encodings`: {stream: "h264:crf=23", ...} for rgb, tactile and depth (default: JPEG q90 and raw depth, the
+    encodings before 0.2); `encode_pool` encodes in threads, for encodings without state (not video)."""
     src = source or SyntheticSource()
+    kinds = {"rgb": "image", "tactile": "image", "depth": "depth"}
+    encoders = {n: StreamEncoder(parse_encoding((encodings or {}).get(n, LEGACY[k]), k, f"encodings[{n}]"),
+                                 PAPER_SENSORS[n][0]) for n, k in kinds.items()}
+    for n, e in encoders.items():
+        writer.declare(n, e)
+    if any(e.encoding.codec == "h264" for e in encoders.values()):
+        encode_pool = None   # a video stream's frames must be encoded in order
     events = []
     for name, (hz, _, _) in PAPER_SENSORS.items():
         events += [(int(i * 1e9 / hz), name, i) for i in range(int(seconds * hz))]
@@ -54,12 +64,8 @@ def write_synthetic(writer: EpisodeWriter, seconds: float, t0_ns: int = 0, sourc
     events.sort()
 
     def encode(name, i, t):
-        if name == "rgb":
-            return encode_image(src.rgb[i % src.pool], t)
-        if name == "tactile":
-            return encode_image(src.tactile[i % src.pool], t, "tactile")
-        if name == "depth":
-            return encode_depth(src.depth[i % src.pool], t)
+        if name in encoders:
+            return encoders[name].encode(getattr(src, name)[i % src.pool], t, "camera" if name != "tactile" else name)
         if name == "audio":
             k = (i * AUDIO_CHUNK) % (AUDIO_RATE - AUDIO_CHUNK)
             return encode_audio(src.audio[k:k + AUDIO_CHUNK], t, AUDIO_RATE)

@@ -25,7 +25,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from ..errors import UserError
-from .recorder import Session, human_bytes
+from .recorder import RecorderConfig, Session, human_bytes
 
 ESCAPE_TIMEOUT_S = 0.05        # a lone Esc: no further byte of a sequence within this time
 SEQUENCES = {
@@ -251,7 +251,8 @@ def record_keyboard(ds, spec, params, args):
     screen = Screen()
     robot, sensors = open_robot(spec, params, args)
     session = Session(ds, spec, params, robot, args.operator, "keyboard", extra_sensors=sensors,
-                      max_seconds=args.max_seconds, on_notice=lambda text: screen.say(f"\x1b[33m{text}\x1b[0m"))
+                      max_seconds=args.max_seconds, config=RecorderConfig(encodings=getattr(args, "encodings", {})),
+                      on_notice=lambda text: screen.say(f"\x1b[33m{text}\x1b[0m"))
     saved = []
     # A hang-up (SSH dropped) or a polite kill finishes the take like Ctrl-C does. Ctrl-C itself is armed here too,
     # as the status line promises "Ctrl-C keep+quit": a launcher may have left SIGINT ignored (a non-interactive

@@ -34,6 +34,10 @@ def test_kill_9_loses_at_most_about_a_second_and_collect_recovers(tmp_path, term
             last = int(ep.times(name)[-1])
             assert killed_ns - last < 1.2e9, (name, (killed_ns - last) / 1e9)
         assert "x+" in [ep.spec.action(int(a)).name for a in ep.actions()]
+        for name in ("rgb", "tactile"):   # video cut mid-GOP by the kill: every frame still decodes, the last too
+            assert ep.encoding(name).startswith("h264")
+            frames = ep.read(name)
+            assert all(f.decode().ndim == 3 for f in frames[-40:])
 
     # the next `msbot collect` finds the unfinished file and (with --recover) registers it before recording
     t = terminal(root, *SYNTH, "--recover")
