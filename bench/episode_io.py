@@ -8,9 +8,9 @@ Per variant and source: bytes per stream second (all streams, and per image/dept
 colour PSNR against the raw frames (min and mean over rgb and tactile), the largest depth error in mm; on the
 synthetic source also the write speed (one thread, as fast as it goes: real-time factor) and, over 20 windows at
 different places, opening the file + reading a 1 s window of every stream (median) and decoding that window's
-images. Targets (issue 18): total >= 4x smaller, colour >= 40 dB, depth within its bound (1 mm), open + 1 s window
-<= 20 ms. The synthetic frames' per-pixel colour noise caps any 4:2:0 codec near 32 dB (bench/encodings.py), JPEG
-included, so the 40 dB figure is read on the simulator's frames.
+images. Targets (issue 18): total >= 4x smaller, colour >= 40 dB, depth within its bound (the default's: 2 mm),
+open + 1 s window <= 20 ms. The synthetic frames' per-pixel colour noise caps any 4:2:0 codec near 32 dB
+(bench/encodings.py), JPEG included, so the 40 dB figure is read on the simulator's frames.
 """
 from __future__ import annotations
 
@@ -36,9 +36,9 @@ from collector.record.synthetic import SyntheticSource, write_synthetic  # noqa:
 
 VARIANTS = {
     "before (jpeg q90, raw depth)": {"rgb": "jpeg", "tactile": "jpeg", "depth": "raw"},
-    "default (h264, depth <= 1 mm)": dict(DEFAULTS),
+    "default (h264, depth <= 2 mm)": dict(DEFAULTS),
+    "h264, depth <= 1 mm": {**DEFAULTS, "depth": "delta:step_mm=3"},
     "h264, lossless depth": {**DEFAULTS, "depth": "delta"},
-    "h264, depth <= 2 mm": {**DEFAULTS, "depth": "delta:step_mm=5"},
 }
 IMAGES = ("rgb", "tactile")
 FIDELITY_FRAMES = 150   # per stream: the first 5 s at 30 Hz
@@ -140,7 +140,8 @@ def report(title: str, res: dict):
         per = ", ".join(f"{k} {v / 1e3:.0f} kB/s" for k, v in r["streams"].items())
         line = (f"  {name}: {r['mb_s']:.2f} MB per stream second ({base / r['mb_s']:.2f}x smaller than before; {per}); "
                 f"colour PSNR min {min(colour):.1f} / mean {statistics.mean(colour):.1f} dB"
-                + (f" (rgb min {min(fid['rgb']):.1f}, tactile min {min(fid['tactile']):.1f})" if "tactile" in fid else "")
+                + (f" (rgb min {min(fid['rgb']):.1f}, tactile min {min(fid['tactile']):.1f})"
+                   if "tactile" in fid else "")
                 + (f"; depth max error {fid['depth']} mm" if "depth" in fid else ""))
         if "rtf" in r:
             line += (f"; write real-time factor {r['rtf']:.2f}; open + 1 s window {r['windows'][0]:.1f} ms median, "

@@ -4,8 +4,10 @@ pose and actions at 5 Hz) from the synthetic source, through the threaded record
     .venv/bin/python bench/record.py            # 20 s episodes, 3 repeats each, medians
     .venv/bin/python bench/record.py --quick    # 4 s, 1 repeat (checks that it works)
 
-Real-time pace: dropped frames (target 0) and the recorder's CPU share of one core (target <= 20%; encoding alone is
-about 12% on this machine). Full speed: real-time factor (recorded seconds per wall second).
+Each encoding set is run side by side, alternating, in the same run: "before" (JPEG q90, raw depth: the encodings
+before 0.2) and "default" (h264, depth in 5 mm steps; collector.format.codecs.DEFAULTS). Real-time pace: dropped
+frames (target 0), the recorder's CPU share of one core, and bytes per second. Full speed: real-time factor
+(recorded seconds per wall second).
 """
 import argparse
 import statistics
@@ -18,16 +20,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from collector import Dataset, Episode, load_task  # noqa: E402
 from collector.record.devices.synthetic import SyntheticRobot  # noqa: E402
-from collector.record.recorder import Session  # noqa: E402
+from collector.record.recorder import RecorderConfig, Session  # noqa: E402
 
 PAPER = ("rgb", "depth", "tactile", "audio")
+ENCODINGS = {"before": {"rgb": "jpeg", "tactile": "jpeg", "depth": "raw"}, "default": {}}
 
 
-def run(seconds: float, realtime: bool) -> dict:
+def run(seconds: float, realtime: bool, encodings: dict) -> dict:
     spec = load_task("pouring")
     with tempfile.TemporaryDirectory() as tmp, Dataset(Path(tmp) / "ds", create=True) as ds:
         robot = SyntheticRobot(spec, realtime=realtime, modalities=PAPER)
-        with Session(ds, spec, spec.resolve_params({}), robot, "bench", "bench", check_space=False) as session:
+        with Session(ds, spec, spec.resolve_params({}), robot, "bench", "bench", check_space=False,
+                     config=RecorderConfig(encodings=encodings)) as session:
             take = session.begin()
             wall0, cpu0 = time.perf_counter(), time.process_time()
             n = int(seconds * spec.control_hz)
@@ -55,15 +59,23 @@ def main():
     a = ap.parse_args()
     if a.quick:
         a.seconds, a.repeats = 4.0, 1
-    live = [run(a.seconds, True) for _ in range(a.repeats)]
-    fast = [run(a.seconds, False) for _ in range(a.repeats)]
+    live = {k: [] for k in ENCODINGS}
+    fast = {k: [] for k in ENCODINGS}
+    for _ in range(a.repeats):            # alternating, so that the machine's load falls on both alike
+        for name, enc in ENCODINGS.items():
+            live[name].append(run(a.seconds, True, enc))
+    for _ in range(a.repeats):
+        for name, enc in ENCODINGS.items():
+            fast[name].append(run(a.seconds, False, enc))
     med = lambda rs, k: statistics.median(r[k] for r in rs)   # noqa: E731
     print(f"paper sensor set, {a.seconds:g} s episodes, {a.repeats} repeat(s), medians")
-    print(f"real-time pace: dropped frames {med(live, 'dropped'):.0f} (target 0), recorder CPU "
-          f"{100 * med(live, 'cpu_share'):.1f}% of one core (target <= 20%), {med(live, 'mb_per_s'):.1f} MB/s, "
-          f"frames {live[0]['counts']}, status {live[0]['status']}")
-    print(f"full speed:     real-time factor {med(fast, 'rtf'):.1f}x, CPU {100 * med(fast, 'cpu_share'):.0f}% of "
-          f"one core, dropped {med(fast, 'dropped'):.0f}, frames {fast[0]['counts']}")
+    for name in ENCODINGS:
+        lv, fs = live[name], fast[name]
+        print(f"{name:8s} real-time pace: dropped frames {med(lv, 'dropped'):.0f} (target 0), recorder CPU "
+              f"{100 * med(lv, 'cpu_share'):.1f}% of one core, {med(lv, 'mb_per_s'):.2f} MB/s, "
+              f"frames {lv[0]['counts']}, status {lv[0]['status']}")
+        print(f"{name:8s} full speed:     real-time factor {med(fs, 'rtf'):.1f}x, "
+              f"CPU {100 * med(fs, 'cpu_share'):.0f}% of one core, dropped {med(fs, 'dropped'):.0f}")
 
 
 if __name__ == "__main__":

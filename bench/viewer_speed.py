@@ -3,7 +3,10 @@ set: RGB and depth 640×480 at 30 Hz, tactile 400×300 at 15 Hz, 44.1 kHz audio;
 annotators' queues): the time until the episode list appears, the time to open the long episode from its row, the
 latency from a key press on the timeline until the streams' picture (one composite image of every stream) has been
 replaced and decoded, and a correction as an annotator makes it: three boundaries dragged on the stage timeline and
-saved, counted in browser actions.
+saved, counted in browser actions. The long episode is there twice, in the encodings before 0.2 (JPEG q90, raw
+depth) and in the default ones (h264 video, depth in 5 mm steps), each opened and scrubbed in the same run; beside
+the browser's figures, the server's part alone: the composite picture of a step, drawn in process for the same
+keys.
 
     .venv/bin/python bench/viewer_speed.py            # 300 episodes, 60 s long one, 100 scrubs
     .venv/bin/python bench/viewer_speed.py --quick    # 40 episodes, 10 s, 20 scrubs (checks the bench works)
@@ -52,8 +55,13 @@ document.addEventListener('load', check, true);
 """
 
 
-def make_dataset(root: Path, seconds: float, episodes: int) -> str:
-    """The long episode, then `episodes - 1` short ones with rule labels, queued to three annotators."""
+ENCODINGS = {"before": {"rgb": "jpeg", "tactile": "jpeg", "depth": "raw"}, "default": None}
+
+
+def make_dataset(root: Path, seconds: float, episodes: int) -> dict[str, str]:
+    """The long episode in each of ENCODINGS, then short ones with rule labels (`episodes` in all), queued to three
+    annotators. Returns {encoding set: long episode id}."""
+    from collector.format.codecs import DEFAULTS
     from collector.format.assign import plan
     from collector.progress import progress
     from collector.record.synthetic import make_episode
@@ -61,26 +69,45 @@ def make_dataset(root: Path, seconds: float, episodes: int) -> str:
     ds = Dataset(root, create=True)
     ids = [a.id for a in spec.actions]
     with progress() as bar:
-        task = bar.add_task("writing short episodes", total=episodes - 1, status="")
-        for j in range(episodes - 1):
+        task = bar.add_task("writing short episodes", total=episodes - len(ENCODINGS), status="")
+        for j in range(episodes - len(ENCODINGS)):
             n = 40 + j % 30
             row = make_episode(ds, spec, [ids[(k // 5 + j) % len(ids)] for k in range(n)], size=(64, 48), seed=j)
             ds.catalog.add_revision(row.id, [min(k * spec.num_stages // n, spec.num_stages - 1) for k in range(n)],
                                     "rule", "rules")
             bar.advance(task)
-    eid, path = ds.new_episode_path(spec.name)
-    sensors = {name: {"rate_hz": hz, "width": w, "height": h} for name, (hz, w, h) in PAPER_SENSORS.items()}
-    sensors["audio"] = {"rate_hz": 44100}
-    writer = EpisodeWriter(path, episode_meta(spec, spec.resolve_params({}), eid, "bench", "synthetic", sensors))
-    steps = write_synthetic(writer, seconds, actions=[a.id for a in spec.actions])
-    writer.close({"steps": steps})
-    ds.register(path)
-    n = ds.catalog.episode(eid).n_steps
-    ds.catalog.add_revision(eid, [min(k * spec.num_stages // n, spec.num_stages - 1) for k in range(n)], "rule",
-                            "rules")
+    long = {}
+    for name, enc in ENCODINGS.items():
+        eid, path = ds.new_episode_path(spec.name)
+        sensors = {s: {"rate_hz": hz, "width": w, "height": h} for s, (hz, w, h) in PAPER_SENSORS.items()}
+        sensors["audio"] = {"rate_hz": 44100}
+        writer = EpisodeWriter(path, episode_meta(spec, spec.resolve_params({}), eid, "bench", "synthetic", sensors))
+        steps = write_synthetic(writer, seconds, actions=[a.id for a in spec.actions],
+                                encodings=DEFAULTS if enc is None else enc)
+        writer.close({"steps": steps})
+        ds.register(path)
+        n = ds.catalog.episode(eid).n_steps
+        ds.catalog.add_revision(eid, [min(k * spec.num_stages // n, spec.num_stages - 1) for k in range(n)], "rule",
+                                "rules")
+        long[name] = eid
     ds.catalog.assign(plan([e.id for e in ds.catalog.episodes()], ["ana", "ben", "cleo"], 0.2))
     ds.close()
-    return eid
+    return long
+
+
+def server_scrub(path: Path, scrubs: int, seed: int = 0) -> list[float]:
+    """The viewer's own part of a scrub, in process: the composite picture of the step the same keys reach."""
+    from viewer.media import EpisodeMedia
+    media = EpisodeMedia(path)
+    rng, step, out = random.Random(seed), 0, []
+    last = len(media.ep.times("action")) - 1
+    for _ in range(scrubs):
+        key = rng.choice(["ArrowRight"] * 6 + ["ArrowLeft"] * 2 + ["PageUp", "PageDown"])
+        step = min(max(step + {"ArrowRight": 1, "ArrowLeft": -1, "PageUp": 10, "PageDown": -10}[key], 0), last)
+        t = time.perf_counter()
+        media.composite(step)
+        out.append((time.perf_counter() - t) * 1000)
+    return sorted(out)
 
 
 def correct(page, eid: str, n_steps: int) -> tuple[int, float]:
@@ -210,7 +237,8 @@ def main():
     from viewer.app import Viewer, ViewerConfig
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
         t = time.perf_counter()
-        eid = make_dataset(Path(tmp) / "ds", args.seconds, args.episodes)
+        long = make_dataset(Path(tmp) / "ds", args.seconds, args.episodes)
+        eid = long["default"]
         print(f"wrote {args.episodes} episodes (one {args.seconds:.0f} s with the paper's sensor set) in "
               f"{time.perf_counter() - t:.1f} s")
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
@@ -254,13 +282,16 @@ def main():
             page.get_by_label("Show", exact=True).click()         # signing in shows ana's queue: show them all
             page.get_by_role("option", name="all episodes", exact=True).click()
             page.evaluate("window.__msbot.expect = 1")          # one picture: rgb, depth, tactile, audio
-            page.locator("th[data-sort='duration']").click()    # the long episode to the top of the table
-            page.locator(f"tr[data-episode='{eid}']").wait_for()
-            page.evaluate("window.__msbot.lat = []; window.__msbot.t0 = null")
-            page.locator(f"tr[data-episode='{eid}']").click()
-            page.wait_for_function("window.__msbot.lat.length >= 1", timeout=30_000)
-            open_ms = page.evaluate("window.__msbot.lat[0]")
-            lat = scrub(page, args.scrubs)[1:]
+            page.locator("th[data-sort='duration']").click()    # the long episodes to the top of the table
+            opens, lats = {}, {}
+            for name, e in long.items():
+                page.locator(f"tr[data-episode='{e}']").wait_for()
+                page.evaluate("window.__msbot.lat = []; window.__msbot.t0 = null")
+                page.locator(f"tr[data-episode='{e}']").click()
+                page.wait_for_function("window.__msbot.lat.length >= 1", timeout=30_000)
+                opens[name] = page.evaluate("window.__msbot.lat[0]")
+                lats[name] = scrub(page, args.scrubs)[1:]
+            open_ms, lat = opens["default"], lats["default"]
             short = next(r for r in viewer.table() if r["id"] != eid)
             with viewer.catalog_lock:
                 n_steps = viewer.ds.catalog.episode(short["id"]).n_steps
@@ -270,6 +301,8 @@ def main():
         finally:
             viewer.stop()
         floor = None if args.no_baseline else bare_viser(browser, args.scrubs, args.baseline_images)
+        with Dataset(Path(tmp) / "ds") as ds:
+            servers = {name: server_scrub(ds.path_of(ds.catalog.episode(e)), args.scrubs) for name, e in long.items()}
         browser.close()
     print(f"dataset: {args.episodes} episodes; long one {args.seconds:.0f} s, {args.seconds * 5:.0f} steps, 4 image "
           "streams (rgb, depth, tactile, audio) in one composite picture")
@@ -283,6 +316,10 @@ def main():
           f"{med(sorts):.0f} ms, max {1000 * max(sorts):.0f} ms")
     print(f"open (row click to every first frame decoded, in the browser): {open_ms:.0f} ms   [target <= 1000]")
     print(f"scrub -> every image updated: {summary(lat)}   [target p95 <= 100]")
+    for name in long:
+        s = servers[name]
+        print(f"  {name} encodings: open {opens[name]:.0f} ms; scrub {summary(sorted(lats[name]))}; the server's "
+              f"composite alone p50 {statistics.median(s):.0f} ms, p95 {s[int(0.95 * (len(s) - 1))]:.0f} ms")
     print(f"correction (open from its row, drag 3 boundaries on the stage timeline, save): {actions} browser actions, "
           f"{correct_s:.1f} s   [target <= 10 actions]")
     if floor:

@@ -63,3 +63,16 @@ def test_not_a_dataset(bad, cmd):
     ds = bad / "not-a-dataset"
     check(run(*[a.format(ds=ds, d=bad) for a in cmd]), "not-a-dataset")
     assert sorted(p.name for p in ds.iterdir()) == ["readme.txt"]   # nothing was created in it
+
+
+@pytest.mark.parametrize("enc, needle", [
+    ("rgb=h266", "--encode rgb: unknown encoding 'h266'"),
+    ("rgb=h264:crf=80", "--encode rgb: crf=80 is outside 0..51"),
+    ("rgb=raw", "--encode rgb: raw encodes depth streams, not image"),
+    ("depth=jpeg", "--encode depth=...: no such stream here"),        # pouring records no depth
+    ("rgb", "--encode 'rgb': expected KEY=VALUE"),
+])
+def test_bad_encoding_is_one_line_before_anything_is_recorded(tmp_path, enc, needle):
+    r = run("collect", tmp_path / "ds", "--encode", enc, "--max-seconds", "2")
+    check(r, needle)
+    assert not list((tmp_path / "ds").glob("episodes/*.mcap*"))

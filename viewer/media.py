@@ -68,6 +68,7 @@ class EpisodeMedia:
         self._audio: dict[str, dict[int, np.ndarray]] = {s: {} for s in self.audio}   # message index -> pcm
         self._rate: dict[str, int] = {}
         self._depth_range: dict[str, tuple[float, float]] = {}
+        self._video: dict[str, tuple[int, list]] = {}   # video stream -> (first index, the samples of its last read)
         self._lock = RLock()
 
     def close(self):
@@ -130,13 +131,28 @@ class EpisodeMedia:
         w, h = size or (self.config.max_width, self.config.max_width * 3 // 4)
         return np.zeros((h, w, 3), np.uint8)
 
+    def _sample(self, stream: str, i: int):
+        """Message i of the stream. Video is read a second ahead and kept: the next steps of playback or of
+        scrubbing forward continue its decoder (one frame each) instead of decoding again from the keyframe."""
+        times = self.ep.times(stream)
+        if not self.ep.encoding(stream).startswith("h264"):
+            t = int(times[i])
+            got = self.ep.read(stream, t, t + 1)
+            return got[-1] if got else None
+        first, run = self._video.get(stream, (0, []))
+        if not first <= i < first + len(run):
+            ahead = min(i + max(1, self.ep.gop(stream) or 30), len(times) - 1)
+            run = self.ep.read(stream, int(times[i]), int(times[ahead]) + 1)
+            first = i
+            self._video[stream] = (first, run)
+        return run[i - first] if i - first < len(run) else None
+
     def _frame(self, stream: str, i: int, size: tuple[int, int] | None) -> np.ndarray:
-        t = int(self.ep.times(stream)[i])
-        got = self.ep.read(stream, t, t + 1)
-        if not got:
+        sample = self._sample(stream, i)
+        if sample is None:
             return self._blank(size)
-        value = got[-1].value
-        img = self._colour_depth(stream, value) if got[-1].kind == "depth" else value
+        value = sample.decode()
+        img = self._colour_depth(stream, value) if sample.kind == "depth" else value
         return _fit(img, size, enlarge=True) if size else _fit(img, (self.config.max_width, 1 << 30))
 
     def _colour_depth(self, stream: str, mm: np.ndarray) -> np.ndarray:

@@ -1,9 +1,9 @@
 """`msbot export rrd`: one episode as a Rerun recording, with a blueprint laid out like the viewer.
 
 Entities: streams/<name> (h264 video as a VideoStream and JPEG frames, both passed through undecoded; depth as
-lossless 16-bit PNG at the control rate; audio as its per-chunk RMS level), actions (a state lane), labels/<source> (stage lanes, one per label source),
-attention/<modality> and gate/<stage> (the trained model's scores, when an analysis exists). Two timelines:
-`time` (seconds since the episode start) and `step` (the control step in effect).
+lossless 16-bit PNG at the control rate; audio as its per-chunk RMS level), actions (a state lane), labels/<source>
+(stage lanes, one per label source), attention/<modality> and gate/<stage> (the trained model's scores, when an
+analysis exists). Two timelines: `time` (seconds since the episode start) and `step` (the control step in effect).
 """
 from __future__ import annotations
 

@@ -8,10 +8,11 @@
                                                                  step_mm > 1 keeps every pixel within step_mm // 2
 
 The defaults (DEFAULTS) come from bench/encodings.py and bench/episode_io.py: colour and tactile as h264 (colour at
-crf 23 is >= 40 dB PSNR against the raw simulator frames, tactile needs crf 18 for the same), depth in 3 mm steps
-(within 1 mm). A channel's metadata names its encoding ("msbot.encoding") and, for video, its GOP length in frames
-("msbot.gop") and its frame size ("msbot.size": h264 needs even sides, so odd frames are padded by one row or
-column and cropped again on decoding).
+crf 23 and tactile at crf 12 keep every frame >= 40 dB PSNR against the raw simulator frames; today's JPEG q90 keeps
+tactile at 39.3), depth in 5 mm steps (within 2 mm, below the few-mm noise of a RealSense at 1 m; 3 mm steps keep
+1 mm, `delta` alone is exact). A channel's metadata names its encoding ("msbot.encoding") and, for video, its GOP
+length in frames ("msbot.gop") and its frame size ("msbot.size": h264 needs even sides, so odd frames are padded by
+one row or column and cropped again on decoding).
 """
 from __future__ import annotations
 
@@ -64,8 +65,8 @@ CODECS = {
 }
 CODEC_OF_SCHEMA = {cls.DESCRIPTOR.full_name: codec for codec, (_, cls, _) in CODECS.items()}
 LEGACY = {"image": "jpeg", "depth": "raw"}                      # what files without "msbot.encoding" hold
-DEFAULTS = {"rgb": "h264:crf=23", "tactile": "h264:crf=18", "depth": "delta:step_mm=3"}
-DEFAULT_OF_KIND = {"image": "h264:crf=23", "depth": "delta:step_mm=3"}
+DEFAULTS = {"rgb": "h264:crf=23", "tactile": "h264:crf=12", "depth": "delta:step_mm=5"}
+DEFAULT_OF_KIND = {"image": "h264:crf=23", "depth": "delta:step_mm=5"}
 LIMITS = {"quality": (1, 100), "crf": (0, 51), "gop_s": (0.1, 10.0), "step_mm": (1, 50)}
 
 

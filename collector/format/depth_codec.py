@@ -13,8 +13,8 @@ import zstandard
 
 from ..errors import EpisodeError
 
-# zstd-1 for exact depth; on steps zstd-3 packs 6 % smaller at the same speed (measured on simulator and synthetic depth),
-# while on exact depth level 3 is both slower and larger
+# zstd-1 for exact depth; on steps zstd-3 packs 6 % smaller at the same speed (measured on simulator and synthetic
+# depth), while on exact depth level 3 is both slower and larger
 _C = {1: zstandard.ZstdCompressor(level=1), 3: zstandard.ZstdCompressor(level=3)}
 _D = zstandard.ZstdDecompressor()
 

@@ -570,6 +570,11 @@ class Episode:
             out[name] = samples
         return out
 
+    def gop(self, stream: str) -> int | None:
+        """Frames per GOP of a video stream (a keyframe every `gop` frames), None where the file does not say."""
+        self._check(stream)
+        return self._gop.get(stream)
+
     def _keyframe_before(self, stream: str, t_ns: int) -> int:
         """The log time of the keyframe at or before the stream's first frame at or after t_ns: frame i's GOP
         starts at i - i % gop (the recorder never drops a frame it has encoded). Without a GOP length: the

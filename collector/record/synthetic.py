@@ -87,11 +87,12 @@ def write_synthetic(writer: EpisodeWriter, seconds: float, t0_ns: int = 0, sourc
 
 
 def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), rates=None, episode_id=None,
-                 operator="synthetic", seed=0):
+                 operator="synthetic", seed=0, encodings: dict | None = None):
     """Write and register a small episode with the given action ids (and optional per-step truth stages).
 
     Streams follow the spec's modalities (plus pose, action, truth) at reduced resolution, so tests and tools get a
-    real episode file in milliseconds. Returns the catalog row.
+    real episode file in milliseconds. `encodings`: {stream: encoding} for the image and depth streams (default:
+    JPEG q90 and raw depth, the encodings before 0.2). Returns the catalog row.
     """
     rng = np.random.default_rng(seed)
     params = spec.resolve_params(params or {})
@@ -100,6 +101,11 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
     eid, path = ds.new_episode_path(spec.name) if episode_id is None else (episode_id, ds.episodes_dir / f"{episode_id}.mcap")
     sensors = {m: {"rate_hz": rates[m]} for m in spec.modalities}
     writer = EpisodeWriter(path, episode_meta(spec, params, eid, operator, "synthetic", sensors, seed=seed))
+    kinds = {"rgb": "image", "tactile": "image", "depth": "depth"}
+    encoders = {m: StreamEncoder(parse_encoding(encodings.get(m, LEGACY[kinds[m]]), kinds[m], f"encodings[{m}]"),
+                                 rates[m]) for m in spec.modalities if m in kinds and encodings}
+    for m, e in encoders.items():
+        writer.declare(m, e)
     dt = 1.0 / spec.control_hz
     n = len(actions)
     events = []
@@ -119,9 +125,12 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
         elif name in ("rgb", "tactile"):
             img = np.full((h, w, 3), 40 + 20 * (i % 8), np.uint8)
             img[:, : w // 4] = (200, 60, 60) if name == "rgb" else (90, 90, 200)
-            writer.write(name, ns, encode_image(img, ns, name), ns)
+            writer.write(name, ns, encoders[name].encode(img, ns, name) if name in encoders else
+                         encode_image(img, ns, name), ns, "image")
         elif name == "depth":
-            writer.write(name, ns, encode_depth(np.full((h, w), 500 + i, np.uint16), ns), ns)
+            d = np.full((h, w), 500 + i, np.uint16)
+            writer.write(name, ns, encoders[name].encode(d, ns, name) if name in encoders else encode_depth(d, ns), ns,
+                         "depth")
         elif name == "audio":
             pcm = (rng.normal(0, 500, int(44100 / rates["audio"]))).astype(np.int16)
             writer.write(name, ns, encode_audio(pcm, ns, 44100), ns)

@@ -27,7 +27,7 @@ def test_encodings_parse_and_bad_ones_name_the_field():
     assert parse_encoding("delta:step_mm=3").opt("step_mm") == 3 and str(parse_encoding("raw")) == "raw"
     chosen = choose({"rgb": "image", "tactile": "image", "depth": "depth", "audio": "audio"}, {"rgb": "jpeg"})
     assert {k: str(v) for k, v in chosen.items()} == {
-        "rgb": "jpeg:quality=90", "tactile": "h264:crf=18,gop_s=1", "depth": "delta:step_mm=3"}
+        "rgb": "jpeg:quality=90", "tactile": "h264:crf=12,gop_s=1", "depth": "delta:step_mm=5"}
     for text, kind, needle in [("h265", None, "unknown encoding 'h265'"), ("h264:crf=60", None, "crf=60 is outside"),
                                ("h264:crf=2.5", None, "whole number"), ("h264:fast=1", None, "takes crf=, gop_s="),
                                ("h264:crf=x", None, "is not a number"), ("raw", "image", "encodes depth streams")]:
@@ -54,8 +54,8 @@ def recorded(tmp_path_factory):
 
 def test_recorder_writes_each_stream_as_configured(recorded):
     with Episode(recorded["new"]) as ep:
-        assert ep.encoding("rgb") == "h264:crf=23,gop_s=1" and ep.encoding("tactile") == "h264:crf=18,gop_s=1"
-        assert ep.encoding("depth") == "delta:step_mm=3"
+        assert ep.encoding("rgb") == "h264:crf=23,gop_s=1" and ep.encoding("tactile") == "h264:crf=12,gop_s=1"
+        assert ep.encoding("depth") == "delta:step_mm=5"
         assert ep.streams["rgb"].schema == "foxglove.CompressedVideo"
         assert ep.streams["depth"].schema == "msbot.CompressedDepth"
         assert ep.meta["sensors"]["rgb"]["encoding"] == "h264:crf=23,gop_s=1"
@@ -96,7 +96,8 @@ def test_frames_stay_within_their_fidelity_bound(tmp_path):
             raw[name] += [np.ascontiguousarray(x) for _, x in obs["samples"].get(name, [])]
         obs, _, term, trunc, info = env.step(env.move_for(expert.act(obs, info)))
     w = EpisodeWriter(tmp_path / "e.mcap", {"episode_id": "e", "task": "peg_insertion"})
-    encs = {"rgb": StreamEncoder(parse_encoding("h264"), 30), "depth": StreamEncoder(parse_encoding("delta:step_mm=3"), 30),
+    encs = {"rgb": StreamEncoder(parse_encoding("h264"), 30),
+            "depth": StreamEncoder(parse_encoding("delta:step_mm=3"), 30),
             "exact": StreamEncoder(parse_encoding("delta"), 30)}
     for name, e in encs.items():
         w.declare(name, e)
@@ -169,3 +170,75 @@ def test_live_frames_are_dropped_before_encoding_so_the_video_stays_whole(tmp_pa
             frames = ep.read("rgb")
             assert len(frames) == ep.recording["frames"]["rgb"] > 20
             assert all(f.decode().shape == (480, 640, 3) for f in frames)
+
+
+def test_rerun_shows_the_video_as_video(recorded, tmp_path):
+    """Our Rerun export passes the h264 access units through as VideoStream samples (one per frame, verified by
+    `rerun rrd verify`), and Rerun's own MCAP reader maps the episode's video channels to VideoStream too."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rerun.chunk import McapReader, RrdReader
+
+    from viewer.rrd import export_rrd
+    out = tmp_path / "new.rrd"
+    export_rrd(recorded["new"], out)
+    lines = RrdReader(out).store().summary().splitlines()
+    with Episode(recorded["new"]) as ep:
+        for name in ("rgb", "tactile"):
+            rows = sum(int(line.split("rows=")[1].split()[0]) for line in lines
+                       if line.startswith(f"/streams/{name} ") and "static=False" in line)
+            assert rows == ep.streams[name].count
+            assert any("VideoStream:sample" in line for line in lines if line.startswith(f"/streams/{name} "))
+    rerun = Path(sys.executable).with_name("rerun")
+    v = subprocess.run([str(rerun), "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
+    assert v.returncode == 0, v.stderr[-500:]
+    components: dict[str, set] = {}
+    for chunk in McapReader(recorded["new"]).stream():
+        components.setdefault(str(chunk.entity_path), set()).update(f.name for f in chunk.to_record_batch().schema)
+    assert {"VideoStream:sample", "VideoStream:codec"} <= components["/rgb"]
+    assert "VideoStream:sample" in components["/tactile"]
+
+
+def test_recovered_video_with_a_chunk_lost_decodes_again_from_the_next_keyframe(recorded, tmp_path):
+    """A chunk damaged inside is skipped by `recover`: the video loses those frames, the GOP arithmetic no longer
+    holds, and reads fall back to decoding from the stream's start; from the first keyframe after the gap every
+    frame equals the original's."""
+    from test_durability import damaged_copy
+
+    from collector.format.episode import recover
+    bad = tmp_path / "bad.mcap"
+    damaged_copy(recorded["new"], bad, must_decompress=False)
+    rec = recover(bad, tmp_path / "fixed.mcap")
+    assert rec.damaged_chunks == 1
+    with Episode(recorded["new"]) as a, Episode(tmp_path / "fixed.mcap") as b:
+        orig = {s.t_ns: s.decode() for s in a.read("rgb")}
+        kept = b.read("rgb")
+        assert 0 < len(kept) < len(orig)
+        times = [s.t_ns for s in kept]
+        gap = next(k for k in range(1, len(times)) if times[k] - times[k - 1] > 40_000_000)
+        key = next(k for k in range(gap, len(kept)) if is_keyframe(kept[k].message.data))
+        for s in kept[key:]:
+            assert np.array_equal(s.decode(), orig[s.t_ns])
+        # a window read after the gap, where i - i % gop is no longer a keyframe, still gives the right frames
+        mid = kept[min(key + 7, len(kept) - 1)]
+        win = b.read("rgb", mid.t_ns, mid.t_ns + 1)
+        assert np.array_equal(win[0].value, orig[mid.t_ns])
+        for s in kept[:gap]:
+            s.decode()                     # before the gap: intact
+
+
+def test_viewer_frames_of_a_video_episode_match_a_direct_decode(recorded):
+    """The viewer keeps a second of video read ahead and continues its decoder; forward, backward and jumping, the
+    frame it shows for a step is the frame a fresh read decodes."""
+    from viewer.media import EpisodeMedia
+    media = EpisodeMedia(recorded["new"])
+    try:
+        with Episode(recorded["new"]) as ep:
+            whole = [s.decode() for s in ep.read("rgb")]
+        for step in [0, 1, 2, 3, 9, 8, 4, 15, 16, 2, len(media.step_ns) - 1, 5]:
+            i = media.frame_index("rgb", step)
+            assert np.array_equal(media._frame("rgb", i, None), whole[i]), step
+    finally:
+        media.close()

@@ -2,6 +2,7 @@
 import pytest
 
 from collector import Dataset, load_task
+from collector.format.codecs import DEFAULTS
 from collector.record.synthetic import make_episode
 
 
@@ -17,8 +18,10 @@ def _build(root, task, lengths, params=None):
     rows = []
     for j, n in enumerate(lengths):
         actions = [ids[(k // 3 + j) % len(ids)] for k in range(n)]
+        # every other episode in the default encodings (h264, depth in steps), the rest as before 0.2 (JPEG, raw):
+        # the exports read both
         row = make_episode(ds, spec, actions, truth=rule_like(n, spec.num_stages), params=params,
-                           episode_id=f"{task}-{j:02d}", seed=j)
+                           episode_id=f"{task}-{j:02d}", seed=j, encodings=DEFAULTS if j % 2 else None)
         ds.catalog.add_revision(row.id, rule_like(n, spec.num_stages, shift=2), "rule", "rules")
         rows.append(row)
     return ds, spec, rows
