@@ -1,2 +1,2 @@
 """The toolkit's version, written into every file it makes."""
-__version__ = "0.1.0"
+__version__ = "0.2.0"

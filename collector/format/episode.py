@@ -81,7 +81,7 @@ class DamagedChunk(EpisodeError):
     """A chunk whose records do not match its CRC."""
 
 
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"         # 2: per-stream encodings (collector.format.codecs); 1: JPEG images, raw depth
 MAGIC = b"\x89MCAP0\r\n"
 PARTIAL = ".partial"
 CHECK_CRC = True             # every chunk read is checked (bench/episode_io.py turns it off to measure its cost)
