@@ -84,7 +84,7 @@ def layout(width: int, height: int) -> Layout:
 SORTS = {   # key -> (header, sort key of a row dict, largest first)
     "recorded": ("episode", lambda r: r["order"], False),
     "task": ("task", lambda r: (r["task"], r["order"]), False),
-    "duration": ("s", lambda r: r["duration"], True),
+    "duration": ("s", lambda r: (r["duration"], -r["order"]), True),
     "review": ("review", lambda r: (r["status"], r["order"]), False),
     "annotators": ("annotators", lambda r: (", ".join(r["annotators"]), r["order"]), False),
     "issues": ("issues", lambda r: (r["score"], -r["order"]), True),

@@ -33,6 +33,11 @@ def register(sub):
                    help="how a camera or depth stream is stored (repeatable): h264[:crf=23] or jpeg[:quality=90] for "
                         "images, delta[:step_mm=1] (lossless; 3: within 1 mm, 5: within 2 mm) or raw for depth. Default: rgb "
                         "h264:crf=23, tactile h264:crf=12, depth delta:step_mm=5 (see README, Episode format)")
+    p.add_argument("--display", choices=["foxglove", "none"], default=None,
+                   help="live view of the take's streams: foxglove serves them on loopback for the Foxglove app "
+                        "(Open connection, the URL on the status line; over SSH forward the port: ssh -L "
+                        "8765:127.0.0.1:8765). Default: foxglove with --teleop keyboard, none with scripted")
+    p.add_argument("--display-port", type=int, default=8765, help="the live view's port (default 8765; taken: any)")
     hw = p.add_argument_group("hardware (--robot xarm)")
     hw.add_argument("--xarm-ip", default=os.environ.get("MSBOT_XARM_IP"), help="the arm's address ($MSBOT_XARM_IP)")
     hw.add_argument("--camera", default=None, help="RealSense serial number (default: the only one connected)")
@@ -61,13 +66,21 @@ def cmd_collect(args):
                 raise UserError(f"--teleop scripted drives the simulator only; use --teleop keyboard with "
                                 f"--robot {args.robot}")
             from ..progress import progress
+            from ..record.display import open_display
             from ..record.scripted import record_scripted
-            with progress() as bar:
-                task = bar.add_task(f"recording {spec.name}", total=args.episodes, status="")
-                for k in range(args.episodes):
-                    row = record_scripted(ds, spec, params, seed=args.seed + k, operator=args.operator,
-                                          max_seconds=args.max_seconds, encodings=encodings)
-                    bar.update(task, advance=1, status=f"{row.id} {row.duration_s:.0f} s")
+            display = open_display(args.display or "none", spec, port=args.display_port)
+            if display is not None:
+                print(display.describe())
+            try:
+                with progress() as bar:
+                    task = bar.add_task(f"recording {spec.name}", total=args.episodes, status="")
+                    for k in range(args.episodes):
+                        row = record_scripted(ds, spec, params, seed=args.seed + k, operator=args.operator,
+                                              max_seconds=args.max_seconds, encodings=encodings, display=display)
+                        bar.update(task, advance=1, status=f"{row.id} {row.duration_s:.0f} s")
+            finally:
+                if display is not None:
+                    display.close()
             print(f"{args.episodes} episode(s) in {ds.root}")
         else:
             from ..record.teleop import record_keyboard

@@ -203,9 +203,14 @@ class EpisodeRecording:
         if self.recorder.live and q.full():   # this thread is the queue's only producer: not full stays not full
             st.dropped += 1
             return
-        payload = encode(sensor.kind, sensor.name, frame, sensor.rate_hz, self.encoders.get(sensor.name))
+        enc = self.encoders.get(sensor.name)
+        payload = encode(sensor.kind, sensor.name, frame, sensor.rate_hz, enc)
         item = (frame.t_ns, sensor.name, payload, frame.t_ns if frame.stamp_ns is None else frame.stamp_ns,
                 sensor.kind)
+        display = self.recorder.display
+        if display is not None:   # a non-blocking hand-over: the display drops, never the recording
+            display.offer(sensor.name, sensor.kind, enc.encoding.codec if enc else "", frame.t_ns, payload,
+                          frame.value if sensor.kind in ("depth", "audio") else None)
         if self.recorder.live:
             q.put_nowait(item)
         else:
@@ -234,6 +239,8 @@ class EpisodeRecording:
         self.latest_ns = max(self.latest_ns, t_ns)
         self.control_queue.put((t_ns, stream, encode_json(obj), t_ns if stamp_ns is None else stamp_ns, "json"))
         self.wake.set()
+        if self.recorder.display is not None:
+            self.recorder.display.control(stream, t_ns, obj)
 
     def log(self, text: str, t_ns: int, level: int = LOG_WARNING):
         self.control_queue.put((t_ns, "log", encode_log(text, t_ns, level), t_ns, "log"))
@@ -352,13 +359,14 @@ class Recorder:
     """Runs one thread per sensor for the whole session and routes frames to the episode being recorded."""
 
     def __init__(self, sensors: list[Sensor], clock: Clock, live: bool, config: RecorderConfig | None = None,
-                 on_notice=None):
+                 on_notice=None, display=None):
         names = [s.name for s in sensors]
         if len(set(names)) != len(names):
             raise UserError(f"two sensors record the same stream: {', '.join(names)}")
         self.sensors, self.clock, self.live = list(sensors), clock, live
         self.config = config or RecorderConfig()
         self.encodings = codecs.choose({s.name: s.kind for s in self.sensors}, self.config.encodings)
+        self.display = display   # collector.record.display: the live view, or None
         self.current: EpisodeRecording | None = None
         self.on_notice = on_notice
         self.notices: deque = deque(maxlen=4)
@@ -435,7 +443,7 @@ class Session:
     def __init__(self, ds, spec, params: dict, robot: Robot, operator: str, teleop: str,
                  extra_sensors: list[Sensor] = (), max_seconds: float = MAX_EPISODE_S,
                  config: RecorderConfig | None = None, on_notice=None, meta: dict | None = None,
-                 check_space: bool = True):
+                 check_space: bool = True, display=None):
         self.ds, self.spec, self.params, self.robot = ds, spec, params, robot
         self.operator, self.teleop, self.max_seconds = operator, teleop, max_seconds
         self.meta = meta or {}
@@ -457,7 +465,8 @@ class Session:
                     pass
             robot.disconnect()
             raise
-        self.recorder = Recorder(self.sensors, self.clock, robot.realtime, config, on_notice)
+        self.display = display
+        self.recorder = Recorder(self.sensors, self.clock, robot.realtime, config, on_notice, display)
         self.recorder.start()
 
     def sensor_meta(self) -> dict:
@@ -488,7 +497,7 @@ class Session:
         try:
             self.recorder.close()
         finally:
-            self.robot.disconnect()
+            self.robot.disconnect()   # the display (if any) belongs to whoever opened it: it may serve several
 
     def __enter__(self):
         return self

@@ -12,14 +12,14 @@ from .recorder import MAX_EPISODE_S, RecorderConfig, Session
 
 def record_scripted(ds: Dataset, spec: TaskSpec, params: dict, seed: int, operator: str = "scripted",
                     sim_params: dict | None = None, max_seconds: float = MAX_EPISODE_S,
-                    encodings: dict | None = None):
+                    encodings: dict | None = None, display=None):
     """Record one episode of the simulator driven by its scripted expert; register it and return its catalog row.
 
     The simulator runs at full speed through the same threaded recorder as live teleoperation (offline mode: the
     recorder blocks the simulator rather than drop a frame)."""
     robot = SimRobot(spec, params, sim_params, realtime=False)
     with Session(ds, spec, params, robot, operator, "scripted", max_seconds=max_seconds,
-                 config=RecorderConfig(encodings=dict(encodings or {})),
+                 config=RecorderConfig(encodings=dict(encodings or {})), display=display,
                  meta={"sim_params": sim_params or {}}, check_space=False) as session:
         take = session.begin(seed)
         try:

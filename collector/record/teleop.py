@@ -25,6 +25,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from ..errors import UserError
+from .display import open_display
 from .recorder import RecorderConfig, Session, human_bytes
 
 ESCAPE_TIMEOUT_S = 0.05        # a lone Esc: no further byte of a sequence within this time
@@ -213,9 +214,10 @@ def status_lines(screen: Screen, spec, session: Session, take, k: int, n: int, s
     keys = "  ".join(f"{screen.key_label(a.key)} {a.name}" for a in spec.actions if a.key)
     help_line = (f"keys: {keys}  (none: {spec.hold.name}) | Enter/n save+next | Backspace/r discard+redo | "
                  f"q/Esc save+stop | Ctrl-C keep+quit")
+    view = [session.display.describe()] if session.display is not None else []
     if take is None:
         return [f"\x1b[1m{spec.name}\x1b[0m  episode {k} of {n}  \x1b[33mready\x1b[0m: reset the scene, then "
-                f"Enter/n to start recording, q/Esc to stop    free {human_bytes(free)}", help_line]
+                f"Enter/n to start recording, q/Esc to stop    free {human_bytes(free)}", help_line, *view]
     st = take.rec.status()
     streams = []
     for name, s in st["streams"].items():
@@ -227,7 +229,7 @@ def status_lines(screen: Screen, spec, session: Session, take, k: int, n: int, s
     act = action.name if action is not None else "-"
     return [f"\x1b[1m{spec.name}\x1b[0m  episode {k} of {n}  \x1b[31m● REC\x1b[0m {take.elapsed_s:5.1f} s  "
             f"step {take.steps}  action {act:<6}  written {human_bytes(st['bytes'])}  free {human_bytes(free)}",
-            "  " + "  ".join(streams) + f"   {dropped}", help_line]
+            "  " + "  ".join(streams) + f"   {dropped}", help_line, *view]
 
 
 # ---------------------------------------------------------------- the session
@@ -249,10 +251,20 @@ def record_keyboard(ds, spec, params, args):
     if not sys.stdin.isatty():
         raise UserError("--teleop keyboard needs a terminal on stdin (run it in a terminal, or ssh -t)")
     screen = Screen()
+    display = open_display(getattr(args, "display", None) or "foxglove", spec,
+                           port=getattr(args, "display_port", 8765))
+    try:
+        return _record_keyboard(ds, spec, params, args, screen, display)
+    finally:
+        if display is not None:
+            display.close()
+
+
+def _record_keyboard(ds, spec, params, args, screen, display):
     robot, sensors = open_robot(spec, params, args)
     session = Session(ds, spec, params, robot, args.operator, "keyboard", extra_sensors=sensors,
                       max_seconds=args.max_seconds, config=RecorderConfig(encodings=getattr(args, "encodings", {})),
-                      on_notice=lambda text: screen.say(f"\x1b[33m{text}\x1b[0m"))
+                      display=display, on_notice=lambda text: screen.say(f"\x1b[33m{text}\x1b[0m"))
     saved = []
     # A hang-up (SSH dropped) or a polite kill finishes the take like Ctrl-C does. Ctrl-C itself is armed here too,
     # as the status line promises "Ctrl-C keep+quit": a launcher may have left SIGINT ignored (a non-interactive

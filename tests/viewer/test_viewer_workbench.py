@@ -92,9 +92,9 @@ def test_keyboard_loop_needs_no_mouse(browser, viewer, queued):
     page.get_by_text(re.compile(r"^keys:|Episodes 1")).first.click()                 # focus the page, not an input
     page.keyboard.press("U")                                                         # next to do: pour-0
     page.get_by_text(re.compile(r"step 0 / 59")).first.wait_for()
-    for _ in range(5):
+    for k in range(1, 6):                                     # each step shown before the next key, as one works
         page.keyboard.press("L")
-    page.get_by_text(re.compile(r"step 5 / 59")).first.wait_for()
+        page.get_by_text(re.compile(rf"step {k} / 59")).first.wait_for()
     page.keyboard.press("B")                                                         # boundary 1 to step 5
     page.get_by_text(re.compile(r"boundaries 5, ")).first.wait_for()
     page.keyboard.press("Control+S")
@@ -113,9 +113,13 @@ def test_keyboard_loop_needs_no_mouse(browser, viewer, queued):
     page.get_by_text("Every episode of your queue is done.").first.wait_for()
     choose(page, "Show", "all episodes")
     wait_for(lambda: page.locator("tr[data-episode]").count() == 3)                # the filter reached the server
-    page.get_by_text(re.compile(r"^keys:|Episodes 1")).first.click()
-    page.keyboard.press("P")                                                         # previous: pour-0
-    wait_for(lambda: page.locator("tr[data-episode='pour-0'][style*='d0ebff']").count() == 1)
+    page.get_by_role("listbox").wait_for(state="hidden")      # the dropdown closed: keys go to the page again
+    # focus back on the page without a click (a click can land on a table row that a redraw moved under it)
+    page.evaluate("document.activeElement && document.activeElement.blur()")
+    rows = page.evaluate("Array.from(document.querySelectorAll('tr[data-episode]')).map(r => r.dataset.episode)")
+    before = rows[max(rows.index("pour-1") - 1, 0)]          # the table's order (P stays on the first row)
+    page.keyboard.press("P")                                                         # previous row of the table
+    wait_for(lambda: page.locator(f"tr[data-episode='{before}'][style*='d0ebff']").count() == 1)
     page.keyboard.press("N")
     wait_for(lambda: page.locator("tr[data-episode='pour-1'][style*='d0ebff']").count() == 1)
     page.context.close()
