@@ -93,7 +93,8 @@ def main():
             topics = sorted(lv[0]["view"])
             delays = ", ".join(f"{t} {statistics.median(r['view'][t]['delay_p95_ms'] for r in lv):.0f} ms "
                                f"({statistics.median(r['view'][t]['rate_hz'] for r in lv):.0f} Hz)" for t in topics)
-            print(f"{name}: dropped in the file {med(lv, 'dropped'):.0f}, recorder CPU {100 * med(lv, 'cpu_share'):.1f}%"
+            print(f"{name}: dropped in the file {med(lv, 'dropped'):.0f}, "
+                  f"recorder CPU {100 * med(lv, 'cpu_share'):.1f}%"
                   f" of one core, extra over default {100 * statistics.median(extra):.1f}% (pairs "
                   f"{', '.join(f'{100 * x:.1f}' for x in extra)}); dropped for the view {med(lv, 'view_dropped'):.0f};"
                   f" delay p95 per stream: {delays}")
