@@ -30,7 +30,8 @@ from rich.table import Table
 
 import sim
 from collector.format.depth_codec import max_error_mm, pack, unpack
-from collector.format.episode import IMAGE_QUALITY, _jpeg
+from collector.format.codecs import jpeg_bytes
+from collector.format.episode import IMAGE_QUALITY
 from collector.progress import progress
 from collector.record.synthetic import AUDIO_RATE, SyntheticSource
 
@@ -107,7 +108,7 @@ def h264_dec(bufs, last=False):
 
 
 COLOUR = {   # name: (encode(frames, hz) -> buffers, decode(buffers) -> frames)
-    JPEG: (lambda fs, hz: [_jpeg(f).tobytes() for f in fs],   # the recorder's own path (collector.format.episode)
+    JPEG: (lambda fs, hz: [jpeg_bytes(f, IMAGE_QUALITY).tobytes() for f in fs],   # the recorder's own JPEG path
            lambda bs: [cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
                        for b in bs]),
     "x264 crf23": (lambda fs, hz: x264_enc(fs, hz, 23), h264_dec),

@@ -49,7 +49,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from ..errors import EpisodeError, UserError
 from ..version import __version__
-from .codecs import CODEC_OF_SCHEMA, CODECS, LEGACY, StreamEncoder, delta_value, is_keyframe, jpeg_bytes
+from .codecs import CODEC_OF_SCHEMA, CODECS, LEGACY, Encoding, StoredLook, StreamEncoder, delta_value, is_keyframe
 
 
 class _Zstd1:
@@ -118,34 +118,20 @@ def _stamp(msg, ns: int):
 IMAGE_QUALITY = 90   # JPEG quality of every recorded image stream
 
 
-def _jpeg(rgb: np.ndarray, quality: int = IMAGE_QUALITY) -> np.ndarray:
-    return jpeg_bytes(rgb, quality)
-
-
+# The encodings before 0.2, one frame at a time, for writers without per-stream encoders (test and import helpers);
+# the messages are built by collector.format.codecs, like every recorded frame.
 def encode_image(rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera", quality: int = IMAGE_QUALITY) -> bytes:
-    return encode_jpeg(_jpeg(rgb, quality).tobytes(), stamp_ns, frame_id)
+    return StreamEncoder(Encoding("jpeg", (("quality", int(quality)),)), 0).encode(rgb, stamp_ns, frame_id)
+
+
+def encode_depth(depth_mm: np.ndarray, stamp_ns: int, frame_id: str = "camera") -> bytes:
+    return StreamEncoder(Encoding("raw"), 0).encode(depth_mm, stamp_ns, frame_id)
 
 
 def as_stored(kind: str, frame: np.ndarray) -> np.ndarray:
     """A live frame as it reads back from a JPEG/raw recording (the encodings before 0.2): images pass through JPEG at
     the recording quality; depth and the rest are stored losslessly. codecs.StoredLook does this for any encoding."""
-    if kind != "image":
-        return frame
-    return cv2.cvtColor(cv2.imdecode(_jpeg(np.asarray(frame, np.uint8)), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-
-
-def encode_jpeg(jpeg: bytes, stamp_ns: int, frame_id: str = "camera") -> bytes:
-    msg = CompressedImage(frame_id=frame_id, data=jpeg, format="jpeg")
-    _stamp(msg, stamp_ns)
-    return msg.SerializeToString()
-
-
-def encode_depth(depth_mm: np.ndarray, stamp_ns: int, frame_id: str = "camera") -> bytes:
-    depth_mm = np.ascontiguousarray(depth_mm, dtype="<u2")   # millimetres, never wrapped into uint8
-    h, w = depth_mm.shape
-    msg = RawImage(frame_id=frame_id, width=w, height=h, encoding="16UC1", step=2 * w, data=depth_mm.tobytes())
-    _stamp(msg, stamp_ns)
-    return msg.SerializeToString()
+    return StoredLook(Encoding("jpeg", (("quality", IMAGE_QUALITY),)))(frame) if kind == "image" else frame
 
 
 def encode_audio(pcm: np.ndarray, stamp_ns: int, sample_rate: int) -> bytes:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from ..errors import UserError
-from ..format.codecs import CODECS, is_keyframe
+from ..format.codecs import CODECS, Encoding, StreamEncoder, is_keyframe
 
 DISPLAYS = ("foxglove", "none")
 
@@ -57,6 +57,7 @@ class FoxgloveDisplay:
         self._broken: set[str] = set()      # video streams waiting for a keyframe after a display drop
         self._last_depth: dict[str, int] = {}
         self._depth_range: dict[str, tuple[float, float]] = {}
+        self._jpeg = StreamEncoder(Encoding("jpeg", (("quality", 80),)), depth_hz)
         self._thread = threading.Thread(target=self._loop, name="display", daemon=True)
         self._thread.start()
 
@@ -145,7 +146,6 @@ class FoxgloveDisplay:
         self.sent += 1
 
     def _depth_jpeg(self, stream: str, mm: np.ndarray, t_ns: int) -> bytes:
-        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
         h, w = mm.shape
         small = cv2.resize(mm, (self.depth_width, max(1, h * self.depth_width // w)), interpolation=cv2.INTER_NEAREST)
         if stream not in self._depth_range:
@@ -154,12 +154,9 @@ class FoxgloveDisplay:
             self._depth_range[stream] = (float(lo), float(max(hi, lo + 1)))
         lo, hi = self._depth_range[stream]
         scaled = np.clip((small.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
-        bgr = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
-        bgr[small == 0] = 0
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 80])
-        msg = CompressedImage(frame_id=stream, data=buf.tobytes(), format="jpeg")
-        msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
-        return msg.SerializeToString()
+        rgb = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+        rgb[small == 0] = 0
+        return self._jpeg.encode(rgb, t_ns, stream)
 
     def close(self):
         self._q.put(None)
