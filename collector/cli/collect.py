@@ -43,6 +43,9 @@ def register(sub):
     hw.add_argument("--camera", default=None, help="RealSense serial number (default: the only one connected)")
     hw.add_argument("--tactile-device", default="0", help="GelSight Mini: video device index or path (default 0)")
     hw.add_argument("--mic-device", default=None, help="microphone: sounddevice name or index (default: system)")
+    hw.add_argument("--sensors", default=None, metavar="LIST",
+                    help="the task's modalities to record beside the arm's pose, comma-separated, or none (default: "
+                         "all of them; none: the arm alone, e.g. against msbot fake-xarm)")
     p.set_defaults(func=cmd_collect)
 
 

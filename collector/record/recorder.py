@@ -39,7 +39,7 @@ from ..format.episode import (
 )
 from ..format.quality import store_flags
 from .clock import Clock
-from .devices.base import Frame, Robot, Sensor, StepResult
+from .devices.base import DeviceError, Frame, Robot, Sensor, StepResult
 
 MAX_EPISODE_S = 600.0
 LOG_WARNING, LOG_ERROR, LOG_INFO = 3, 4, 2   # foxglove.Log levels
@@ -531,7 +531,16 @@ class Take:
     def step(self, action) -> StepResult:
         """Apply one of the spec's actions and record it (with the simulator's truth, when there is one)."""
         self.check()
-        result = self.session.robot.step(action.move())
+        try:
+            result = self.session.robot.step(action.move())
+        except DeviceError as e:   # the robot failed mid-take (connection lost, controller error): keep the take
+            saved = self.interrupted(reason=str(e))
+            raise DeviceError(f"{e}; the take so far ({self.steps} steps) was saved as {saved}" if saved else
+                              f"{e}; the unfinished take stays as {self.writer.path.name}.partial (msbot recover)") \
+                from None
+        for text in result.info.get("log", ()):   # device warnings: on /log and the status line
+            self.rec.log(text, result.t_ns)
+            self.session.recorder.notice(text)
         stamp = result.t_ns - self.start_ns
         self.rec.control("action", result.t_ns, {"step": self.steps, "action": action.id, "name": action.name,
                                                  "key": action.key, "move": action.move()}, stamp)
@@ -573,20 +582,28 @@ class Take:
         s.recorder.end()
         self.writer.discard()
 
-    def interrupted(self):
-        """Ctrl-C or an unexpected failure: keep what was recorded, marked, without waiting long."""
+    def interrupted(self, reason: str | None = None) -> str | None:
+        """Ctrl-C or a failure (a device's, or unexpected): keep what was recorded, marked, without waiting long.
+        Returns the saved episode's id (None: the .partial file stays for msbot recover)."""
         s = self.session
         try:
-            s.robot.end_episode()
+            try:
+                s.robot.end_episode()
+            except Exception:
+                pass   # a robot that just failed may fail again here: the file matters more
+            if reason:
+                self.rec.log(reason, max(self.last_t_ns, s.clock.now_ns() if s.robot.realtime else 0), LOG_ERROR)
             end_ns = self.last_t_ns + int(1e9 / s.spec.control_hz)
             recording = self.rec.finish(end_ns, 0.5)
-            recording.update(status="interrupted", steps=self.steps)
+            recording.update(status="interrupted", steps=self.steps, **({"reason": reason} if reason else {}))
             s.recorder.end()
-            store_flags(s.ds, s.ds.register(self.writer.close(recording)))
+            row = s.ds.register(self.writer.close(recording))
+            store_flags(s.ds, row)
+            return row.id
         except UserError:
             raise
         except Exception:
-            pass   # the .partial file stays for msbot recover
+            return None
 
 
 def jsonable(v):
