@@ -17,7 +17,12 @@ class GelSight:
 
     def connect(self, clock: Clock):
         self.clock = clock
-        self.cap = cv2.VideoCapture(self.device)
+        quiet = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # a missing camera is our one line, not
+        try:                                                               # OpenCV's warnings from each backend
+            self.cap = cv2.VideoCapture(self.device)
+        finally:
+            cv2.utils.logging.setLogLevel(quiet)
         if not self.cap.isOpened():
             raise DeviceError(f"GelSight: no camera at {self.device!r} (see --tactile-device; v4l2-ctl --list-devices)")
         self.cap.set(cv2.CAP_PROP_FPS, self.rate_hz)

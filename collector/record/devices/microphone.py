@@ -18,8 +18,14 @@ class Microphone:
         self.n = 0
 
     def connect(self, clock: Clock):
-        sd = require("sounddevice", "sounddevice")
+        try:
+            sd = require("sounddevice", "sounddevice")
+        except OSError as e:          # the package is there, the PortAudio library is not
+            raise DeviceError(f"microphone: PortAudio is missing ({e}; apt-get install libportaudio2)") from None
         self.clock = clock
+        if not any(d["max_input_channels"] > 0 for d in sd.query_devices()):
+            raise DeviceError("microphone: PortAudio lists no audio input on this machine (plugged in? "
+                              "python -m sounddevice lists the devices)")
         try:
             sd.check_input_settings(device=self.device, channels=1, dtype="int16", samplerate=self.rate_hz)
             self.stream = sd.InputStream(device=self.device, channels=1, dtype="int16", samplerate=self.rate_hz,
