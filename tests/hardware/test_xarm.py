@@ -132,10 +132,11 @@ def test_a_warning_is_logged_and_recording_goes_on(fake_xarm, tmp_path):
 
 def test_a_slow_controller_shows_as_a_lower_pose_rate_with_drops(fake_xarm):
     """Every reply 300 ms late at a 200 ms poll period: the figures must say so, not burst to look right."""
-    fake = fake_xarm(latency_s=0.3)
+    fake = fake_xarm()
     robot = XArmRobot(fake.host)
     clock = Clock()
     robot.connect(clock)
+    fake.latency_s = 0.3                                           # slow from here on (connecting is not the test)
     try:
         (pose,) = check_streams(robot.sensors(), clock, 2.5)
         rtt = sorted(robot.sensors()[0].round_trips_ms)
