@@ -154,6 +154,7 @@ class Session:
         self.alive = True
         self._want: int | None = None
         self._wake = threading.Condition()
+        self._nudging = threading.Lock()   # Viser runs key commands in a thread pool: two quick J/L presses at once
         self._frame = None             # the one image showing every stream of the current step
         self._marked: int | None = None   # the step the charts' marker shows
         self._marked_at = self._unmarked_since = 0.0
@@ -639,7 +640,9 @@ class Session:
             return
         self.playing = False
         self.play_button.label = "Play"
-        self.step_slider.value = min(max(self.step + delta, 0), self.media.n_steps - 1)
+        with self._nudging:   # read and move the step in one go, or two presses at once move it once
+            self.step = min(max(self.step + delta, 0), self.media.n_steps - 1)
+            self.step_slider.value = self.step
 
     def _play_loop(self):
         while self.alive:

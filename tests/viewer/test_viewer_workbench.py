@@ -92,9 +92,9 @@ def test_keyboard_loop_needs_no_mouse(browser, viewer, queued):
     page.get_by_text(re.compile(r"^keys:|Episodes 1")).first.click()                 # focus the page, not an input
     page.keyboard.press("U")                                                         # next to do: pour-0
     page.get_by_text(re.compile(r"step 0 / 59")).first.wait_for()
-    for k in range(1, 6):                                     # each step shown before the next key, as one works
+    for _ in range(5):                                        # as fast as keys go: none may be lost
         page.keyboard.press("L")
-        page.get_by_text(re.compile(rf"step {k} / 59")).first.wait_for()
+    page.get_by_text(re.compile(r"step 5 / 59")).first.wait_for()
     page.keyboard.press("B")                                                         # boundary 1 to step 5
     page.get_by_text(re.compile(r"boundaries 5, ")).first.wait_for()
     page.keyboard.press("Control+S")
