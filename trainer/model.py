@@ -77,9 +77,12 @@ class ModelConfig:
 
 @dataclass
 class Augment:
-    """Colour jitter (brightness, contrast, saturation) per image modality; depth and audio are never jittered."""
+    """Colour jitter (brightness, contrast, saturation) per image modality; depth and audio are never jittered.
+    Modalities named in `fixed` are centre-cropped in training too: a camera built into the sensor never moves, and
+    where the signal is where the markers sit (gel shear), a random crop shifts them as far as the signal does."""
     jitter: dict = field(default_factory=lambda: {"rgb": (0.2, 0.02, 0.02), "tactile": (0.2, 0.2, 0.2)})
     default: tuple = (0.2, 0.02, 0.02)   # image modalities not named above
+    fixed: tuple = ()
 
     def of(self, modality: str) -> tuple:
         return tuple(self.jitter.get(modality, self.default))
@@ -119,7 +122,7 @@ def crop(x: torch.Tensor, size: tuple, train: bool, gen=None) -> torch.Tensor:
 
 
 def prepare_frames(kind: str, x: torch.Tensor, info, pre, train=False, jitter=None, gen=None) -> torch.Tensor:
-    """Raw stored frames -> normalised model input.
+    """Raw stored frames -> normalised model input: a random crop when `train`, colour jitter when `jitter` is given.
     image: uint8 [..., H, W, 3] -> [..., 3, h, w]; depth: mm [..., H, W] -> [..., 1, h, w]; audio: [..., n_mels, t]
     -> [..., 1, n_mels, t]. Leading dims are [B, T] in training, [N] at inference."""
     if kind == "audio":
@@ -133,7 +136,7 @@ def prepare_frames(kind: str, x: torch.Tensor, info, pre, train=False, jitter=No
         x = x.view(*lead, *x.shape[-3:])
     if kind == "image":
         x = x / 255.0
-        if train and jitter:
+        if jitter:
             x = color_jitter(x, jitter, gen)
     else:
         lo, hi = info.depth_range_mm
@@ -147,7 +150,8 @@ def prepare(batch: dict, info, pre, train: bool = False, augment: Augment | None
     out = dict(batch)
     for m, kind, _ in info.modalities:
         jitter = augment.of(m) if (augment and kind == "image") else None
-        out[m] = prepare_frames(kind, batch[m], info, pre, train, jitter, gen)
+        moved = train and not (augment and m in augment.fixed)
+        out[m] = prepare_frames(kind, batch[m], info, pre, moved, jitter if train else None, gen)
     return out
 
 

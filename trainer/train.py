@@ -71,7 +71,7 @@ class RunConfig:
         aug = d.get("augment", {})
         return cls(make(ModelConfig, d["model"]), make(TrainConfig, d["train"]), make(LossConfig, d["loss"]),
                    Augment({k: tuple(v) for k, v in aug.get("jitter", {}).items()},
-                           tuple(aug.get("default", Augment().default))))
+                           tuple(aug.get("default", Augment().default)), tuple(aug.get("fixed", ()))))
 
 
 PRESETS = {
@@ -274,6 +274,10 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     out = Path(out)
     check_device(cfg.train.device)
     ts = TrainSet(trainset)
+    images = {m for m, kind, _ in ts.info.modalities if kind == "image"}
+    for m in cfg.augment.fixed:
+        if m not in images:
+            raise UserError(f"--fixed-view {m!r}: not an image modality of {ts.root} ({', '.join(sorted(images))})")
     ckpt_path = out / "checkpoint.pt"
     state = None
     if ckpt_path.exists():

@@ -4,7 +4,7 @@ import pytest
 import torch
 from trainer_testkit import tiny
 
-from trainer.model import LossConfig, ResNet18, build_model, loss_fn, penalty_weights, prepare
+from trainer.model import Augment, LossConfig, ResNet18, build_model, loss_fn, penalty_weights, prepare
 from trainer.trainset import TrainSet
 
 VARIANTS = [("msbot", None), ("msbot", "no_blur"), ("msbot", "no_stage"), ("msbot", "no_state"),
@@ -127,3 +127,17 @@ def test_inference_encoder_folds_batchnorm_and_leaves_the_model_alone():
         assert out.dtype == torch.float32 and (out - ref).norm() / ref.norm() < 0.03
     assert all(torch.equal(before[k], v) for k, v in enc.state_dict().items())
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in enc.modules())
+
+
+def test_fixed_modalities_are_centre_cropped_and_unjittered_in_training(pouring_ts):
+    """A sensor's own camera never moves: named in Augment.fixed, its training input equals the test-time input,
+    while the other image modalities are still cropped and jittered."""
+    ts = TrainSet(pouring_ts / "ts")
+    batch = ts.batch(ts.indices("train")[:4])
+    test = prepare(batch, ts.info, ts.pre, False)
+    aug = Augment(jitter={"rgb": (0.2, 0.02, 0.02), "tactile": (0.0, 0.0, 0.0)}, fixed=("tactile",))
+    train = prepare(batch, ts.info, ts.pre, True, aug, torch.Generator().manual_seed(0))
+    assert torch.equal(train["tactile"], test["tactile"])
+    assert not torch.equal(train["rgb"], test["rgb"])
+    moved = prepare(batch, ts.info, ts.pre, True, Augment(), torch.Generator().manual_seed(0))
+    assert not torch.equal(moved["tactile"], test["tactile"])

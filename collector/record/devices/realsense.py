@@ -147,7 +147,8 @@ def list_cameras() -> list[dict]:
                 if p.stream_type() in (rs.stream.color, rs.stream.depth) and p.is_video_stream_profile():
                     v = p.as_video_stream_profile()
                     modes.add((p.stream_name().lower(), v.width(), v.height(), p.fps(), str(p.format()).split(".")[-1]))
-        out.append({"kind": "realsense", "name": info(rs.camera_info.name), "serial": info(rs.camera_info.serial_number),
+        out.append({"kind": "realsense", "name": info(rs.camera_info.name),
+                    "serial": info(rs.camera_info.serial_number),
                     "firmware": info(rs.camera_info.firmware_version), "usb": info(rs.camera_info.usb_type_descriptor),
                     "modes": [f"{s} {w}x{h}@{f} {fmt}" for s, w, h, f, fmt in sorted(modes)]})
     return out
