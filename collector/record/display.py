@@ -190,8 +190,11 @@ class LiveClient:
         self.subs: dict[int, int] = {}
         self.got: dict[str, list] = {}      # topic -> [(log time, arrival ns, payload or None)]
         self._lock = threading.Lock()
+        self._ready = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
+        # the server counts a client from its serverInfo on: channels created before that are never advertised to it
+        self._ready.wait(5)
 
     def _loop(self):
         import struct
@@ -200,6 +203,8 @@ class LiveClient:
                 now = self._time.time_ns()
                 if isinstance(m, str):
                     msg = json.loads(m)
+                    if msg.get("op") == "serverInfo":
+                        self._ready.set()
                     if msg.get("op") == "advertise":
                         subs = []
                         for ch in msg["channels"]:

@@ -51,7 +51,7 @@ def test_a_client_receives_every_stream_of_the_take_within_200_ms(tmp_path):
             row = record(ds, spec, SyntheticRobot(spec, realtime=True, modalities=PAPER), display, 3.0)
             with Episode(ds.path_of(row)) as ep:
                 assert sum(ep.recording["dropped"].values()) == 0
-                recorded = ep.streams["rgb"].count
+                recorded = ep.times("rgb")
         time.sleep(0.3)
     finally:
         client.close()
@@ -62,7 +62,8 @@ def test_a_client_receives_every_stream_of_the_take_within_200_ms(tmp_path):
         assert topic in got, (topic, sorted(got))
         assert got[topic]["rate_hz"] == pytest.approx(rate, rel=0.1), (topic, got[topic])
         assert got[topic]["delay_p95_ms"] <= 200, (topic, got[topic])
-    assert got["/rgb"]["messages"] >= recorded - 5          # all but those sent before the client subscribed
+    first = min(t for t, _, _ in client.got["/rgb"])         # frames before the client subscribed never reach it;
+    assert got["/rgb"]["messages"] == int((recorded >= first).sum())   # after that, every one does
     frames = video_frames([p for _, _, p in client.got["/rgb"]])
     assert len(frames) > 30 and frames[0].shape == (480, 640, 3)
 
