@@ -8,7 +8,7 @@ from ..errors import UserError
 from ..format.dataset import Dataset
 from ..format.spec import load_task
 from ..record.recorder import MAX_EPISODE_S
-from .parsing import parse_params
+from .parsing import hardware_arguments, parse_params
 
 
 def register(sub):
@@ -38,14 +38,9 @@ def register(sub):
                         "(Open connection, the URL on the status line; over SSH forward the port: ssh -L "
                         "8765:127.0.0.1:8765). Default: foxglove with --teleop keyboard, none with scripted")
     p.add_argument("--display-port", type=int, default=8765, help="the live view's port (default 8765; taken: any)")
-    hw = p.add_argument_group("hardware (--robot xarm)")
-    hw.add_argument("--xarm-ip", default=os.environ.get("MSBOT_XARM_IP"), help="the arm's address ($MSBOT_XARM_IP)")
-    hw.add_argument("--camera", default=None, help="RealSense serial number (default: the only one connected)")
-    hw.add_argument("--tactile-device", default="0", help="GelSight Mini: video device index or path (default 0)")
-    hw.add_argument("--mic-device", default=None, help="microphone: sounddevice name or index (default: system)")
-    hw.add_argument("--sensors", default=None, metavar="LIST",
-                    help="the task's modalities to record beside the arm's pose, comma-separated, or none (default: "
-                         "all of them; none: the arm alone, e.g. against msbot fake-xarm)")
+    hardware_arguments(p, "hardware (--robot xarm)",
+                       "the task's modalities to record beside the arm's pose, comma-separated, or none (default: "
+                       "all of them; none: the arm alone, e.g. against msbot fake-xarm)")
     p.set_defaults(func=cmd_collect)
 
 

@@ -7,6 +7,7 @@ import os
 
 from ..errors import UserError
 from ..format.spec import load_task
+from .parsing import hardware_arguments
 
 
 def register(sub):
@@ -22,13 +23,8 @@ def register(sub):
     p.add_argument("--task", default="pouring", help="the task whose modalities to check (default: pouring)")
     p.add_argument("--seconds", type=float, default=3.0, help="how long to stream (default 3)")
     p.add_argument("--json", action="store_true")
-    hw = p.add_argument_group("hardware (as msbot collect takes them)")
-    hw.add_argument("--xarm-ip", default=os.environ.get("MSBOT_XARM_IP"), help="the arm's address ($MSBOT_XARM_IP)")
-    hw.add_argument("--camera", default=None, help="RealSense serial number, or a .bag/.db3 recording")
-    hw.add_argument("--tactile-device", default="0", help="GelSight Mini: video device index or path (default 0)")
-    hw.add_argument("--mic-device", default=None, help="microphone: sounddevice name or index (default: system)")
-    hw.add_argument("--sensors", default=None, metavar="LIST",
-                    help="the task's modalities to check beside the arm, comma-separated, or none (default: all)")
+    hardware_arguments(p, "hardware (as msbot collect takes them)",
+                       "the task's modalities to check beside the arm, comma-separated, or none (default: all)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("fake-xarm", help="a stand-in xArm controller on this machine (the SDK's TCP protocol), "

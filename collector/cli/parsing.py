@@ -3,6 +3,7 @@ lerobot|mcap|rrd`), and KEY=VALUE options."""
 from __future__ import annotations
 
 import argparse
+import os
 
 from ..errors import UserError
 
@@ -33,3 +34,14 @@ def parse_params(items, flag: str = "--param") -> dict[str, str]:
             raise UserError(f"{flag} {item!r}: expected KEY=VALUE")
         out[key] = value
     return out
+
+
+def hardware_arguments(p, title: str, sensors_help: str):
+    """The devices of a real setup, as msbot collect and msbot check both take them."""
+    hw = p.add_argument_group(title)
+    hw.add_argument("--xarm-ip", default=os.environ.get("MSBOT_XARM_IP"), help="the arm's address ($MSBOT_XARM_IP)")
+    hw.add_argument("--camera", default=None,
+                    help="RealSense serial number or a .bag/.db3 recording (default: the only camera connected)")
+    hw.add_argument("--tactile-device", default="0", help="GelSight Mini: video device index or path (default 0)")
+    hw.add_argument("--mic-device", default=None, help="microphone: sounddevice name or index (default: system)")
+    hw.add_argument("--sensors", default=None, metavar="LIST", help=sensors_help)
