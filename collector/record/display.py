@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..format.codecs import CODECS, Encoding, StreamEncoder, is_keyframe
+from ..format.episode import DEFAULT_KINDS
 
 DISPLAYS = ("foxglove", "none")
 
@@ -58,6 +59,7 @@ class FoxgloveDisplay:
         self._last_depth: dict[str, int] = {}
         self._depth_range: dict[str, tuple[float, float]] = {}
         self._jpeg = StreamEncoder(Encoding("jpeg", (("quality", 80),)), depth_hz)
+        self._known_channels(spec)
         self._thread = threading.Thread(target=self._loop, name="display", daemon=True)
         self._thread.start()
 
@@ -83,6 +85,21 @@ class FoxgloveDisplay:
             self.dropped += 1
             if item[2] == "h264":
                 self._broken.add(item[0])
+
+    def _known_channels(self, spec):
+        """Every channel whose schema the spec fixes exists before a client connects, so each client is told of it
+        on connecting: a channel created while the server is still registering a client is never advertised to
+        that client (seen under load). Colour and tactile follow when their first frame names the codec."""
+        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+        for m in spec.modalities:
+            kind = DEFAULT_KINDS.get(m)
+            if kind == "depth":
+                self._channel(f"/{m}/colour", CODECS["jpeg"][1])
+            elif kind == "audio":
+                self._channel("/audio/level")
+        self._channel("/pose", PoseInFrame)
+        self._channel("/action")
+        self._channel("/stage")
 
     # -- the display thread
     def _channel(self, topic: str, schema_cls=None):
