@@ -1,6 +1,7 @@
 """The live view while recording (collector/record/display.py): a real client of the Foxglove WebSocket protocol
 connects to the foxglove-sdk server the recorder feeds and receives every stream within 200 ms of its capture; a
 display that cannot keep up drops frames for itself, never for the file."""
+import contextlib
 import time
 
 import numpy as np
@@ -29,6 +30,20 @@ def record(ds, spec, robot, display, seconds):
         return take.save()
 
 
+@contextlib.contextmanager
+def live_view(spec, linger_s: float = 0.3, **options):
+    """A display and a protocol client connected to it; after the block, the client's last messages are let in
+    before both close (the tests read what the client got afterwards)."""
+    display = FoxgloveDisplay(spec, port=0, **options)
+    client = LiveClient(display.url, keep_payloads=True)
+    try:
+        yield display, client
+        time.sleep(linger_s)
+    finally:
+        client.close()
+        display.close()
+
+
 def video_frames(payloads):
     """Decode a live video stream from its first keyframe on, as the Foxglove app would."""
     from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
@@ -44,18 +59,11 @@ def video_frames(payloads):
 
 def test_a_client_receives_every_stream_of_the_take_within_200_ms(tmp_path):
     spec = load_task("pouring")
-    display = FoxgloveDisplay(spec, port=0)
-    client = LiveClient(display.url, keep_payloads=True)
-    try:
-        with Dataset(tmp_path / "ds", create=True) as ds:
-            row = record(ds, spec, SyntheticRobot(spec, realtime=True, modalities=PAPER), display, 3.0)
-            with Episode(ds.path_of(row)) as ep:
-                assert sum(ep.recording["dropped"].values()) == 0
-                recorded = ep.times("rgb")
-        time.sleep(0.3)
-    finally:
-        client.close()
-        display.close()
+    with live_view(spec) as (display, client), Dataset(tmp_path / "ds", create=True) as ds:
+        row = record(ds, spec, SyntheticRobot(spec, realtime=True, modalities=PAPER), display, 3.0)
+        with Episode(ds.path_of(row)) as ep:
+            assert sum(ep.recording["dropped"].values()) == 0
+            recorded = ep.times("rgb")
     got = client.summary()
     for topic, rate in {"/rgb": 30, "/tactile": 15, "/depth/colour": 5, "/audio/level": 20, "/pose": 5,
                         "/action": 5}.items():
@@ -70,17 +78,10 @@ def test_a_client_receives_every_stream_of_the_take_within_200_ms(tmp_path):
 
 def test_the_simulator_take_shows_its_stage_so_far(tmp_path):
     spec = load_task("pouring")
-    display = FoxgloveDisplay(spec, port=0)
-    client = LiveClient(display.url, keep_payloads=True)
-    try:
-        with Dataset(tmp_path / "ds", create=True) as ds:
-            robot = SimRobot(spec, spec.resolve_params({}), {"sensors": {"rgb_size": (160, 120),
-                                                                          "tactile_size": (100, 75)}}, realtime=True)
-            record(ds, spec, robot, display, 2.0)
-        time.sleep(0.3)
-    finally:
-        client.close()
-        display.close()
+    with live_view(spec) as (display, client), Dataset(tmp_path / "ds", create=True) as ds:
+        robot = SimRobot(spec, spec.resolve_params({}), {"sensors": {"rgb_size": (160, 120),
+                                                                      "tactile_size": (100, 75)}}, realtime=True)
+        record(ds, spec, robot, display, 2.0)
     import json
     stages = [json.loads(p) for _, _, p in client.got["/stage"]]
     assert stages and all(s["name"] in spec.stages for s in stages)
@@ -96,20 +97,13 @@ def test_a_slow_display_drops_for_itself_never_for_the_file(tmp_path, monkeypatc
         return show(self, *a)
 
     monkeypatch.setattr(FoxgloveDisplay, "_show", slow)
-    display = FoxgloveDisplay(spec, port=0, queue_size=8)
-    client = LiveClient(display.url, keep_payloads=True)
-    try:
-        with Dataset(tmp_path / "ds", create=True) as ds:
-            row = record(ds, spec, SyntheticRobot(spec, realtime=True, modalities=("rgb", "tactile", "audio")),
-                         display, 3.0)
-            with Episode(ds.path_of(row)) as ep:
-                assert sum(ep.recording["dropped"].values()) == 0
-                assert ep.streams["rgb"].count == pytest.approx(90, abs=4)
-                assert all(s.decode().shape == (480, 640, 3) for s in ep.read("rgb")[-3:])
-        time.sleep(0.5)
-    finally:
-        client.close()
-        display.close()
+    with live_view(spec, 0.5, queue_size=8) as (display, client), Dataset(tmp_path / "ds", create=True) as ds:
+        row = record(ds, spec, SyntheticRobot(spec, realtime=True, modalities=("rgb", "tactile", "audio")),
+                     display, 3.0)
+        with Episode(ds.path_of(row)) as ep:
+            assert sum(ep.recording["dropped"].values()) == 0
+            assert ep.streams["rgb"].count == pytest.approx(90, abs=4)
+            assert all(s.decode().shape == (480, 640, 3) for s in ep.read("rgb")[-3:])
     assert display.dropped > 20
     # the live video lost frames, and still decodes: after a loss it resumes at a keyframe
     frames = video_frames([p for _, _, p in client.got["/rgb"]])
