@@ -76,6 +76,7 @@ class Plan:
     ablations: tuple = ("no_blur", "no_stage", "no_state")   # on pouring, seed 0, in distribution
     eval_max_seconds: float | None = None  # None: 1.5 x the longest demonstration
     config: str = "small"
+    tasks: tuple = TASKS                  # --tasks: one task alone (its columns; the other's are "-")
 
     @classmethod
     def quick(cls) -> "Plan":
@@ -110,19 +111,19 @@ def distributions(task: str, job: Job) -> list[str]:
 
 
 def first_jobs(plan: Plan) -> list[Job]:
-    return ([Job(t, m, None, 0) for t in TASKS for m in METHODS]
-            + [Job("pouring", "msbot", a, 0) for a in plan.ablations])
+    return ([Job(t, m, None, 0) for t in plan.tasks for m in METHODS]
+            + [Job("pouring", "msbot", a, 0) for a in plan.ablations if "pouring" in plan.tasks])
 
 
 def seed_jobs(plan: Plan, best: dict) -> list[Job]:
-    return [Job(t, m, None, s) for t in TASKS for m in ("msbot", best[t]) for s in range(1, plan.seeds)]
+    return [Job(t, m, None, s) for t in plan.tasks for m in ("msbot", best[t]) for s in range(1, plan.seeds)]
 
 
 def estimate(plan: Plan) -> dict:
     """Seconds per phase, from COST."""
     est = {"collect": 0.0, "label": 0.0, "build": 0.0, "first": 0.0, "seeds": 0.0}
     per_job = {}
-    for task in TASKS:
+    for task in plan.tasks:
         n_set = len(settings(load_task(task)))
         demos = n_set * plan.demos
         steps = COST["steps"][task]
@@ -140,7 +141,7 @@ def estimate(plan: Plan) -> dict:
     for j in first_jobs(plan):
         tr, ev = per_job[(j.task, j.method)]
         est["first"] += tr + ev * len(distributions(j.task, j))
-    for j in seed_jobs(plan, {t: "mulsa" for t in TASKS}):
+    for j in seed_jobs(plan, {t: "mulsa" for t in plan.tasks}):
         tr, ev = per_job[(j.task, j.method)]
         est["seeds"] += tr + ev * len(distributions(j.task, j))
     return est
@@ -154,7 +155,7 @@ def fmt_s(s: float) -> str:
 
 def collect(out: Path, plan: Plan):
     from collector.record.scripted import record_scripted
-    for task in TASKS:
+    for task in plan.tasks:
         spec = load_task(task)
         with Dataset(out / "data" / task, create=True) as ds:
             rows = ds.catalog.episodes(task=task)
@@ -176,7 +177,7 @@ def collect(out: Path, plan: Plan):
 
 def label(out: Path, plan: Plan):
     from labeler.rules import label_dataset
-    for task in TASKS:
+    for task in plan.tasks:
         with Dataset(out / "data" / task) as ds:
             s = label_dataset(ds)
             print(f"  {task}: rule labels for {s['episodes']} episodes ({s['stored']} new)")
@@ -185,7 +186,7 @@ def label(out: Path, plan: Plan):
 def build(out: Path, plan: Plan):
     from trainer.trainset import BuildOptions
     from trainer.trainset import build as build_trainset
-    for task in TASKS:
+    for task in plan.tasks:
         ts = out / "trainsets" / task
         if not (ts / "manifest.json").exists():
             m = build_trainset(out / "data" / task, ts, BuildOptions(split=tuple(plan.split), seed=0))
@@ -266,12 +267,12 @@ def score(out: Path, job: Job, dist: str = "in") -> float:
     return o["scores"]["error_g"]["mean"] if "error_g" in o["scores"] else -o["successes"]
 
 
-def best_baselines(out: Path) -> dict:
-    return {t: min(BASELINES, key=lambda m: score(out, Job(t, m, None, 0))) for t in TASKS}
+def best_baselines(out: Path, plan: Plan) -> dict:
+    return {t: min(BASELINES, key=lambda m: score(out, Job(t, m, None, 0))) for t in plan.tasks}
 
 
 def seeds(out: Path, plan: Plan):
-    best = best_baselines(out)
+    best = best_baselines(out, plan)
     print("  best baselines (seed 0, in distribution): " + ", ".join(f"{t} {LABELS[m]}" for t, m in best.items()))
     run_jobs(out, plan, seed_jobs(plan, best))
 
@@ -320,12 +321,12 @@ def fmt(c: dict) -> str:
 
 
 def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
-    best = best_baselines(out)
+    best = best_baselines(out, plan)
     doc = {"plan": asdict(plan), "phases": phases, "best_baselines": best, "rows": {}}
     all_jobs = first_jobs(plan) + seed_jobs(plan, best)
     stats = {}
     for row in list(METHODS) + list(plan.ablations):
-        for task in TASKS:
+        for task in plan.tasks:
             jobs = [j for j in all_jobs if j.task == task and j.row == row]
             for dist in ("in", "test"):
                 if jobs and dist in distributions(task, jobs[0]):
@@ -360,9 +361,9 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
             lines.append(f"| {LABELS[row]} | {seeds_of(row, 'pouring')}/{seeds_of(row, 'peg_insertion')} | "
                          + " | ".join(pour_cells(row, dist)) + f" | {pc} |")
         if dist == "in":
-            lines.append(expert_row(out))
+            lines.append(expert_row(out, plan))
         lines.append("")
-    if plan.ablations:
+    if plan.ablations and "pouring" in plan.tasks:
         lines += ["## Ablations on pouring, in distribution (paper Table 2)", "",
                   "| Model | seeds | initial 90 g | initial 120 g | target 40 g | target 60 g | mean |",
                   "|---|---|---|---|---|---|---|"]
@@ -406,6 +407,8 @@ def targets(stats: dict, plan: Plan) -> list[str]:
                            f"{'met' if worse else 'NOT met'} ({sum(x['mean'] for x in ab) / 4:.2f} vs "
                            f"{sum(x['mean'] for x in ms) / 4:.2f} g)")
     n = peg("msbot")
+    if math.isnan(n):   # a run without the peg task
+        return out
     out.append(f"MS-Bot insertion >= 80 % (8 of 10): {'met' if n >= 0.8 * plan.eval_episodes else 'NOT met'} "
                f"({n:.1f} of {plan.eval_episodes})")
     top = max(peg(b) for b in BASELINES)
@@ -415,11 +418,11 @@ def targets(stats: dict, plan: Plan) -> list[str]:
     return out
 
 
-def expert_row(out: Path) -> str:
+def expert_row(out: Path, plan: Plan) -> str:
     """The scripted expert on its own demonstrations (target 0-3 cm off): what the policies imitate."""
     import numpy as np
     scores = {}
-    for task in TASKS:
+    for task in plan.tasks:
         with Dataset(out / "data" / task) as ds:
             rows = [r for r in ds.catalog.episodes(task=task) if r.status != "rejected"]
             scores[task] = []
@@ -428,10 +431,11 @@ def expert_row(out: Path) -> str:
                     scores[task].append((r.parameters, ep.recording.get("result", {})))
     cells = []
     for key, value in COLUMNS:
-        err = np.array([res["error_g"] for p, res in scores["pouring"] if p[key] == value and "error_g" in res])
+        err = np.array([res["error_g"] for p, res in scores.get("pouring", []) if p[key] == value and "error_g" in res])
         cells.append(f"{err.mean():.2f} ± {err.std():.2f}" if len(err) else "-")
-    peg = [bool(res.get("success")) for _, res in scores["peg_insertion"]]
-    return "| scripted expert (its demos; ± std) | - | " + " | ".join(cells) + f" | {sum(peg)}/{len(peg)} |"
+    peg = [bool(res.get("success")) for _, res in scores.get("peg_insertion", [])]
+    return ("| scripted expert (its demos; ± std) | - | " + " | ".join(cells)
+            + (f" | {sum(peg)}/{len(peg)} |" if peg else " | - |"))
 
 
 def main(argv=None) -> int:
@@ -443,6 +447,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, help="closed-loop episodes per setting (default 10)")
     ap.add_argument("--seeds", type=int, help="training seeds of MS-Bot and the best baseline (default 3)")
     ap.add_argument("--epochs", type=int, help="training epochs (default 5)")
+    ap.add_argument("--tasks", help=f"comma-separated subset of {','.join(TASKS)} (default both)")
     a = ap.parse_args(argv)
     plan = Plan.quick() if a.quick else Plan()
     for k, v in (("eval_episodes", a.episodes), ("seeds", a.seeds), ("epochs", a.epochs)):
@@ -451,6 +456,13 @@ def main(argv=None) -> int:
                 print(f"paper_table: error: --{k.split('_')[-1]} must be at least 1", file=sys.stderr)
                 return 2
             setattr(plan, k, v)
+    if a.tasks:
+        tasks = tuple(t.strip() for t in a.tasks.split(",") if t.strip())
+        bad = [t for t in tasks if t not in TASKS]
+        if bad or not tasks:
+            print(f"paper_table: error: --tasks {a.tasks!r}: choose from {', '.join(TASKS)}", file=sys.stderr)
+            return 2
+        plan.tasks = tuple(t for t in TASKS if t in tasks)
     out = Path(a.out)
     saved = out / "plan.json"
     if saved.exists() and json.loads(saved.read_text()) != json.loads(json.dumps(asdict(plan))):

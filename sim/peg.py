@@ -17,8 +17,13 @@ from .sensors import View, box
 
 PEG, KEY, BASE, SHOULDER, LID = 1, 2, 4, 8, 16     # collision types, also used as filter category bits
 PEG_W, PEG_L, HOLE_W, CHAMFER = 2.0, 8.0, 2.2, 0.5
+CLEARANCE = (HOLE_W - PEG_W) / 2
 BASE_TOP, HOLE_BOTTOM, KEY_Z = 5.0, 1.0, 1.5        # the key's underside sits KEY_Z above the peg's tip
 MASS, K, MAX_COMP = 50.0, 4.0e5, 1.0                # g, dyn/cm (4 N/cm), cm of compliance before the arm stops
+# The expert presses the key onto the shoulder at least this hard before it turns: the gel's spring then holds the
+# peg down by >= 0.5 cm, which it drops when the key meets the keyway -- what tells touch and camera the key is in.
+# (Turning on a light touch, 0.5 N, the drop was 0.04 cm: the moment to insert could not be sensed.)
+PRESS_N = 2.0
 CAM_D = 60.0                                        # camera distance to the base's axis (cm)
 FRONT_Y = (-14.0, 14.0)                             # the depth camera's view across y (cm): the whole start box
 
@@ -30,7 +35,8 @@ class PegConfig:
     distractor: str | None = None                 # None | "color" (green base) | "clutter" (objects by the base)
     step_scale: float = 5.0                       # official steps (0.75 mm, 0.3 deg) x5: episodes of ~20-50 s
     key_tol_deg: float = 3.0                      # key passes the shoulder within this angle of the keyway
-    y_tol_cm: float = 0.3                         # the hole admits the peg within this y offset
+    y_tol_cm: float = 0.6                         # the hole admits the peg within this y offset: its clearance and
+    #   chamfer, as in x (0.1 + 0.5 cm); the chamfer then centres it (y is kinematic, so the guide is written out)
     key_error_range_deg: tuple = (20.0, 200.0)    # initial hidden angle from the key to the keyway (+phi)
     max_seconds: float = 120.0
     expert_noise: float = 1.0
@@ -126,6 +132,8 @@ class PegEnv(Env):
         self.g = np.clip(self.g + self.v * dt, top - MAX_COMP, top + MAX_COMP)
         if not inside:                                    # inside the hole the walls hold y
             self.gy += self.vy * dt
+        else:                                             # ... within its clearance, where the chamfer led it
+            self.gy = float(np.clip(self.gy, self.by - CLEARANCE, self.by + CLEARANCE))
         rotating = self.dphi > 0
         self.phi += self.dphi * dt
         if "key_contact" in self.fired and not self.fired.get("key_aligned") and self._aligned():
@@ -251,8 +259,8 @@ class PegEnv(Env):
 
 class PegExpert:
     """Aligns in x and y (random order, with hesitations, sometimes overshooting in x and coming back), descends
-    until the key meets the shoulder (noticing it a few pushes late), turns +phi until the key drops into the
-    keyway, then inserts to the bottom; a short random pause may precede each phase."""
+    until the key meets the shoulder and presses it firmly (noticing it a few pushes late), turns +phi until the key
+    drops into the keyway, then inserts to the bottom; a short random pause may precede each phase."""
 
     def __init__(self, env: PegEnv, seed: int):
         r = self.r = np.random.default_rng(seed)
@@ -260,7 +268,7 @@ class PegExpert:
         self.env, self.pause = env, 0.06 * k
         self.wait = int(r.integers(0, 6))
         self.order = r.choice(["xy", "yx", "mix"])
-        self.extra = int(r.integers(0, 3))                 # pushes after contact before noticing the block
+        self.extra = int(r.integers(0, 3))                 # pushes after a firm contact before noticing the block
         self.aim = r.normal(0, 0.12 * k)                   # within the chamfer: it guides the rest
         self.overshoot = 3 * int(r.random() < 0.25 * k)    # steps past the hole in x, then corrected
         self.gaps = {p: int(r.integers(0, 3)) for p in ("descend", "rotate", "insert")}   # pauses before a phase
@@ -296,7 +304,7 @@ class PegExpert:
             if self.wait:
                 return self.act(obs, info)
         if self.phase == "descend":
-            if "key_contact" not in env.fired:
+            if "key_contact" not in env.fired or (info or env.info())["truth"]["key_force_n"] < PRESS_N:
                 return sign(2, -1)
             if self.extra > 0:
                 self.extra -= 1

@@ -38,8 +38,10 @@ def register(sub):
                                                  "(default 0: uniform; small config 0.5)")
     p.add_argument("--logit-adjust", type=float, help="tau of logit-adjusted cross-entropy (default 0: off)")
     p.add_argument("--fixed-view", metavar="MODALITIES",
-                   help="image modalities trained without random crop or colour jitter, comma-separated (a camera "
-                        "inside the sensor, e.g. tactile: its markers' position is the signal)")
+                   help="camera modalities (image or depth) trained without random crop or colour jitter, "
+                        "comma-separated: a camera that never moves relative to what it measures, e.g. tactile "
+                        "(its markers' position is the signal) or a fixed depth camera; default: the task spec's "
+                        "fixed_cameras; none: every camera cropped")
     p.add_argument("--select", help="best.pt by onset (validation onset error of the stage-ending actions, "
                                     "default) | acc (validation accuracy)")
     p.add_argument("--precision", help="training arithmetic: auto (bf16 autocast where native, default) | fp32 | bf16")
@@ -91,7 +93,7 @@ def cmd_train(args):
                       loss__onset_weight=args.onset_weight, loss__logit_adjust=args.logit_adjust,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision)
     if args.fixed_view:
-        cfg.augment.fixed = tuple(m.strip() for m in args.fixed_view.split(",") if m.strip())
+        cfg.augment.fixed = tuple(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
         for m in cfg.augment.fixed:
             cfg.augment.jitter[m] = (0.0, 0.0, 0.0)
     m = train(args.trainset, args.out, cfg, resume=args.resume)

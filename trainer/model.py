@@ -82,7 +82,7 @@ class Augment:
     where the signal is where the markers sit (gel shear), a random crop shifts them as far as the signal does."""
     jitter: dict = field(default_factory=lambda: {"rgb": (0.2, 0.02, 0.02), "tactile": (0.2, 0.2, 0.2)})
     default: tuple = (0.2, 0.02, 0.02)   # image modalities not named above
-    fixed: tuple = ()
+    fixed: tuple | None = None           # None: the task's fixed cameras (spec fixed_cameras), set by train()
 
     def of(self, modality: str) -> tuple:
         return tuple(self.jitter.get(modality, self.default))
@@ -150,7 +150,7 @@ def prepare(batch: dict, info, pre, train: bool = False, augment: Augment | None
     out = dict(batch)
     for m, kind, _ in info.modalities:
         jitter = augment.of(m) if (augment and kind == "image") else None
-        moved = train and not (augment and m in augment.fixed)
+        moved = train and not (augment and m in (augment.fixed or ()))
         out[m] = prepare_frames(kind, batch[m], info, pre, moved, jitter if train else None, gen)
     return out
 

@@ -71,7 +71,7 @@ class RunConfig:
         aug = d.get("augment", {})
         return cls(make(ModelConfig, d["model"]), make(TrainConfig, d["train"]), make(LossConfig, d["loss"]),
                    Augment({k: tuple(v) for k, v in aug.get("jitter", {}).items()},
-                           tuple(aug.get("default", Augment().default)), tuple(aug.get("fixed", ()))))
+                           tuple(aug.get("default", Augment().default)), tuple(aug.get("fixed") or ())))
 
 
 PRESETS = {
@@ -274,10 +274,12 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     out = Path(out)
     check_device(cfg.train.device)
     ts = TrainSet(trainset)
-    images = {m for m, kind, _ in ts.info.modalities if kind == "image"}
+    views = {m for m, kind, _ in ts.info.modalities if kind in ("image", "depth")}   # what the crop moves
+    if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none)
+        cfg.augment.fixed = tuple(ts.info.fixed_cameras)
     for m in cfg.augment.fixed:
-        if m not in images:
-            raise UserError(f"--fixed-view {m!r}: not an image modality of {ts.root} ({', '.join(sorted(images))})")
+        if m not in views:
+            raise UserError(f"--fixed-view {m!r}: not a camera modality of {ts.root} ({', '.join(sorted(views))})")
     ckpt_path = out / "checkpoint.pt"
     state = None
     if ckpt_path.exists():

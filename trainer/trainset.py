@@ -212,6 +212,7 @@ class TaskInfo:
     pose_std: list = field(default_factory=lambda: [1.0] * 4)
     depth_range_mm: list = field(default_factory=lambda: [0.0, 2000.0])
     audio_shape: list = field(default_factory=lambda: [64, 48])
+    fixed_cameras: list = field(default_factory=list)   # the spec's: trained without random crop
 
     @classmethod
     def from_spec(cls, spec, kinds: dict[str, str], pre: Preprocess) -> "TaskInfo":
@@ -225,7 +226,7 @@ class TaskInfo:
         cond = [[p.name, list(p.values)] for p in spec.parameters.values() if p.condition]
         frames = 1 + (int(round(pre.window_s * pre.audio_rate / pre.frames)) - pre.n_fft) // pre.hop
         return cls(spec.name, mods, spec.num_actions, spec.num_stages, cond, float(spec.control_hz),
-                   audio_shape=[pre.n_mels, frames])
+                   audio_shape=[pre.n_mels, frames], fixed_cameras=list(spec.fixed_cameras))
 
     def param_indices(self, params: dict) -> list[int]:
         out = []

@@ -99,6 +99,9 @@ class TaskSpec:
     sim: str | None = None
     test_sim: dict = field(default_factory=dict)   # simulator parameters of the test distribution (`eval --test-range`)
     continuous_actions: ContinuousActions | None = None   # how imported continuous actions map onto `actions`
+    # cameras that never move relative to the workspace (a tripod facing the base): the trainer gives their frames
+    # no random crop, so where a thing sits in the image stays what it says (`msbot train --fixed-view` overrides)
+    fixed_cameras: tuple[str, ...] = ()
     source: str = field(default="", repr=False)   # the TOML text, stored in every episode
 
     @property
@@ -238,7 +241,7 @@ class _Parser:
     def task(self) -> TaskSpec:
         d = self.doc
         known = {"name", "control_hz", "modalities", "stages", "default_rules", "sim", "test_sim", "description",
-                 "actions", "parameters", "rules", "continuous_actions"}
+                 "actions", "parameters", "rules", "continuous_actions", "fixed_cameras"}
         for key in d:
             if key not in known:
                 self.fail(key, f"unknown field (known: {', '.join(sorted(known))})")
@@ -256,6 +259,11 @@ class _Parser:
         if len(stages) < 2 or len(set(stages)) != len(stages) or not all(isinstance(s, str) for s in stages):
             self.fail("stages", "must be a list of at least two distinct stage names")
         actions = self.actions(self.get(d, "actions", list, ""))
+        fixed = tuple(self.get(d, "fixed_cameras", list, "", []))
+        for i, m in enumerate(fixed):
+            if m not in modalities or m == "audio":
+                self.fail(f"fixed_cameras[{i}]", f"{m!r} is not a camera modality of this task "
+                                                 f"({', '.join(x for x in modalities if x != 'audio')})")
         params = {k: self.parameter(k, v) for k, v in self.get(d, "parameters", dict, "", {}).items()}
         rules_doc = self.get(d, "rules", dict, "")
         if not rules_doc:
@@ -268,7 +276,8 @@ class _Parser:
                         actions=actions, rules=rules, default_rules=default_rules, parameters=params,
                         description=self.get(d, "description", str, "").strip(),
                         sim=self.get(d, "sim", str, "", None), test_sim=self.get(d, "test_sim", dict, "", {}),
-                        continuous_actions=self.continuous(d.get("continuous_actions")), source=self.text)
+                        continuous_actions=self.continuous(d.get("continuous_actions")), fixed_cameras=fixed,
+                        source=self.text)
 
     def continuous(self, c) -> ContinuousActions | None:
         if c is None:

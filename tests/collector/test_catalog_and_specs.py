@@ -36,6 +36,7 @@ def test_shipped_specs_describe_the_paper_tasks():
     assert pour.rule_set("code").trim_leading_holds == 10
     assert pour.resolve_params({"target_mass_g": "60"}) == {"initial_mass_g": 90, "target_mass_g": 60}
     assert pour.action_for_signs([0, 0, 0, -1]).name == "phi-"
+    assert peg.fixed_cameras == ("rgb", "depth") and pour.fixed_cameras == ()
 
 
 BASE = (ROOT / "collector/tasks/peg_insertion.toml").read_text()
@@ -52,6 +53,7 @@ BASE = (ROOT / "collector/tasks/peg_insertion.toml").read_text()
     (lambda s: s.replace('control_hz = 5', 'control_hz = "fast"'), "control_hz"),
     (lambda s: s.replace('name = "peg_insertion"\n', ''), "name"),
     (lambda s: s + "\n[parameters.speed]\nvalues = [1, 2]\ndefault = 3\n", "parameters.speed.default"),
+    (lambda s: s.replace('fixed_cameras = ["rgb", "depth"]', 'fixed_cameras = ["rgb", "audio"]'), "fixed_cameras[1]"),
 ])
 def test_bad_spec_names_file_and_field(tmp_path, edit, field):
     path = tmp_path / "broken.toml"

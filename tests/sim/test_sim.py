@@ -151,6 +151,35 @@ def test_tactile_changes_when_key_aligns():
     assert np.abs(after[-1].astype(int) - before).mean() > 2.0      # and is released once aligned
 
 
+def test_peg_drops_when_the_key_meets_the_keyway_in_every_demonstration():
+    """The expert presses the key onto the shoulder before it turns, so the gel's spring drops the peg when the key
+    meets the keyway: the moment to insert shows in touch and camera (pressing lightly, it dropped 0.04 cm)."""
+    for seed in range(8):
+        env, info, log = run_expert("peg_insertion", seed)
+        tip_z = [inf["truth"]["peg_tip_m"][2] for _, inf in log]
+        k = next(i for i, (_, inf) in enumerate(log) if inf["truth"]["stage"] == 2)   # the step the key aligned
+        assert all(inf["truth"]["key_force_n"] >= 2.0 for _, inf in log[k - 3:k]), seed
+        assert 100 * (tip_z[k - 1] - tip_z[k + 1]) >= 0.4, seed   # cm, before any further push has landed
+        assert info["success"]
+
+
+@pytest.mark.parametrize("dy_cm,enters", [(0.5, True), (-0.5, True), (0.75, False)])
+def test_peg_hole_admits_its_chamfer_in_y_as_in_x(dy_cm, enters):
+    """Clearance plus chamfer (0.6 cm) admits the peg in y as in x; inside, the walls hold it within the clearance."""
+    env = sim.make("peg_insertion", sensors=NONE)
+    env.reset(0)
+    env.g[0], env.gy = env.bx, env.by + dy_cm          # above the hole in x, off in y
+    env.peg.position = (env.g[0], env.g[1] - 8.0)
+    for _ in range(60):
+        _, _, term, _, info = env.step(env.move_for(np.array([0, 0, -1, 0])))
+        if term:
+            break
+    depth = info["truth"]["insertion_depth_m"]
+    assert (depth > 0.01) == enters, depth
+    if enters:
+        assert abs(env.gy - env.by) <= 0.1 + 1e-9
+
+
 def test_unknown_param_and_distractors():
     with pytest.raises(TypeError):
         sim.make("pouring", bogus=1)

@@ -114,6 +114,7 @@ def test_cli_trains_and_bad_input_is_one_line(pouring_ts, tmp_path, capsys):
                  ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--method", "concat", "--ablate", "no_blur"],
                  ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--device", "cuda:7"],
                  ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--fixed-view", "tactle"],
+                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--fixed-view", "audio"],   # not a camera
                  ["train", str(tmp_path / "nothing"), str(tmp_path / "x")],
                  ["trainset", "build", str(pouring_ts / "ds"), str(tmp_path / "t"), "--labels", "human,magic"],
                  ["trainset", "build", str(tmp_path / "nothing"), str(tmp_path / "t")]):
