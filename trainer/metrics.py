@@ -12,6 +12,14 @@ observations at every step, the model's argmax as its prediction):
                      at which a_b is never predicted by b is a miss and counts the whole previous stage's length,
                      as a policy that never starts the next stage would.
   onset_err          the mean onset error in steps over every boundary (lower is better; checkpoints choose by it)
+  stop[action]       for every run of a move that the next move ends (not a pause: where the demonstrator pauses
+                     is chance), e.g. the x run that ends over the peg's hole: the predicted stop is the first step
+                     from the run's second step up to the step after it at which the model predicts anything else;
+                     its error is the step after the run minus that step (a move not stopped by then is a miss and
+                     counts the run's length: teacher-forced, the next step's history already holds the true stop).
+                     Such decisions end no stage, so onset[] misses them; a policy that stops by the run's length
+                     instead of where the hole is shows here.
+  stop_err           the mean stop error in steps over those runs
 """
 from __future__ import annotations
 
@@ -19,7 +27,9 @@ import numpy as np
 
 
 def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray, step: np.ndarray,
-                     pred: np.ndarray, action_names: list[str], stage_names: list[str]) -> dict:
+                     pred: np.ndarray, action_names: list[str], stage_names: list[str],
+                     idle: int | None = None) -> dict:
+    """`idle`: the id of the hold action (no move), whose runs and whose interruptions are not stop decisions."""
     action, stage, episode, step, pred = (np.asarray(a, np.int64) for a in (action, stage, episode, step, pred))
     recall = {}
     for a, name in enumerate(action_names):
@@ -27,6 +37,7 @@ def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray,
         if hit.any():
             recall[name] = float((pred[hit] == a).mean())
     onset: dict[str, list] = {}
+    stops: dict[str, list] = {}
     misses = 0
     for e in np.unique(episode):
         rows = np.flatnonzero(episode == e)
@@ -41,8 +52,17 @@ def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray,
             else:
                 err, misses = b - r0, misses + 1
             onset.setdefault(stage_names[s[b]], []).append(err)
+        edges = [0] + [i for i in range(1, len(a)) if a[i] != a[i - 1]] + [len(a)]
+        for r0, end in zip(edges[:-2], edges[1:-1]):   # a run [r0, end) that a different move ends at `end`
+            if a[r0] == idle or a[end] == idle or end - r0 < 2:
+                continue
+            other = np.flatnonzero(p[r0 + 1:end + 1] != a[r0])
+            err = end - (r0 + 1 + int(other[0])) if len(other) else end - r0
+            stops.setdefault(action_names[a[r0]], []).append(err)
     errs = [x for v in onset.values() for x in v]
+    stop_errs = [x for v in stops.values() for x in v]
     return {"recall": recall, "balanced_acc": float(np.mean(list(recall.values()))) if recall else 0.0,
             "onset": {k: float(np.mean(v)) for k, v in onset.items()},
             "onset_err": float(np.mean(errs)) if errs else 0.0, "onset_misses": misses,
-            "boundaries": len(errs)}
+            "boundaries": len(errs), "stop": {k: float(np.mean(v)) for k, v in stops.items()},
+            "stop_err": float(np.mean(stop_errs)) if stop_errs else 0.0, "stop_runs": len(stop_errs)}

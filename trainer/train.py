@@ -213,8 +213,9 @@ def evaluate(model, ts: TrainSet, idx, cfg: RunConfig, device) -> dict:
     pred = np.concatenate([p for _, p in preds])
     a = ts.a
     names = [x.name for x in ts.spec.actions]
+    idle = next((x.id for x in ts.spec.actions if x.is_hold), None)
     return {**summarise(total), **decision_metrics(a["action"][rows], a["stage"][rows], a["episode"][rows],
-                                                   a["step"][rows], pred, names, list(ts.spec.stages))}
+                                                   a["step"][rows], pred, names, list(ts.spec.stages), idle)}
 
 
 def log_prior(ts: TrainSet, idx, num_actions: int) -> torch.Tensor:
@@ -403,7 +404,8 @@ def _status(m: dict) -> str:
     if get("stage_acc") is not None:
         s += f" stage {get('stage_acc'):.2f}"
     if "val_acc" in m:
-        s += f" | val acc {m['val_acc']:.2f} bal {m['val_balanced_acc']:.2f} onset {m['val_onset_err']:.1f}"
+        s += (f" | val acc {m['val_acc']:.2f} bal {m['val_balanced_acc']:.2f} onset {m['val_onset_err']:.1f}"
+              f" stop {m['val_stop_err']:.1f}")
     return s
 
 

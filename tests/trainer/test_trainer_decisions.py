@@ -35,6 +35,21 @@ def test_onset_error_on_time_early_and_missed():
     assert repeat["recall"]["b"] == 0.0
 
 
+def test_stop_error_of_moves_that_the_next_move_ends():
+    """The x run that should end over the hole: stopped on time, early or never; a run cut by a pause (the
+    demonstrator's chance hesitation) is not a decision."""
+    names = ["x+", "z-", "hold"]
+    action = np.array([0, 0, 0, 0, 1, 1, 2, 0, 0, 1])   # x+ x4 -> z- x2 (stop at 4), hold, x+ x2 -> z- (stop at 9)
+    ep = (action, np.zeros(10, int), np.zeros(10, int), np.arange(10))
+    on_time = decision_metrics(*ep, np.array([0, 0, 0, 0, 1, 1, 2, 0, 0, 1]), names, ["s0"], idle=2)
+    assert on_time["stop"] == {"x+": 0.0} and on_time["stop_runs"] == 2   # z- x2 ends at hold: not counted
+    late = decision_metrics(*ep, np.array([0, 0, 0, 0, 0, 1, 2, 0, 0, 0]), names, ["s0"], idle=2)
+    # teacher-forced, the step after the run already holds the true stop: late is a miss, counted as the run's length
+    assert late["stop"] == {"x+": (4 + 2) / 2} and late["stop_runs"] == 2
+    early = decision_metrics(*ep, np.array([0, 0, 1, 1, 1, 1, 2, 0, 0, 1]), names, ["s0"], idle=2)
+    assert early["stop_err"] == 1.0                                       # z- predicted at step 2: two early
+
+
 def test_onset_weight_scales_the_stage_ending_samples():
     logits = torch.zeros(4, 3, requires_grad=True)
     batch = {"action": torch.tensor([0, 1, 2, 0]), "since_start": torch.tensor([3, 0, 0, 1]),
