@@ -477,6 +477,8 @@ class LossConfig:
     # The decisions that end a stage (first tilt back, first rotation) are one step per episode. Options for them:
     onset_weight: float = 1.0    # weight of the samples at which a label run begins (the stage-ending action)
     logit_adjust: float = 0.0    # tau: train on logits + tau * log(class prior) (Menon et al. 2021), infer on raw
+    # ... and those that end no stage: a move that ends a run of another move (the peg's x run -> -z over the hole)
+    stop_weight: float = 1.0
 
 
 def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
@@ -492,15 +494,23 @@ def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
     return w
 
 
-def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | None = None
-            ) -> tuple[torch.Tensor, dict]:
+def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | None = None,
+            idle: int | None = None) -> tuple[torch.Tensor, dict]:
+    """`idle`: the hold action's id; a move after a pause (or a pause) is chance, not a stop decision."""
     logits = out["logits"]
     if cfg.logit_adjust and log_prior is not None:
         logits = logits + cfg.logit_adjust * log_prior.to(logits)
     ce = F.cross_entropy(logits, batch["action"], reduction="none")
-    if cfg.onset_weight != 1.0:
-        onset = (batch["since_start"] == 0) & (batch["stage_prev"] >= 0)
-        w = torch.where(onset, cfg.onset_weight, 1.0)
+    if cfg.onset_weight != 1.0 or cfg.stop_weight != 1.0:
+        w = torch.ones_like(ce)
+        if cfg.onset_weight != 1.0:
+            onset = (batch["since_start"] == 0) & (batch["stage_prev"] >= 0)
+            w = torch.where(onset, cfg.onset_weight, w)
+        if cfg.stop_weight != 1.0:
+            a, prev = batch["action"], batch["history"][:, -1].long()
+            hold = -2 if idle is None else idle
+            stop = (prev >= 0) & (prev != a) & (prev != hold) & (a != hold)
+            w = torch.where(stop, torch.clamp(w, min=cfg.stop_weight), w)
         ce = (ce * w).sum() / w.sum()
     else:
         ce = ce.mean()

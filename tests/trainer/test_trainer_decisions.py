@@ -61,6 +61,18 @@ def test_onset_weight_scales_the_stage_ending_samples():
     assert torch.isclose(g[2], 10 * g[0]) and torch.isclose(g[1], g[0])
 
 
+def test_stop_weight_scales_a_move_that_ends_another_moves_run():
+    """Action 2 is hold: only sample 1 (move 1 after a run of move 0) is a stop; a move after a pause, a pause, and
+    a repeat are not."""
+    logits = torch.zeros(4, 3, requires_grad=True)
+    batch = {"action": torch.tensor([0, 1, 1, 2]), "history": torch.tensor([[0, 0], [0, 0], [2, 2], [0, 0]]),
+             "since_start": torch.tensor([3, 3, 3, 3]), "stage_prev": torch.tensor([0, 0, 0, 0])}
+    loss, _ = loss_fn({"logits": logits, "gate": None}, batch, LossConfig(stop_weight=5.0), idle=2)
+    loss.backward()
+    g = logits.grad.norm(dim=1)
+    assert torch.isclose(g[1], 5 * g[0]) and torch.isclose(g[2], g[0]) and torch.isclose(g[3], g[0])
+
+
 def test_fused_jitter_equals_brightness_contrast_saturation_in_turn():
     torch.manual_seed(0)
     x = torch.rand(5, 2, 3, 12, 16) * 0.6 + 0.2
