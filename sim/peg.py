@@ -145,8 +145,8 @@ class PegEnv(Env):
         # twisting against the shoulder loads the gel in torsion; it relaxes once free
         target = 0.15 * min(self.key_force / 3.0, 1.0) if rotating else 0.0
         self.torsion += (target - self.torsion) * 0.3
-        if peg.position.y < HOLE_BOTTOM + 0.05:
-            self._event("peg_bottom")
+        if peg.position.y < HOLE_BOTTOM + 0.05 and abs(peg.position.x - self.bx) < HOLE_W / 2:   # in the hole,
+            self._event("peg_bottom")                     # not as low beside the base
 
     # ---- truth --------------------------------------------------------------------------------------------------
     def _info(self):

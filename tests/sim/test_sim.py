@@ -163,6 +163,17 @@ def test_peg_drops_when_the_key_meets_the_keyway_in_every_demonstration():
         assert info["success"]
 
 
+def test_peg_lowered_beside_the_base_is_not_inserted():
+    """Down to the table beside the base is as low as the hole's bottom; only the hole counts."""
+    env = sim.make("peg_insertion", sensors=NONE)
+    env.reset(0)
+    env.g[0], env.gy = env.bx - 8.0, env.by            # 8 cm left of the hole: past the base's 6 cm half-width
+    env.peg.position = (env.g[0], env.g[1] - 8.0)
+    for _ in range(80):
+        _, _, term, _, info = env.step(env.move_for(np.array([0, 0, -1, 0])))
+    assert info["truth"]["peg_tip_m"][2] < 0.011 and not term and not info["success"]
+
+
 @pytest.mark.parametrize("dy_cm,enters", [(0.5, True), (-0.5, True), (0.75, False)])
 def test_peg_hole_admits_its_chamfer_in_y_as_in_x(dy_cm, enters):
     """Clearance plus chamfer (0.6 cm) admits the peg in y as in x; inside, the walls hold it within the clearance."""
