@@ -26,6 +26,7 @@ MASS, K, MAX_COMP = 50.0, 4.0e5, 1.0                # g, dyn/cm (4 N/cm), cm of 
 PRESS_N = 2.0
 CAM_D = 60.0                                        # camera distance to the base's axis (cm)
 FRONT_Y = (-14.0, 14.0)                             # the depth camera's view across y (cm): the whole start box
+REACH = (27.0, 13.0)                                # the arm's workspace, |x| and |y| (cm): inside both cameras' views
 
 
 @dataclass
@@ -130,8 +131,9 @@ class PegEnv(Env):
         top = np.array([peg.position.x, peg.position.y + PEG_L])
         # the arm moves as commanded but stops where the gel and wrist can give no more (a force limit)
         self.g = np.clip(self.g + self.v * dt, top - MAX_COMP, top + MAX_COMP)
+        self.g[0] = np.clip(self.g[0], -REACH[0], REACH[0])   # the arm's workspace: a policy can drive it no further
         if not inside:                                    # inside the hole the walls hold y
-            self.gy += self.vy * dt
+            self.gy = float(np.clip(self.gy + self.vy * dt, -REACH[1], REACH[1]))
         else:                                             # ... within its clearance, where the chamfer led it
             self.gy = float(np.clip(self.gy, self.by - CLEARANCE, self.by + CLEARANCE))
         rotating = self.dphi > 0

@@ -163,6 +163,18 @@ def test_peg_drops_when_the_key_meets_the_keyway_in_every_demonstration():
         assert info["success"]
 
 
+def test_peg_arm_stays_in_its_workspace_and_in_view():
+    """A policy that keeps moving one way (measured: -y for 387 steps) meets the arm's reach, and every camera still
+    renders (it used to fail in OpenCV once the arm passed the depth camera)."""
+    env = sim.make("peg_insertion", sensors=sim.SensorConfig(enabled=("rgb", "depth"), **SMALL))
+    env.reset(0)
+    for signs in ([0, -1, 0, 0], [-1, 0, 0, 0], [0, 1, 0, 0], [1, 0, 0, 0]):
+        for _ in range(120):
+            obs, *_ = env.step(env.move_for(np.array(signs)))
+        assert abs(env.gy) <= 13.0 and abs(env.g[0]) <= 27.0
+        assert obs["samples"]["depth"] and obs["samples"]["rgb"]
+
+
 def test_peg_lowered_beside_the_base_is_not_inserted():
     """Down to the table beside the base is as low as the hole's bottom; only the hole counts."""
     env = sim.make("peg_insertion", sensors=NONE)
