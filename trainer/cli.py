@@ -46,7 +46,7 @@ def register(sub):
                         "(its markers' position is the signal) or a fixed depth camera; default: the task spec's "
                         "fixed_cameras; none: every camera cropped")
     p.add_argument("--select", help="best.pt by onset (validation onset error of the stage-ending actions, "
-                                    "default) | acc (validation accuracy)")
+                                    "default) | decisions (onset plus stop error) | acc (validation accuracy)")
     p.add_argument("--precision", help="training arithmetic: auto (bf16 autocast where native, default) | fp32 | bf16")
     p.add_argument("--pretrained", help="torchvision ResNet-18 state-dict file to start the encoders from")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu); torchrun for several GPUs")

@@ -46,7 +46,8 @@ class TrainConfig:
     max_batches: int | None = None   # per epoch (dry runs, tests)
     eval_batch_size: int = 64
     val_episodes: int | None = None   # validate on this many validation episodes, evenly spread (None: all)
-    select: str = "onset"         # best.pt by: onset (validation onset error, lower) | acc (validation accuracy)
+    select: str = "onset"         # best.pt by: onset (validation onset error, lower) | decisions (onset + stop
+    #   error, lower) | acc (validation accuracy)
     balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
     #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch
 
@@ -233,9 +234,11 @@ def balanced_weights(ts: TrainSet, idx, prior: torch.Tensor, balance: float) -> 
 
 
 def selection_score(metrics: dict, select: str) -> float:
-    """Higher is better: the negated validation onset error, or the validation accuracy (training accuracy
-    without a validation split)."""
-    if select == "onset" and "val_onset_err" in metrics:
+    """Higher is better: the negated validation onset error (`decisions`: plus the stop error), or the validation
+    accuracy (training accuracy without a validation split)."""
+    if select == "decisions" and "val_stop_err" in metrics:
+        return -metrics["val_onset_err"] - metrics["val_stop_err"] + 1e-3 * metrics["val_balanced_acc"]
+    if select in ("onset", "decisions") and "val_onset_err" in metrics:
         return -metrics["val_onset_err"] + 1e-3 * metrics["val_balanced_acc"]
     return metrics.get("val_acc", metrics["train_acc"])
 
@@ -337,8 +340,8 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
         resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
-        if tc.select not in ("onset", "acc"):
-            raise UserError(f"--select {tc.select!r}: choose onset or acc")
+        if tc.select not in ("onset", "decisions", "acc"):
+            raise UserError(f"--select {tc.select!r}: choose onset, decisions or acc")
         prior = log_prior(ts, train_idx, ts.info.num_actions).to(device)
         sample_weights = balanced_weights(ts, train_idx, prior.cpu(), tc.balance) if tc.balance else None
         metrics = {}

@@ -140,6 +140,11 @@ def test_checkpoint_choice_prefers_timely_decisions_over_frame_accuracy():
     decides = {"val_acc": 0.86, "val_onset_err": 2.0, "val_balanced_acc": 0.8, "train_acc": 0.9}
     assert selection_score(decides, "onset") > selection_score(repeat, "onset")
     assert selection_score(decides, "acc") < selection_score(repeat, "acc")
+    # decisions: the same onset error, but one checkpoint stops its moves where the demonstrator does
+    stops = {**decides, "val_stop_err": 1.0}
+    runs_on = {**decides, "val_stop_err": 6.0}
+    assert selection_score(stops, "decisions") > selection_score(runs_on, "decisions")
+    assert selection_score(stops, "onset") == selection_score(runs_on, "onset")
 
 
 def test_peg_lateral_offset_is_recoverable_from_the_depth_view(tmp_path):
