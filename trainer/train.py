@@ -178,7 +178,7 @@ def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen
     dtype = resolve_precision(cfg.train.precision, torch.device(device))
     with torch.autocast(torch.device(device).type, dtype=dtype, enabled=dtype != torch.float32):
         out = model(batch)
-        loss, parts = loss_fn(out, batch, cfg.loss, log_prior, hold_id(ts))
+        loss, parts = loss_fn(out, batch, cfg.loss, log_prior, ts.spec.hold.id)
     out = {k: v.float() if torch.is_tensor(v) else v for k, v in out.items()}
     pred = out["logits"].argmax(1)
     stats = {"n": len(idx), "loss": float(loss.detach()) * len(idx), "acc": int((pred == batch["action"]).sum())}
@@ -215,11 +215,7 @@ def evaluate(model, ts: TrainSet, idx, cfg: RunConfig, device) -> dict:
     a = ts.a
     names = [x.name for x in ts.spec.actions]
     return {**summarise(total), **decision_metrics(a["action"][rows], a["stage"][rows], a["episode"][rows],
-                                                   a["step"][rows], pred, names, list(ts.spec.stages), hold_id(ts))}
-
-
-def hold_id(ts: TrainSet) -> int | None:
-    return next((a.id for a in ts.spec.actions if a.is_hold), None)
+                                                   a["step"][rows], pred, names, list(ts.spec.stages), ts.spec.hold.id)}
 
 
 def log_prior(ts: TrainSet, idx, num_actions: int) -> torch.Tensor:
