@@ -41,6 +41,9 @@ class PegConfig:
     key_error_range_deg: tuple = (20.0, 200.0)    # initial hidden angle from the key to the keyway (+phi)
     max_seconds: float = 120.0
     expert_noise: float = 1.0
+    # In this share of demonstrations the expert misjudges x by 0.8-2 cm, lands on the base's top and slides the peg
+    # into the hole: demonstrations that show the recovery a policy needs, as DART's noise injection does.
+    recover_p: float = 0.3
 
 
 class PegEnv(Env):
@@ -260,8 +263,9 @@ class PegEnv(Env):
 
 
 class PegExpert:
-    """Aligns in x and y (random order, with hesitations, sometimes overshooting in x and coming back), descends
-    until the key meets the shoulder and presses it firmly (noticing it a few pushes late), turns +phi until the key
+    """Aligns in x and y (random order, with hesitations, sometimes overshooting in x and coming back, sometimes
+    misjudging x: then it lands on the base's top and slides the peg over to the hole), descends until the key meets
+    the shoulder and presses it firmly (noticing it a few pushes late), turns +phi until the key
     drops into the keyway, then inserts to the bottom; a short random pause may precede each phase."""
 
     def __init__(self, env: PegEnv, seed: int):
@@ -274,7 +278,15 @@ class PegExpert:
         self.aim = r.normal(0, 0.12 * k)                   # within the chamfer: it guides the rest
         self.overshoot = 3 * int(r.random() < 0.25 * k)    # steps past the hole in x, then corrected
         self.gaps = {p: int(r.integers(0, 3)) for p in ("descend", "rotate", "insert")}   # pauses before a phase
+        # a misjudged x alignment, found out on touching the base's top (drawn last: other draws keep their seeds)
+        self.misjudge = float(r.uniform(0.8, 2.0) * r.choice([-1, 1])) if r.random() < env.cfg.recover_p * k else 0.0
         self.phase, self.travel = "align", None
+
+    def _on_top(self):
+        """The peg rests on the base's top beside the hole, pressed down (the gel compressed by half its travel)."""
+        env, peg = self.env, self.env.peg
+        pressed = env.g[1] - (peg.position.y + PEG_L) < -0.5 * MAX_COMP
+        return pressed and peg.position.y > BASE_TOP - 0.1
 
     def _enter(self, phase):
         self.phase, self.wait = phase, self.gaps[phase]
@@ -291,7 +303,7 @@ class PegExpert:
         if self.phase == "align":
             if self.travel is None:
                 self.travel = 1.0 if env.bx + self.aim > env.g[0] else -1.0
-            goal = env.bx + self.aim + self.travel * self.overshoot * step
+            goal = env.bx + self.aim + self.misjudge + self.travel * self.overshoot * step
             ex, ey = env.g[0] - goal, env.gy - env.by
             if self.overshoot and abs(ex) <= step / 2:
                 self.overshoot = 0                         # went past the hole: come back
@@ -305,6 +317,11 @@ class PegExpert:
             self._enter("descend")
             if self.wait:
                 return self.act(obs, info)
+        if self.phase == "descend" and self.misjudge and self._on_top():
+            ex = env.g[0] - (env.bx + self.aim)        # slide along the top until the chamfer takes the peg
+            if abs(ex) > step / 2:
+                return sign(0, -np.sign(ex))
+            self.misjudge = 0.0
         if self.phase == "descend":
             if "key_contact" not in env.fired or (info or env.info())["truth"]["key_force_n"] < PRESS_N:
                 return sign(2, -1)

@@ -16,6 +16,9 @@ def register(sub):
     q.add_argument("--audio", default="window", metavar="MODE",
                    help="window: six 0.5 s pieces of the last 3 s (paper, default) | anchored: the 0.5 s before each "
                         "frame's step, so streaming inference encodes one new piece per step")
+    q.add_argument("--frames", type=int, metavar="T",
+                   help="frames per modality in one observation, over the last 3 s (default: the task spec's "
+                        "frames, else the paper's 6)")
     q.set_defaults(func=cmd_trainset_build)
 
     p = sub.add_parser("train", help="train MS-Bot, a baseline or an ablation on a training set")
@@ -58,12 +61,15 @@ def register(sub):
 
 
 def cmd_trainset_build(args):
+    from collector import UserError
     from collector.format.curation import curation
 
     from .trainset import BuildOptions, Preprocess, build
     c = curation(args)
+    if args.frames is not None and not 1 <= args.frames <= 30:
+        raise UserError(f"--frames {args.frames}: must be between 1 and 30")
     opts = BuildOptions(split=c["split"] or (1, 0), only_accepted=c["only_accepted"], labels=c["prefer"],
-                        task=c["task"], seed=c["seed"], pre=Preprocess(audio_mode=args.audio))
+                        task=c["task"], seed=c["seed"], pre=Preprocess(audio_mode=args.audio), frames=args.frames)
     m = build(args.dataset, args.out, opts)
     print(f"{args.out}: {m['samples']} samples from {len(m['episodes'])} {m['task']} episodes "
           f"(train {m['counts']['train']}, val {m['counts']['val']})")

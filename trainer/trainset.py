@@ -282,6 +282,7 @@ class BuildOptions:
     task: str | None = None
     seed: int = 0
     pre: Preprocess = field(default_factory=Preprocess)
+    frames: int | None = None            # T; None: the task spec's `frames`, else pre.frames (the paper's 6)
 
 
 def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None) -> dict:
@@ -308,7 +309,7 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
         with ds.open(chosen[0].episode.id) as ep:
             spec = ep.spec
             kinds = {m: ep.kind(m) for m in spec.modalities if m in ep.streams}
-            pre = replace(pre, stored_as=tuple(f"{m}={ep.encoding(m)}" for m, k in kinds.items()
+            pre = replace(pre, frames=opts.frames or spec.frames or pre.frames, stored_as=tuple(f"{m}={ep.encoding(m)}" for m, k in kinds.items()
                                                            if k in ("image", "depth")))
         info = TaskInfo.from_spec(spec, kinds, pre)
         tmp = out.with_name(out.name + ".tmp")

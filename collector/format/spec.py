@@ -102,6 +102,8 @@ class TaskSpec:
     # cameras that never move relative to the workspace (a tripod facing the base): the trainer gives their frames
     # no random crop, so where a thing sits in the image stays what it says (`msbot train --fixed-view` overrides)
     fixed_cameras: tuple[str, ...] = ()
+    # the brief history T: frames of each modality in one observation (None: the paper's 6, over the last 3 s)
+    frames: int | None = None
     source: str = field(default="", repr=False)   # the TOML text, stored in every episode
 
     @property
@@ -241,7 +243,7 @@ class _Parser:
     def task(self) -> TaskSpec:
         d = self.doc
         known = {"name", "control_hz", "modalities", "stages", "default_rules", "sim", "test_sim", "description",
-                 "actions", "parameters", "rules", "continuous_actions", "fixed_cameras"}
+                 "actions", "parameters", "rules", "continuous_actions", "fixed_cameras", "frames"}
         for key in d:
             if key not in known:
                 self.fail(key, f"unknown field (known: {', '.join(sorted(known))})")
@@ -264,6 +266,9 @@ class _Parser:
             if m not in modalities or m == "audio":
                 self.fail(f"fixed_cameras[{i}]", f"{m!r} is not a camera modality of this task "
                                                  f"({', '.join(x for x in modalities if x != 'audio')})")
+        frames = self.get(d, "frames", int, "", None)
+        if frames is not None and not 1 <= frames <= 30:
+            self.fail("frames", f"must be between 1 and 30, got {frames}")
         params = {k: self.parameter(k, v) for k, v in self.get(d, "parameters", dict, "", {}).items()}
         rules_doc = self.get(d, "rules", dict, "")
         if not rules_doc:
@@ -277,7 +282,7 @@ class _Parser:
                         description=self.get(d, "description", str, "").strip(),
                         sim=self.get(d, "sim", str, "", None), test_sim=self.get(d, "test_sim", dict, "", {}),
                         continuous_actions=self.continuous(d.get("continuous_actions")), fixed_cameras=fixed,
-                        source=self.text)
+                        frames=frames, source=self.text)
 
     def continuous(self, c) -> ContinuousActions | None:
         if c is None:

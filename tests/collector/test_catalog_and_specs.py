@@ -36,7 +36,8 @@ def test_shipped_specs_describe_the_paper_tasks():
     assert pour.rule_set("code").trim_leading_holds == 10
     assert pour.resolve_params({"target_mass_g": "60"}) == {"initial_mass_g": 90, "target_mass_g": 60}
     assert pour.action_for_signs([0, 0, 0, -1]).name == "phi-"
-    assert peg.fixed_cameras == ("rgb", "depth") and pour.fixed_cameras == ()
+    assert peg.fixed_cameras == ("depth",) and pour.fixed_cameras == ()
+    assert peg.frames == 1 and pour.frames is None          # None: the paper's brief history of 6
 
 
 BASE = (ROOT / "collector/tasks/peg_insertion.toml").read_text()
@@ -53,7 +54,9 @@ BASE = (ROOT / "collector/tasks/peg_insertion.toml").read_text()
     (lambda s: s.replace('control_hz = 5', 'control_hz = "fast"'), "control_hz"),
     (lambda s: s.replace('name = "peg_insertion"\n', ''), "name"),
     (lambda s: s + "\n[parameters.speed]\nvalues = [1, 2]\ndefault = 3\n", "parameters.speed.default"),
-    (lambda s: s.replace('fixed_cameras = ["rgb", "depth"]', 'fixed_cameras = ["rgb", "audio"]'), "fixed_cameras[1]"),
+    (lambda s: s.replace('fixed_cameras = ["depth"]', 'fixed_cameras = ["depth", "audio"]'), "fixed_cameras[1]"),
+    (lambda s: s.replace('frames = 1', 'frames = 0'), "frames"),
+    (lambda s: s.replace('frames = 1', 'frames = "one"'), "frames"),
 ])
 def test_bad_spec_names_file_and_field(tmp_path, edit, field):
     path = tmp_path / "broken.toml"

@@ -163,6 +163,31 @@ def test_peg_drops_when_the_key_meets_the_keyway_in_every_demonstration():
         assert info["success"]
 
 
+def _landings_beside_the_hole(log):
+    """Steps at which the peg rests on the base's top more than the chamfer's reach (0.6 cm) off the hole in x."""
+    out = []
+    for i, (_, inf) in enumerate(log):
+        tip, base = inf["truth"]["peg_tip_m"], inf["truth"]["base_m"]
+        if tip[2] > base[2] - 0.001 and tip[2] < base[2] + 0.002 and abs(tip[0] - base[0]) > 0.006:
+            out.append(i)
+    return out
+
+
+def test_peg_expert_recovers_from_a_misjudged_alignment():
+    """recover_p: some demonstrations land beside the hole and slide the peg over until the chamfer takes it, so a
+    policy sees how to recover from its own misalignment; with recover_p=0 no demonstration lands beside it."""
+    for seed in range(6):
+        env, info, log = run_expert("peg_insertion", seed, recover_p=1.0)
+        landed = _landings_beside_the_hole(log)
+        assert landed, seed                                     # it misjudged and touched down beside the hole
+        dx = [abs(inf["truth"]["peg_tip_m"][0] - inf["truth"]["base_m"][0]) for _, inf in log]
+        assert dx[landed[-1] + 1] < dx[landed[0]] - 0.002, seed   # it slid towards the hole on the top
+        assert info["success"], seed
+    for seed in range(6):
+        env, info, log = run_expert("peg_insertion", seed, recover_p=0.0)
+        assert not _landings_beside_the_hole(log) and info["success"], seed
+
+
 def test_peg_arm_stays_in_its_workspace_and_in_view():
     """A policy that keeps moving one way (measured: -y for 387 steps) meets the arm's reach, and every camera still
     renders (it used to fail in OpenCV once the arm passed the depth camera)."""

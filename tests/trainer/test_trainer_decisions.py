@@ -162,7 +162,8 @@ def test_peg_lateral_offset_is_recoverable_from_the_depth_view(tmp_path):
             record_scripted(ds, spec, spec.resolve_params({}), seed=k, sim_params={"sensors": sensors})
     build(tmp_path / "peg", tmp_path / "ts", BuildOptions(split=(7, 3), labels=("truth",)))
     ts = TrainSet(tmp_path / "ts")
-    assert ts.info.fixed_cameras == ["rgb", "depth"]               # the spec's: train() does not random-crop them
+    assert ts.info.fixed_cameras == ["depth"]                      # the spec's: train() does not random-crop it
+    assert ts.pre.frames == 1 and ts.a["frame_index"].shape[1] == 1   # the spec's brief history
     kp = probe_pose(ts, "depth", 1, steps=300)
     avg = probe_pose(ts, "depth", 1, steps=300, keypoints=False)
     assert kp["rmse"] < 0.3 * kp["std"], kp                      # measured: 0.23 of the spread, 0.42 cm

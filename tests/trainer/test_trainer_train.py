@@ -117,7 +117,17 @@ def test_cli_trains_and_bad_input_is_one_line(pouring_ts, tmp_path, capsys):
                  ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--fixed-view", "audio"],   # not a camera
                  ["train", str(tmp_path / "nothing"), str(tmp_path / "x")],
                  ["trainset", "build", str(pouring_ts / "ds"), str(tmp_path / "t"), "--labels", "human,magic"],
+                 ["trainset", "build", str(pouring_ts / "ds"), str(tmp_path / "t"), "--frames", "0"],
                  ["trainset", "build", str(tmp_path / "nothing"), str(tmp_path / "t")]):
         assert msbot(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
+
+
+def test_trainset_frames_come_from_the_spec_unless_given(pouring_ts, tmp_path, capsys):
+    """The brief history T: --frames, else the task spec's `frames`, else the paper's 6 (pouring sets none)."""
+    assert TrainSet(pouring_ts / "ts").pre.frames == 6
+    assert msbot(["trainset", "build", str(pouring_ts / "ds"), str(tmp_path / "t2"), "--frames", "2",
+                  "--labels", "truth"]) == 0
+    ts = TrainSet(tmp_path / "t2")
+    assert ts.pre.frames == 2 and ts.a["frame_index"].shape[1] == 2
