@@ -309,8 +309,8 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
         with ds.open(chosen[0].episode.id) as ep:
             spec = ep.spec
             kinds = {m: ep.kind(m) for m in spec.modalities if m in ep.streams}
-            pre = replace(pre, frames=opts.frames or spec.frames or pre.frames, stored_as=tuple(f"{m}={ep.encoding(m)}" for m, k in kinds.items()
-                                                           if k in ("image", "depth")))
+            pre = replace(pre, frames=opts.frames or spec.frames or pre.frames,
+                          stored_as=tuple(f"{m}={ep.encoding(m)}" for m, k in kinds.items() if k in ("image", "depth")))
         info = TaskInfo.from_spec(spec, kinds, pre)
         tmp = out.with_name(out.name + ".tmp")
         if tmp.exists():
