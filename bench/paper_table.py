@@ -412,9 +412,8 @@ def targets(stats: dict, plan: Plan) -> list[str]:
     out.append(f"MS-Bot insertion >= 80 % (8 of 10): {'met' if n >= 0.8 * plan.eval_episodes else 'NOT met'} "
                f"({n:.1f} of {plan.eval_episodes})")
     top = max(peg(b) for b in BASELINES)
-    highest = n > top or (n == top and n > 0)   # a tie at zero insertions says nothing
-    out.append(f"MS-Bot insertion count highest: {'met' if highest else 'NOT met'} "
-               f"({n:.1f} vs best baseline {top:.1f})")
+    verdict = "met" if n > top else "NOT met, tied" if n == top else "NOT met"   # a tie is not the highest
+    out.append(f"MS-Bot insertion count highest: {verdict} ({n:.2f} vs best baseline {top:.2f})")
     return out
 
 
