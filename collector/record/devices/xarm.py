@@ -69,6 +69,9 @@ class XArmRobot:
             if not getattr(self.arm, "connected", False):
                 raise DeviceError(f"xArm {self.ip}: no controller answers (check the address and the cable)")
             self.arm.clean_error()
+            # ask the controller: error_code otherwise comes from the report stream, whose first frame may not have
+            # arrived yet (an E-stop at connect then read as no error)
+            self.arm.get_err_warn_code()
             if self.arm.error_code:
                 code = self.arm.error_code
                 self.disconnect()
