@@ -278,7 +278,7 @@ class PegExpert:
         self.aim = r.normal(0, 0.12 * k)                   # within the chamfer: it guides the rest
         self.overshoot = 3 * int(r.random() < 0.25 * k)    # steps past the hole in x, then corrected
         self.gaps = {p: int(r.integers(0, 3)) for p in ("descend", "rotate", "insert")}   # pauses before a phase
-        # a misjudged x alignment, found out on touching the base's top (drawn after the draws above: they are unchanged)
+        # a misjudged x alignment, found out on touching the base's top (drawn after the draws above: unchanged)
         self.misjudge = float(r.uniform(0.8, 2.0) * r.choice([-1, 1])) if r.random() < env.cfg.recover_p * k else 0.0
         self.phase, self.travel = "align", None
 
