@@ -317,13 +317,13 @@ class PegExpert:
             self._enter("descend")
             if self.wait:
                 return self.act(obs, info)
-        if self.phase == "descend" and self.misjudge and self._on_top():
-            ex = env.g[0] - (env.bx + self.aim)        # slide along the top until the chamfer takes the peg
-            if abs(ex) > step / 2:
-                return sign(0, -np.sign(ex))
-            self.misjudge = 0.0
         if self.phase == "descend":
-            if "key_contact" not in env.fired or (info or env.info())["truth"]["key_force_n"] < PRESS_N:
+            if self.misjudge and self._on_top():
+                ex = env.g[0] - (env.bx + self.aim)    # slide along the top until the chamfer takes the peg
+                if abs(ex) > step / 2:
+                    return sign(0, -np.sign(ex))
+                self.misjudge = 0.0
+            if "key_contact" not in env.fired or env.key_force < PRESS_N:
                 return sign(2, -1)
             if self.extra > 0:
                 self.extra -= 1

@@ -61,13 +61,10 @@ def register(sub):
 
 
 def cmd_trainset_build(args):
-    from collector import UserError
     from collector.format.curation import curation
 
     from .trainset import BuildOptions, Preprocess, build
     c = curation(args)
-    if args.frames is not None and not 1 <= args.frames <= 30:
-        raise UserError(f"--frames {args.frames}: must be between 1 and 30")
     opts = BuildOptions(split=c["split"] or (1, 0), only_accepted=c["only_accepted"], labels=c["prefer"],
                         task=c["task"], seed=c["seed"], pre=Preprocess(audio_mode=args.audio), frames=args.frames)
     m = build(args.dataset, args.out, opts)
