@@ -41,7 +41,7 @@ def run(out: str, variant: str, quick: bool) -> dict:
     name, o = parse(variant)
     plan = pt.Plan.quick() if quick else pt.Plan()
     run_dir = Path(out) / "variants" / name
-    epochs = int(o.get("epochs", plan.epochs))
+    epochs = int(o.get("epochs", plan.epochs["pouring"]))
     cfg = make_config("msbot", None, "small", train__epochs=min(epochs, 2) if quick else epochs,
                       train__max_batches=int(o.get("batches", plan.batches)), train__seed=int(o.get("seed", 0)),
                       train__lr=plan.lr, train__balance=float(o.get("balance", plan.balance)), train__threads=1,
