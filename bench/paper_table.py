@@ -63,7 +63,8 @@ COST = {"record": {"pouring": 3.0, "peg_insertion": 1.3},     # per scripted epi
 @dataclass
 class Plan:
     # demonstrations per setting, (train, validation): the paper's 20 / 10 for pouring, whose model pools its four
-    # settings (80 / 40); the peg's one setting gets 110 / 20 (with 20, MS-Bot inserted 4/10 against 8/10)
+    # settings (80 / 40); the peg's one setting gets 110 / 20 (over 15 epochs MS-Bot inserted 4/10 with 20 training
+    # demonstrations, 8/10 with 110)
     split: dict = field(default_factory=lambda: {"pouring": (20, 10), "peg_insertion": (110, 20)})
     # best.pt by (trainer/train.py select): pouring by the onset error of its stage-ending decisions; the peg by
     # validation accuracy, since its onsets (first turn, the drop) are met from the first epoch, whose model cannot
@@ -71,7 +72,7 @@ class Plan:
     # 3/10 (over 15 epochs 8/10)
     select: dict = field(default_factory=lambda: {"pouring": "onset", "peg_insertion": "acc"})
     # per task: the warm-up epoch (stage tokens set after it) and the rest; the peg's 110 demonstrations need more
-    # (MS-Bot inserted 3/10 after 5 epochs, 8/10 after 15)
+    # (MS-Bot inserted 3/10 after 5 epochs, 8/10 after 15; after 10, in the paper table, 6, 8 and 8 over three seeds)
     epochs: dict = field(default_factory=lambda: {"pouring": 5, "peg_insertion": 10})
     batches: int = 150                    # per epoch, batch 32: a fresh random subset of the training set each epoch
     lr: float = 5e-4                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
