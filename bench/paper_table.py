@@ -153,7 +153,7 @@ def estimate(plan: Plan) -> dict:
         for m in METHODS:
             train_s = plan.epochs[task] * (plan.batches * COST["batch"][m] + val * COST["val"])
             if m == "msbot":
-                train_s += demos * plan.split[task][0] / plan.demos(task) * steps * COST["val"]   # stage tokens: a pass
+                train_s += n_set * plan.split[task][0] * steps * COST["val"]   # stage tokens: a training-set pass
             eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task] / COST["eval_parallel"]
             per_job[(task, m)] = (train_s, eval_s)
     for j in first_jobs(plan):

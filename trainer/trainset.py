@@ -45,6 +45,7 @@ import numpy as np
 from collector import Dataset, UserError, parse_task
 from collector.format.atomic import write_text
 from collector.format.catalog import DEFAULT_PREFERENCE
+from collector.format.spec import MAX_FRAMES
 from collector.progress import progress
 
 FORMAT = "msbot-trainset/1"
@@ -291,8 +292,8 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
     pre = opts.pre
     if pre.audio_mode not in AUDIO_MODES:
         raise UserError(f"--audio {pre.audio_mode!r}: choose one of {', '.join(AUDIO_MODES)}")
-    if opts.frames is not None and not 1 <= opts.frames <= 30:   # the range a spec's `frames` may take
-        raise UserError(f"--frames {opts.frames}: must be between 1 and 30")
+    if opts.frames is not None and not 1 <= opts.frames <= MAX_FRAMES:
+        raise UserError(f"--frames {opts.frames}: must be between 1 and {MAX_FRAMES}")
     out = Path(out)
     if out.exists():
         raise UserError(f"{out}: already exists; choose a new output directory")

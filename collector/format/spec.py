@@ -17,6 +17,7 @@ from ..errors import SpecError
 TASKS_DIR = Path(__file__).parent.parent / "tasks"
 MODALITIES = ("rgb", "depth", "tactile", "audio")
 STEP_FIELDS = ("dx_mm", "dy_mm", "dz_mm", "dphi_deg")
+MAX_FRAMES = 30    # the brief history T a spec (`frames`) or `msbot trainset build --frames` may ask for
 # Keys that control the recording session; no motion binding may reuse them.
 EPISODE_KEYS = {"enter": "save and start the next episode", "n": "save and start the next episode",
                 "backspace": "discard and re-record", "r": "discard and re-record",
@@ -267,8 +268,8 @@ class _Parser:
                 self.fail(f"fixed_cameras[{i}]", f"{m!r} is not a camera modality of this task "
                                                  f"({', '.join(x for x in modalities if x != 'audio')})")
         frames = self.get(d, "frames", int, "", None)
-        if frames is not None and not 1 <= frames <= 30:
-            self.fail("frames", f"must be between 1 and 30, got {frames}")
+        if frames is not None and not 1 <= frames <= MAX_FRAMES:
+            self.fail("frames", f"must be between 1 and {MAX_FRAMES}, got {frames}")
         params = {k: self.parameter(k, v) for k, v in self.get(d, "parameters", dict, "", {}).items()}
         rules_doc = self.get(d, "rules", dict, "")
         if not rules_doc:
