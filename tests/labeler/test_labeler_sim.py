@@ -9,7 +9,9 @@ from labeler.rules import label_dataset
 pytest.importorskip("sim", reason="the simulator package is not importable")
 from collector.record.scripted import record_scripted  # noqa: E402
 
-SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000}}
+# labels come from the actions: small sensors at the control rate, so recording costs little beyond the physics
+SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000,
+                     "rgb_hz": 5.0, "depth_hz": 5.0, "tactile_hz": 5.0}}
 
 
 @pytest.fixture(scope="module")

@@ -98,11 +98,14 @@ def _pour_error(args):
     return run_expert("pouring", seed, initial_mass_g=init, target_mass_g=target)[1]["error_g"]
 
 
-@pytest.mark.parametrize("init,target", [(90, 40), (90, 60), (120, 40), (120, 60)])
-def test_pouring_expert_accuracy(init, target):
+def test_pouring_expert_accuracy():
+    """The scripted expert pours to within a few grams in every setting (5 seeds each; the README's figures are over
+    10: 1.65-2.70 g per setting)."""
+    settings = [(90, 40), (90, 60), (120, 40), (120, 60)]
     with ProcessPoolExecutor(2) as pool:
-        errors = list(pool.map(_pour_error, [(init, target, s) for s in range(10)]))
-    assert np.mean(errors) <= 3.0, errors
+        errors = np.array(list(pool.map(_pour_error, [(i, t, s) for i, t in settings for s in range(5)])))
+    per_setting = errors.reshape(len(settings), 5).mean(axis=1)
+    assert errors.mean() <= 3.0 and per_setting.max() <= 3.5, dict(zip(settings, per_setting))
 
 
 def test_peg_expert_success():

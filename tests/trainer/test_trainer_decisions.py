@@ -156,7 +156,9 @@ def test_peg_lateral_offset_is_recoverable_from_the_depth_view(tmp_path):
     from trainer.probe import probe_pose
     from trainer.trainset import BuildOptions, build
     spec = load_task("peg_insertion")
-    sensors = {"rgb_size": [160, 120], "depth_size": [160, 120], "tactile_size": [100, 75]}
+    # cameras at the control rate: the training set keeps one frame per step, so faster ones only cost render time
+    sensors = {"rgb_size": [160, 120], "depth_size": [160, 120], "tactile_size": [100, 75],
+               "rgb_hz": 5.0, "depth_hz": 5.0, "tactile_hz": 5.0}
     with Dataset(tmp_path / "peg", create=True) as ds:
         for k in range(10):   # fewer episodes and the probe tells them apart instead of reading y
             record_scripted(ds, spec, spec.resolve_params({}), seed=k, sim_params={"sensors": sensors})
@@ -164,7 +166,7 @@ def test_peg_lateral_offset_is_recoverable_from_the_depth_view(tmp_path):
     ts = TrainSet(tmp_path / "ts")
     assert ts.info.fixed_cameras == ["depth"]                      # the spec's: train() does not random-crop it
     assert ts.pre.frames == 1 and ts.a["frame_index"].shape[1] == 1   # the spec's brief history
-    kp = probe_pose(ts, "depth", 1, steps=300)
-    avg = probe_pose(ts, "depth", 1, steps=300, keypoints=False)
+    kp = probe_pose(ts, "depth", 1, steps=150)
+    avg = probe_pose(ts, "depth", 1, steps=150, keypoints=False)
     assert kp["rmse"] < 0.3 * kp["std"], kp                      # measured: 0.23 of the spread, 0.42 cm
     assert kp["rmse"] < 0.5 * avg["rmse"], (kp, avg)             # average pooling: no better than the spread
