@@ -23,6 +23,7 @@ class Terminal:
             os.environ["COLUMNS"] = "160"
             os.execv(MSBOT, [MSBOT, "collect", *map(str, args)])
         self.out = b""
+        self.mark = 0        # where the output stood when the last key was sent: what came before answers older keys
         self.status = None
 
     def pump(self, seconds: float):
@@ -36,18 +37,21 @@ class Terminal:
                     return
 
     def wait_for(self, text: bytes, timeout: float = 30.0):
+        """Wait until `text` appears in what was printed since the last key was sent."""
         end = time.monotonic() + timeout
-        while text not in self.out:
+        while text not in self.out[self.mark:]:
             assert time.monotonic() < end, f"never saw {text!r}; output tail: {self.out[-1500:]!r}"
             self.pump(0.05)
 
     def send(self, data: bytes, then: float = 0.3):
+        self.mark = len(self.out)
         os.write(self.fd, data)
         self.pump(then)
 
     def hold(self, key: bytes, seconds: float):
         """A held key as a terminal's auto-repeat delivers it: the sequence ~30 times a second."""
         end = time.monotonic() + seconds
+        self.mark = len(self.out)
         while time.monotonic() < end:
             os.write(self.fd, key)
             self.pump(1 / 30)

@@ -26,7 +26,7 @@ def test_keyboard_session_hold_rerecord_and_stop(tmp_path, terminal):
     t.pump(0.3)
     t.send(b"q")
     assert t.wait() == 0, t.out[-1500:]
-    assert b"2 episode(s) saved" in t.out
+    assert b"2 episode(s) saved" in t.out, t.out[-1500:]
     with Dataset(root) as ds:
         rows = sorted(ds.catalog.episodes(), key=lambda r: r.recorded_at + r.id)
         assert len(rows) == 2
