@@ -19,6 +19,10 @@ POURING = seq(("hold", 3), ("x+", 5), ("hold", 2), ("x-", 1), ("phi-", 6), ("hol
 POURING_TRUTH = [0] * 11 + [1] * 6 + [2] * 12 + [3] * 6
 PEG = seq(("x+", 4), ("y-", 3), ("z-", 6), ("phi+", 5), ("hold", 1), ("phi+", 2), ("z-", 7), ("hold", 1))
 PEG_TRUTH = [0] * 13 + [1] * 8 + [2] * 8
+# simulator settings for recorded demonstrations whose labels come from the actions: small sensors at the control
+# rate, so recording costs little beyond the physics
+SIM_SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000,
+                         "rgb_hz": 5.0, "depth_hz": 5.0, "tactile_hz": 5.0}}
 
 
 @pytest.fixture

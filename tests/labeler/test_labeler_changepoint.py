@@ -4,7 +4,7 @@ import itertools
 
 import numpy as np
 import pytest
-from labeler_testkit import ids, seq
+from labeler_testkit import SIM_SMALL, ids, seq
 
 from collector import Dataset, load_task
 from labeler.changepoint import ChangepointConfig, label_dataset, optimal_partition, segment
@@ -46,17 +46,13 @@ def test_fewer_steps_than_stages():
 pytest.importorskip("sim", reason="the simulator package is not importable")
 from collector.record.scripted import record_scripted  # noqa: E402
 
-# labels come from the actions: small sensors at the control rate, so recording costs little beyond the physics
-SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000,
-                     "rgb_hz": 5.0, "depth_hz": 5.0, "tactile_hz": 5.0}}
-
 
 @pytest.mark.parametrize("task", ["pouring", "peg_insertion"])
 def test_changepoint_agrees_with_physics_truth(tmp_path, task):
     spec = load_task(task)
     ds = Dataset(tmp_path / "ds", create=True)
     for seed in (0, 3):
-        record_scripted(ds, spec, spec.resolve_params({}), seed=seed, sim_params=SMALL)
+        record_scripted(ds, spec, spec.resolve_params({}), seed=seed, sim_params=SIM_SMALL)
     assert label_dataset(ds)["stored"] == 2
     r = evaluate(ds, "changepoint", "truth")
     assert r["episodes"] == 2 and r["accuracy"] >= 0.9 and r["worst_boundary_error"] <= 6, r

@@ -5,13 +5,10 @@ from collector import Dataset, load_task
 from collector.format.stages import boundaries_from_labels
 from labeler.evaluate import evaluate
 from labeler.rules import label_dataset
+from labeler_testkit import SIM_SMALL
 
 pytest.importorskip("sim", reason="the simulator package is not importable")
 from collector.record.scripted import record_scripted  # noqa: E402
-
-# labels come from the actions: small sensors at the control rate, so recording costs little beyond the physics
-SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_size": (80, 60), "audio_hz": 8000,
-                     "rgb_hz": 5.0, "depth_hz": 5.0, "tactile_hz": 5.0}}
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +16,7 @@ def sim_ds(tmp_path_factory):
     ds = Dataset(tmp_path_factory.mktemp("sim") / "ds", create=True)
     for task in ("pouring", "peg_insertion"):
         spec = load_task(task)
-        record_scripted(ds, spec, spec.resolve_params({}), seed=1, sim_params=SMALL)
+        record_scripted(ds, spec, spec.resolve_params({}), seed=1, sim_params=SIM_SMALL)
     yield ds
     ds.close()
 

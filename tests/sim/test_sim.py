@@ -101,10 +101,10 @@ def _pour_error(args):
 def test_pouring_expert_accuracy():
     """The scripted expert pours to within a few grams in every setting (5 seeds each; the README's figures are over
     10: 1.65-2.70 g per setting)."""
-    settings = [(90, 40), (90, 60), (120, 40), (120, 60)]
+    settings, seeds = [(90, 40), (90, 60), (120, 40), (120, 60)], 5
     with ProcessPoolExecutor(2) as pool:
-        errors = np.array(list(pool.map(_pour_error, [(i, t, s) for i, t in settings for s in range(5)])))
-    per_setting = errors.reshape(len(settings), 5).mean(axis=1)
+        errors = np.array(list(pool.map(_pour_error, [(i, t, s) for i, t in settings for s in range(seeds)])))
+    per_setting = errors.reshape(len(settings), seeds).mean(axis=1)
     assert errors.mean() <= 3.0 and per_setting.max() <= 3.5, dict(zip(settings, per_setting))
 
 
