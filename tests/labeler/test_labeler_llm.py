@@ -15,12 +15,14 @@ import pytest
 
 from collector import Dataset
 from collector.format.stages import labels_from_boundaries
+from collector.record.synthetic import make_episode
 from labeler.backends import BackendConfig, make_backend, price_of
 from labeler.llm import CACHE_DIR, ExamplePicker, LLMConfig, label_dataset
 from labeler.prompt import PromptConfig, build_prompt
 from labeler.rules import label_dataset as rule_label_dataset
 from labeler.rules import rule_labels
 from labeler.store import load_target
+from labeler_testkit import POURING, ids
 
 
 class FakeServer:
@@ -251,23 +253,24 @@ def cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])   # utime + stime
 
 
-def kill_when_busy(find_pid, sig, timeout_s: float = 120.0) -> dict:
+def kill_when_busy(find_pid, signals, timeout_s: float = 180.0) -> dict:
     """In a thread: wait for a model worker that is computing (its CPU time rises while it loads or holds a
-    request; an idle one waits on its pipe), and send it `sig`. Returns a dict that gets 'pid' once it has killed."""
-    done = {}
+    request; an idle one waits on its pipe), and send it the next of `signals`; each worker is killed at most once.
+    Returns a dict whose 'pids' lists the workers killed, in order."""
+    done = {"pids": []}
+    signals = list(signals)
 
     def watch():
         end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
+        while signals and time.monotonic() < end:
             pid = find_pid()
             try:
-                if pid:
+                if pid and pid not in done["pids"]:
                     t0 = cpu_ticks(pid)
                     time.sleep(0.05)
                     if cpu_ticks(pid) - t0 >= 2:   # two ticks (20 ms of CPU) in 50 ms: decoding
-                        os.kill(pid, sig)
-                        done["pid"] = pid
-                        return
+                        os.kill(pid, signals.pop(0))
+                        done["pids"].append(pid)
                     continue
             except (OSError, ValueError):
                 pass
@@ -276,11 +279,19 @@ def kill_when_busy(find_pid, sig, timeout_s: float = 120.0) -> dict:
     return done
 
 
-@pytest.mark.parametrize("sig", [signal.SIGSEGV, signal.SIGABRT, signal.SIGKILL])
-def test_local_model_crash_is_one_episode_fallback_and_the_worker_restarts(labelled, sig):
-    """The model process dies by a real signal mid-request on the second episode: that episode gets the rule
-    labels flagged as a crash fallback, a fresh worker labels the third, and what was stored stays."""
+CRASHES = (signal.SIGSEGV, signal.SIGABRT, signal.SIGKILL)
+
+
+def test_local_model_crashes_are_one_episode_fallback_each_and_the_worker_restarts(labelled, pouring):
+    """The model process dies by a real signal mid-request on the second, third and fourth of five episodes
+    (SIGSEGV, SIGABRT, SIGKILL): each gets the rule labels flagged as a crash fallback naming its signal, a fresh
+    worker takes the next, the fifth is labelled by the model, and what was stored stays."""
     pytest.importorskip("llama_cpp", reason="llama-cpp-python is not installed")
+    for k in (3, 4):   # two more episodes, so one run meets every signal and a recovery after the last
+        make_episode(labelled, pouring, ids(pouring, POURING), episode_id=f"pour-{k}", seed=k,
+                     rates={"rgb": 10.0, "tactile": 5.0, "audio": 10.0}, size=(32, 24))
+    rule_label_dataset(labelled, episodes=["pour-3", "pour-4"])
+    episodes = [f"pour-{k}" for k in range(5)]
     backend = make_backend(BackendConfig("local"))
     landed = []
     # one job: the episodes are asked in order; the watcher starts once the first (which loads the model) has landed
@@ -289,25 +300,28 @@ def test_local_model_crash_is_one_episode_fallback_and_the_worker_restarts(label
     def on_progress(row, out):
         landed.append((row.id, out))
         if len(landed) == 1:
-            killed.update(watcher=kill_when_busy(lambda: backend.worker.pid, sig))
+            killed.update(watcher=kill_when_busy(lambda: backend.worker.pid, CRASHES))
     try:
         s = label_dataset(labelled, BackendConfig("local"), LLMConfig(jobs=1, retries=0, use_cache=False),
-                          episodes=["pour-0", "pour-1", "pour-2"], backend=backend, on_progress=on_progress)
+                          episodes=episodes, backend=backend, on_progress=on_progress)
     finally:
         backend.close()
-    assert killed["watcher"].get("pid"), "the watcher never saw the worker busy"
-    assert sorted(e for e, _ in landed) == ["pour-0", "pour-1", "pour-2"] and s["stored"] == 3
+    assert len(killed["watcher"]["pids"]) == 3, "the watcher did not see three busy workers"
+    assert sorted(e for e, _ in landed) == episodes and s["stored"] == 5
     crashed = {e: out.info.get("crashed") for e, out in landed}
-    assert crashed["pour-0"] is None and crashed["pour-2"] is None
-    assert crashed["pour-1"] == f"local model crashed (signal {sig.value}, {sig.name})"
-    assert backend.worker.starts == 2   # restarted for the episode after the crash
-    rev = labelled.catalog.newest("pour-1", "llm")
-    assert rev.info["fallback"] and rev.info["crashed"]
-    assert rev.labels == labelled.catalog.newest("pour-1", "rule").labels
-    for e in ("pour-0", "pour-2"):   # labelled by the model (an answer, or a fallback after an invalid one)
+    assert crashed[episodes[0]] is None and crashed[episodes[4]] is None
+    for e, sig in zip(episodes[1:4], CRASHES):   # a fresh worker may die while it loads: then the message says so
+        assert crashed[e] in (f"local model crashed (signal {sig.value}, {sig.name})" + tail
+                              for tail in ("", " while loading")), crashed
+    assert backend.worker.starts == 4   # restarted for each episode after a crash
+    for e in episodes[1:4]:
+        rev = labelled.catalog.newest(e, "llm")
+        assert rev.info["fallback"] and rev.info["crashed"]
+        assert rev.labels == labelled.catalog.newest(e, "rule").labels
+    for e in (episodes[0], episodes[4]):   # labelled by the model (an answer, or a fallback after an invalid one)
         r = labelled.catalog.newest(e, "llm")
         assert r is not None and r.info["usage"]["calls"] == 1 and not r.info.get("crashed")
-    assert len(labelled.catalog.revisions(source="rule")) == 3   # nothing earlier was lost
+    assert len(labelled.catalog.revisions(source="rule")) == 5   # nothing earlier was lost
     assert_catalog_valid(labelled)
 
 
@@ -335,9 +349,9 @@ def test_cli_reports_a_segfault_as_one_line_and_exits_0(labelled, tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={k: v for k, v in os.environ.items() if k != "MSBOT_DEBUG"})
     # the first busy moment: loading the model or answering the first episode
-    watcher = kill_when_busy(lambda: worker_pid_of(proc.pid), signal.SIGSEGV)
+    watcher = kill_when_busy(lambda: worker_pid_of(proc.pid), [signal.SIGSEGV])
     out, err = proc.communicate(timeout=300)
-    assert watcher.get("pid")
+    assert watcher["pids"]
     assert proc.returncode == 0, err
     lines = [ln for ln in (out + err).splitlines() if "local model crashed" in ln and "on episode" in ln]
     assert len(lines) == 1 and "signal 11, SIGSEGV" in lines[0], out + err

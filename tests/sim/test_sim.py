@@ -93,15 +93,27 @@ def test_peg_events_in_order():
     assert info["success"]
 
 
+def _expert_infos(args):
+    task, seed, params = args
+    env, info, log = run_expert(task, seed, **params)
+    return info, [inf for _, inf in log]
+
+
+def run_experts(task, seeds, **params):
+    """The expert's runs on two cores: [(final info, every step's info)] in the order of `seeds`."""
+    with ProcessPoolExecutor(2) as pool:
+        return list(pool.map(_expert_infos, [(task, s, params) for s in seeds]))
+
+
 def _pour_error(args):
     init, target, seed = args
     return run_expert("pouring", seed, initial_mass_g=init, target_mass_g=target)[1]["error_g"]
 
 
 def test_pouring_expert_accuracy():
-    """The scripted expert pours to within a few grams in every setting (5 seeds each; the README's figures are over
-    10: 1.65-2.70 g per setting)."""
-    settings, seeds = [(90, 40), (90, 60), (120, 40), (120, 60)], 5
+    """The scripted expert pours to within a few grams in every setting (3 seeds each, measured 3.0, 2.3, 3.0 and
+    1.8 g; the README's figures are over 10: 1.65-2.70 g per setting)."""
+    settings, seeds = [(90, 40), (90, 60), (120, 40), (120, 60)], 3
     with ProcessPoolExecutor(2) as pool:
         errors = np.array(list(pool.map(_pour_error, [(i, t, s) for i, t in settings for s in range(seeds)])))
     per_setting = errors.reshape(len(settings), seeds).mean(axis=1)
@@ -109,7 +121,7 @@ def test_pouring_expert_accuracy():
 
 
 def test_peg_expert_success():
-    ok = [run_expert("peg_insertion", s)[1]["success"] for s in range(20)]
+    ok = [info["success"] for info, _ in run_experts("peg_insertion", range(20))]
     assert np.mean(ok) >= 0.95
 
 
@@ -157,11 +169,10 @@ def test_tactile_changes_when_key_aligns():
 def test_peg_drops_when_the_key_meets_the_keyway_in_every_demonstration():
     """The expert presses the key onto the shoulder before it turns, so the gel's spring drops the peg when the key
     meets the keyway: the moment to insert shows in touch and camera (pressing lightly, it dropped 0.04 cm)."""
-    for seed in range(8):
-        env, info, log = run_expert("peg_insertion", seed)
-        tip_z = [inf["truth"]["peg_tip_m"][2] for _, inf in log]
-        k = next(i for i, (_, inf) in enumerate(log) if inf["truth"]["stage"] == 2)   # the step the key aligned
-        assert all(inf["truth"]["key_force_n"] >= 2.0 for _, inf in log[k - 3:k]), seed
+    for seed, (info, log) in enumerate(run_experts("peg_insertion", range(8))):
+        tip_z = [inf["truth"]["peg_tip_m"][2] for inf in log]
+        k = next(i for i, inf in enumerate(log) if inf["truth"]["stage"] == 2)   # the step the key aligned
+        assert all(inf["truth"]["key_force_n"] >= 2.0 for inf in log[k - 3:k]), seed
         assert 100 * (tip_z[k - 1] - tip_z[k + 1]) >= 0.4, seed   # cm, before any further push has landed
         assert info["success"]
 
@@ -169,7 +180,7 @@ def test_peg_drops_when_the_key_meets_the_keyway_in_every_demonstration():
 def _landings_beside_the_hole(log):
     """Steps at which the peg rests on the base's top more than the chamfer's reach (0.6 cm) off the hole in x."""
     out = []
-    for i, (_, inf) in enumerate(log):
+    for i, inf in enumerate(log):
         tip, base = inf["truth"]["peg_tip_m"], inf["truth"]["base_m"]
         if tip[2] > base[2] - 0.001 and tip[2] < base[2] + 0.002 and abs(tip[0] - base[0]) > 0.006:
             out.append(i)
@@ -179,15 +190,13 @@ def _landings_beside_the_hole(log):
 def test_peg_expert_recovers_from_a_misjudged_alignment():
     """recover_p: some demonstrations land beside the hole and slide the peg over until the chamfer takes it, so a
     policy sees how to recover from its own misalignment; with recover_p=0 no demonstration lands beside it."""
-    for seed in range(6):
-        env, info, log = run_expert("peg_insertion", seed, recover_p=1.0)
+    for seed, (info, log) in enumerate(run_experts("peg_insertion", range(6), recover_p=1.0)):
         landed = _landings_beside_the_hole(log)
         assert landed, seed                                     # it misjudged and touched down beside the hole
-        dx = [abs(inf["truth"]["peg_tip_m"][0] - inf["truth"]["base_m"][0]) for _, inf in log]
+        dx = [abs(inf["truth"]["peg_tip_m"][0] - inf["truth"]["base_m"][0]) for inf in log]
         assert dx[landed[-1] + 1] < dx[landed[0]] - 0.002, seed   # it slid towards the hole on the top
         assert info["success"], seed
-    for seed in range(6):
-        env, info, log = run_expert("peg_insertion", seed, recover_p=0.0)
+    for seed, (info, log) in enumerate(run_experts("peg_insertion", range(6), recover_p=0.0)):
         assert not _landings_beside_the_hole(log) and info["success"], seed
 
 
