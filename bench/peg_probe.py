@@ -2,11 +2,15 @@
 lateral position y from the newest depth frame, prepared as the policy's input, under the depth window the
 training set chose (the moving foreground's range) and under the whole-frame window the trainer used before
 (0 mm to the frames' 99th percentile, the far background). The hole admits the peg within 0.3 cm of its axis and
-one y step is 0.375 cm, so a policy needs the offset to better than half a step (0.19 cm).
+one y step is 0.375 cm, so a policy needs the offset to better than half a step (0.19 cm). The same question for x,
+which only the colour camera shows (56 cm across its 140 px, against the depth camera's 28 cm for y): the gripper's
+x from the newest colour frame, at the policy's input resolution (64x48, the crop pooled by 2) and at the crop's
+full 128x96. (x is the arm's absolute position; the base's place along x, a second read from the same image, adds to
+what a policy must get right.)
 
     .venv/bin/python bench/peg_probe.py [--episodes 12] [--steps 400] [--seeds 3] [--trainset DIR]
 
-Prints the probes' validation RMSE (median over seeds) beside the spread of y itself.
+Prints the probes' validation RMSE (median over seeds) beside the spread of the axis itself.
 """
 from __future__ import annotations
 
@@ -58,6 +62,13 @@ def main():
             each = ", ".join(f"{x:.3f}" for x in rmse)
             print(f"  {name:22s} [{window[0]:6.0f}, {window[1]:6.0f}] mm: y RMSE {statistics.median(rmse):.3f} cm "
                   f"(runs {each}; y std {100 * runs[0]['std']:.2f} cm)", flush=True)
+        print("x from the colour view (keypoints):")
+        for name, downsample in (("64x48 (the policy's)", 2), ("128x96", 1)):
+            runs = [probe_pose(ts, "rgb", 0, args.steps, downsample=downsample, seed=s) for s in range(args.seeds)]
+            rmse = [100 * r["rmse"] for r in runs]
+            each = ", ".join(f"{x:.3f}" for x in rmse)
+            print(f"  {name:22s} x RMSE {statistics.median(rmse):.3f} cm (runs {each}; x std "
+                  f"{100 * runs[0]['std']:.2f} cm)", flush=True)
 
 
 if __name__ == "__main__":

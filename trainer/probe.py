@@ -27,7 +27,7 @@ def probe_pose(trainset, modality: str, axis: int, steps: int = 300, downsample:
     kind, channels = kinds[modality], next(c for m, _, c in ts.info.modalities if m == modality)
     pre = replace(ts.pre, downsample=downsample)
     info = replace(ts.info, depth_range_mm=list(window)) if window is not None else ts.info
-    frames = np.asarray(ts.a[f"frames_{modality}"])
+    frames = np.array(ts.a[f"frames_{modality}"])   # a writable copy: torch warns on read-only memory maps
     target = np.asarray(ts.a["pose"])[:, axis].astype(np.float32)
     split = np.asarray(ts.a["split"])
     x = torch.from_numpy(frames.astype(np.int32) if frames.dtype == np.uint16 else frames)

@@ -1,0 +1,117 @@
+"""Training options side by side, in closed loop: what each one makes MS-Bot do, not only how well it scores.
+
+    python bench/variants.py --task pouring|peg_insertion [--out DIR] [--episodes N] [--quick] [VARIANT ...]
+
+Uses bench/paper_table.py's data for the task (collect, label, build into DIR, skipped where they exist), trains
+MS-Bot small once per variant with one torch thread, two variants side by side, and evaluates each in distribution
+(the episodes of bench/paper_table.py for the variant's seed). Prints per variant its scores and, per episode, the
+score and the action sequence run-length compressed ("x-x15 phi-x82 holdx20 phi+x5"), which shows whether a pour
+tilts back too early or never, or whether a peg cycles over the hole.
+
+A variant is NAME:key=value,...; keys: epochs, batches, balance, onset, seed, fixed (a modality trained without crop
+or jitter), ablate (no_blur, no_stage, no_state), and any config field as section.field (model.downsample=1,
+model.blur_p=0.5). Unset keys take the paper table's plan for the task. Default variants: pouring, the table's
+setting, with --fixed-view tactile, and plain weighting for 10 epochs; peg, the table's setting and no_state.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import paper_table as pt  # noqa: E402
+
+DEFAULT = {
+    "pouring": ["table", "table-fixed:fixed=tactile", "plain10:epochs=10,balance=0,onset=3",
+                "plain10-fixed:epochs=10,balance=0,onset=3,fixed=tactile"],
+    "peg_insertion": ["table", "no_state:ablate=no_state"],
+}
+EPISODES = {"pouring": 3, "peg_insertion": 10}   # per setting (pouring has four settings, ~10 s an episode)
+
+
+def parse(variant: str) -> tuple[str, dict]:
+    name, _, rest = variant.partition(":")
+    return name, dict(kv.split("=", 1) for kv in rest.split(",") if kv)
+
+
+def value(text: str):
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
+    import torch
+    torch.set_num_threads(1)
+    from collector.format.episode import Episode
+    from trainer.evaluate import EvalConfig, evaluate
+    from trainer.train import make_config, train
+    name, o = parse(variant)
+    plan = pt.Plan.quick() if quick else pt.Plan()
+    run_dir = Path(out) / "variants" / task / name
+    epochs = int(o.pop("epochs", plan.epochs[task]))
+    seed = int(o.pop("seed", 0))
+    fixed = o.pop("fixed", None)
+    cfg = make_config("msbot", o.pop("ablate", None), plan.config,
+                      train__epochs=min(epochs, 2) if quick else epochs,
+                      train__max_batches=int(o.pop("batches", plan.batches)), train__seed=seed, train__lr=plan.lr,
+                      train__balance=float(o.pop("balance", plan.balance)), train__threads=1,
+                      train__val_episodes=plan.val_episodes, train__select=plan.select[task],
+                      loss__onset_weight=float(o.pop("onset", plan.onset_weight)),
+                      **{k.replace(".", "__"): value(v) for k, v in o.items()})
+    if fixed:
+        cfg.augment.fixed = tuple(fixed.split("+"))
+        for m in cfg.augment.fixed:
+            cfg.augment.jitter[m] = (0.0, 0.0, 0.0)
+    train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
+    r = evaluate(run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name="in",
+                                     seed=10_000 + 100 * seed, max_seconds=plan.eval_max_seconds), quiet=True)
+    names = [a.name for a in pt.load_task(task).actions]
+    rows = []
+    for e in r["episodes"]:
+        with Episode(run_dir / "eval" / "in" / "dataset" / "episodes" / f"{e['episode_id']}.mcap") as ep:
+            acts = ep.actions()
+        rows.append({"setting": e["setting"], "scores": e["scores"],
+                     "actions": " ".join(f"{names[k]}x{len(list(g))}" for k, g in itertools.groupby(acts))})
+    return {"variant": variant, "scores": {k: v["mean"] for k, v in r["overall"]["scores"].items()}, "episodes": rows}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("variants", nargs="*")
+    ap.add_argument("--task", choices=pt.TASKS, default="pouring")
+    ap.add_argument("--out", help="the data and runs (default runs/variants-TASK)")
+    ap.add_argument("--episodes", type=int, help="closed-loop episodes per setting (pouring 3, peg 10)")
+    ap.add_argument("--quick", action="store_true",
+                    help="a smoke test: 3 demonstrations per setting, at most 2 epochs of 3 batches, 1 short episode")
+    args = ap.parse_args()
+    task, variants = args.task, args.variants or DEFAULT[args.task]
+    out = Path(args.out or f"runs/variants-{task}")
+    plan = pt.Plan.quick() if args.quick else pt.Plan()
+    plan.tasks = (task,)
+    for _, phase in pt.PHASES[:3]:   # collect, label, build
+        phase(out, plan)
+    import multiprocessing
+    n = len(variants)
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(run, [str(out)] * n, [task] * n, variants, [args.episodes or EPISODES[task]] * n,
+                                [args.quick] * n))
+    for r in results:
+        print(f"\n{r['variant']}: " + ", ".join(f"{k} {v:.2f}" for k, v in r["scores"].items()))
+        for e in r["episodes"]:
+            setting = " ".join(f"{k}={v}" for k, v in e["setting"].items())
+            scores = " ".join(f"{k} {v:.2f}" for k, v in e["scores"].items())
+            print(f"  {setting}  {scores}  {e['actions'][:240]}")
+    (out / f"variants-{task}.json").write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
