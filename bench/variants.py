@@ -3,15 +3,16 @@
     python bench/variants.py --task pouring|peg_insertion [--out DIR] [--episodes N] [--quick] [VARIANT ...]
 
 Uses bench/paper_table.py's data for the task (collect, label, build into DIR, skipped where they exist), trains
-MS-Bot small once per variant with one torch thread, two variants side by side, and evaluates each in distribution
-(the episodes of bench/paper_table.py for the variant's seed). Prints per variant its scores and, per episode, the
-score and the action sequence run-length compressed ("x-x15 phi-x82 holdx20 phi+x5"), which shows whether a pour
-tilts back too early or never, or whether a peg cycles over the hole.
+MS-Bot small (or the method a variant names) once per variant with one torch thread, two variants side by side, and
+evaluates each in distribution (the episodes of bench/paper_table.py for the variant's seed). Prints per variant its
+scores and, per episode, the score and the action sequence run-length compressed ("x-x15 phi-x82 holdx20 phi+x5"),
+which shows whether a pour tilts back too early or never, or whether a peg cycles over the hole.
 
-A variant is NAME:key=value,...; keys: epochs, batches, balance, onset, seed, fixed (a modality trained without crop
-or jitter), ablate (no_blur, no_stage, no_state), and any config field as section.field (model.downsample=1,
-model.blur_p=0.5). Unset keys take the paper table's plan for the task. Default variants: pouring, the table's
-setting, with --fixed-view tactile, and plain weighting for 10 epochs; peg, the table's setting and no_state.
+A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
+fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), and any config field as
+section.field (model.downsample=1, model.blur_p=0.5). Unset keys take the paper table's plan for the task. Default
+variants: pouring, the table's setting, with --fixed-view tactile, and plain weighting for 10 epochs; peg, the
+table's setting and no_state.
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     epochs = int(o.pop("epochs", plan.epochs[task]))
     seed = int(o.pop("seed", 0))
     fixed = o.pop("fixed", None)
-    cfg = make_config("msbot", o.pop("ablate", None), plan.config,
+    cfg = make_config(o.pop("method", "msbot"), o.pop("ablate", None), plan.config,
                       train__epochs=min(epochs, 2) if quick else epochs,
                       train__max_batches=int(o.pop("batches", plan.batches)), train__seed=seed, train__lr=plan.lr,
                       train__balance=float(o.pop("balance", plan.balance)), train__threads=1,
