@@ -123,6 +123,23 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
 
 
+def test_checkpoint_of_another_model_shape_is_one_line_exit_2(pouring_trainset, tmp_path, monkeypatch, capsys):
+    """A run whose checkpoint no longer fits the model its config.json describes (written by another version, or
+    config.json edited) names the checkpoint instead of dumping torch's state-dict report."""
+    import shutil
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    moved = shutil.copytree(run, tmp_path / "other", ignore=shutil.ignore_patterns("eval"))
+    cfg = json.loads((moved / "config.json").read_text())
+    cfg["model"]["param_dim"] *= 2
+    (moved / "config.json").write_text(json.dumps(cfg))
+    assert msbot(["eval", str(moved), "--episodes", "1"], monkeypatch) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("msbot: error: ") and "best.pt" in err[0], err
+    assert "does not fit" in err[0] and "Traceback" not in err[0]
+
+
 def test_test_range_comes_from_the_spec(tmp_path):
     from collector import parse_task
     from trainer.evaluate import EvalConfig, simulator_config
