@@ -64,7 +64,8 @@ def main() -> int:
     with Dataset(root) as ds:
         rows = ds.catalog.episodes()
         if args.failed is not None:
-            rows = [r for r in rows if r.id in failed_ids(ds, rows)]
+            failed = failed_ids(ds, rows)
+            rows = [r for r in rows if r.id in failed]
             k = args.failed
         else:
             k = args.episode

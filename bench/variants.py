@@ -68,9 +68,7 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
                       loss__onset_weight=float(o.pop("onset", plan.onset_weight)),
                       **{k.replace(".", "__"): value(v) for k, v in o.items()})
     if fixed:
-        cfg.augment.fixed = tuple(fixed.split("+"))
-        for m in cfg.augment.fixed:
-            cfg.augment.jitter[m] = (0.0, 0.0, 0.0)
+        cfg.augment.fix(fixed.split("+"))
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
     r = evaluate(run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name="in",
                                      seed=10_000 + 100 * seed, max_seconds=plan.eval_max_seconds), quiet=True)

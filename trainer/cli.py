@@ -100,9 +100,7 @@ def cmd_train(args):
                       loss__stop_weight=args.stop_weight,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision)
     if args.fixed_view:
-        cfg.augment.fixed = tuple(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
-        for m in cfg.augment.fixed:
-            cfg.augment.jitter[m] = (0.0, 0.0, 0.0)
+        cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
     m = train(args.trainset, args.out, cfg, resume=args.resume)
     print(json.dumps(m))
     return 0

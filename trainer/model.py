@@ -87,6 +87,12 @@ class Augment:
     def of(self, modality: str) -> tuple:
         return tuple(self.jitter.get(modality, self.default))
 
+    def fix(self, modalities) -> None:
+        """Train these camera modalities as they are seen: no random crop, no colour jitter (--fixed-view)."""
+        self.fixed = tuple(modalities)
+        for m in self.fixed:
+            self.jitter[m] = (0.0, 0.0, 0.0)
+
 
 def _gray(x):
     return (0.299 * x[..., 0, :, :] + 0.587 * x[..., 1, :, :] + 0.114 * x[..., 2, :, :]).unsqueeze(-3)

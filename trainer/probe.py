@@ -27,10 +27,11 @@ def probe_pose(trainset, modality: str, axis: int, steps: int = 300, downsample:
     kind, channels = kinds[modality], next(c for m, _, c in ts.info.modalities if m == modality)
     pre = replace(ts.pre, downsample=downsample)
     info = replace(ts.info, depth_range_mm=list(window)) if window is not None else ts.info
-    frames = np.array(ts.a[f"frames_{modality}"])   # a writable copy: torch warns on read-only memory maps
+    frames = np.asarray(ts.a[f"frames_{modality}"])
     target = np.asarray(ts.a["pose"])[:, axis].astype(np.float32)
     split = np.asarray(ts.a["split"])
-    x = torch.from_numpy(frames.astype(np.int32) if frames.dtype == np.uint16 else frames)
+    # one writable copy of the memory map (torch warns on read-only memory); depth widened to a type torch has
+    x = torch.from_numpy(frames.astype(np.int32 if frames.dtype == np.uint16 else frames.dtype))
     x = prepare_frames(kind, x, info, pre)                          # [N, C, h, w], centre crop
     y = torch.from_numpy(target)
     tr, va = np.flatnonzero(split == 0), np.flatnonzero(split == 1)

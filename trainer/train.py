@@ -437,7 +437,7 @@ def load_run(run: str | Path, which: str = "best", device: str = "cpu"):
     model = build_model(info, cfg.model, pre.frames)
     try:
         model.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
-    except RuntimeError as e:   # a checkpoint from another version of the model (first line: which parameters)
+    except RuntimeError as e:   # a checkpoint from another version of the model (torch's last line: which parameter)
         raise UserError(f"{path}: does not fit this version's {cfg.model.method} model "
                         f"({str(e).strip().splitlines()[-1].strip()})") from None
     return model.to(device).eval(), cfg, d, info, pre

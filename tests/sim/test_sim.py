@@ -99,23 +99,21 @@ def _expert_infos(args):
     return info, [inf for _, inf in log]
 
 
-def run_experts(task, seeds, **params):
-    """The expert's runs on two cores: [(final info, every step's info)] in the order of `seeds`."""
+def run_experts(task, seeds, params=None, **common):
+    """The expert's runs on two cores: [(final info, every step's info)] in the order of `seeds`; `params`, when
+    given, holds each run's own settings (one per seed), added to `common`."""
+    params = params or [{}] * len(seeds)
     with ProcessPoolExecutor(2) as pool:
-        return list(pool.map(_expert_infos, [(task, s, params) for s in seeds]))
-
-
-def _pour_error(args):
-    init, target, seed = args
-    return run_expert("pouring", seed, initial_mass_g=init, target_mass_g=target)[1]["error_g"]
+        return list(pool.map(_expert_infos, [(task, s, {**common, **p}) for s, p in zip(seeds, params)]))
 
 
 def test_pouring_expert_accuracy():
     """The scripted expert pours to within a few grams in every setting (3 seeds each, measured 3.0, 2.3, 3.0 and
     1.8 g; the README's figures are over 10: 1.65-2.70 g per setting)."""
     settings, seeds = [(90, 40), (90, 60), (120, 40), (120, 60)], 3
-    with ProcessPoolExecutor(2) as pool:
-        errors = np.array(list(pool.map(_pour_error, [(i, t, s) for i, t in settings for s in range(seeds)])))
+    runs = [(s, {"initial_mass_g": i, "target_mass_g": t}) for i, t in settings for s in range(seeds)]
+    results = run_experts("pouring", [s for s, _ in runs], [p for _, p in runs])
+    errors = np.array([info["error_g"] for info, _ in results])
     per_setting = errors.reshape(len(settings), seeds).mean(axis=1)
     assert errors.mean() <= 3.0 and per_setting.max() <= 3.5, dict(zip(settings, per_setting))
 
