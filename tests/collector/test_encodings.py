@@ -209,7 +209,7 @@ def test_recovered_video_with_a_chunk_lost_decodes_again_from_the_next_keyframe(
 
     from collector.format.episode import recover
     bad = tmp_path / "bad.mcap"
-    damaged_copy(recorded["new"], bad, must_decompress=False)
+    damaged_copy(recorded["new"], bad, must_decompress=False, inner=True)   # a gap: frames kept on both sides
     rec = recover(bad, tmp_path / "fixed.mcap")
     assert rec.damaged_chunks == 1
     with Episode(recorded["new"]) as a, Episode(tmp_path / "fixed.mcap") as b:
