@@ -282,13 +282,17 @@ def test_read_only_dataset_opens_for_reading(readonly_dataset):
 def damaged_copy(src: Path, dst: Path, must_decompress: bool, inner: bool = False) -> int:
     """A copy of the episode with one byte changed inside the largest chunk's compressed records; with
     `must_decompress`, a byte whose change still decompresses (only the chunk's CRC can tell); with `inner`, the
-    largest chunk other than the file's first and last (so what is lost is a gap, with data kept on both sides).
-    Returns the chunk's offset."""
+    largest chunk after the first that ends in the episode's first half, so what is lost is a gap with seconds of
+    data (keyframes too) kept after it; the threaded recorder's chunk layout varies from run to run, so the choice
+    is by time, not by position. Returns the chunk's offset."""
     import zstandard
     from mcap.reader import make_reader
     with open(src, "rb") as f:
         chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
-    chunks = sorted(chunks[1:-1] if inner else chunks, key=lambda c: -c.compressed_size)
+    if inner:
+        half = (chunks[0].message_start_time + max(c.message_end_time for c in chunks)) / 2
+        chunks = [c for c in chunks[1:] if c.message_end_time <= half]
+    chunks = sorted(chunks, key=lambda c: -c.compressed_size)
     data = bytearray(src.read_bytes())
     for ci in chunks:
         start = ci.chunk_start_offset + ci.chunk_length - ci.compressed_size
