@@ -43,6 +43,9 @@ def register(sub):
     p.add_argument("--stop-weight", type=float, help="loss weight of the samples at which a move ends a run of "
                                                      "another move, e.g. the peg's x run ending over the hole "
                                                      "(default 1)")
+    p.add_argument("--history-dropout", type=float,
+                   help="MS-Bot: share of training samples whose action history is hidden, so the policy cannot "
+                        "act by repeating its last moves (default 0; peg, in the paper table: see README)")
     p.add_argument("--fixed-view", metavar="MODALITIES",
                    help="camera modalities (image or depth) trained without random crop or colour jitter, "
                         "comma-separated: a camera that never moves relative to what it measures, e.g. tactile "
@@ -97,7 +100,7 @@ def cmd_train(args):
                       loss__gate_lambda=args.gate_lambda, loss__gamma_before=args.gamma_before,
                       loss__gamma_after=args.gamma_after, model__pretrained=args.pretrained,
                       loss__onset_weight=args.onset_weight, loss__logit_adjust=args.logit_adjust,
-                      loss__stop_weight=args.stop_weight,
+                      loss__stop_weight=args.stop_weight, model__history_dropout=args.history_dropout,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision)
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))

@@ -22,6 +22,9 @@ def register(sub):
     p.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                    help="encoders' arithmetic in the control loop (default auto: bf16 where the CPU/GPU has it)")
+    p.add_argument("--history-keep", type=int, metavar="K",
+                   help="MS-Bot reads only its last K actions, the older as padding (0: none): does the policy act "
+                        "by repeating its own moves? (default: the whole history, as trained)")
     p.set_defaults(func=cmd_eval)
 
 
@@ -43,7 +46,7 @@ def cmd_eval(args):
     cfg = EvalConfig(episodes=args.episodes, seed=args.seed, params=parse_params(args.params),
                      distractor=args.distractor, test_range=args.test_range, sim_params=sim,
                      max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device,
-                     precision=args.precision)
+                     precision=args.precision, history_keep=args.history_keep)
     r = evaluate(args.run, cfg)
     for s in r["settings"]:
         setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"

@@ -47,9 +47,11 @@ class EvalConfig:
     checkpoint: str = "best"           # best | last
     device: str = "cpu"
     precision: str = "auto"            # encoders' arithmetic at inference: auto | fp32 | bf16 (trainer/infer.py)
+    history_keep: int | None = None    # MS-Bot reads only its last K actions (0: none); None: all, as trained
 
     def default_name(self) -> str:
         parts = [self.distractor or "", "test-range" if self.test_range else "",
+                 f"history{self.history_keep}" if self.history_keep is not None else "",
                  "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
         return "-".join(p for p in parts if p) or "default"
 
@@ -67,7 +69,10 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
         raise UserError(f"--distractor {cfg.distractor!r}: choose one of {', '.join(DISTRACTORS)}")
     from .train import check_device
     check_device(cfg.device)
+    if cfg.history_keep is not None and cfg.history_keep < 0:
+        raise UserError(f"--history-keep {cfg.history_keep}: must not be negative")
     policy = Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
+    policy.history_keep = cfg.history_keep
     spec = policy.spec
     run_cfg = json.loads((run / "config.json").read_text())
     demo_sim, longest_s = demonstrations(run_cfg)

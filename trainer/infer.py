@@ -74,6 +74,9 @@ class Policy:
         # back from an episode (replay) have been through it already
         self.live = True
         self.looks = stored_looks(pre, self.kinds)
+        # a diagnosis of the copycat shortcut: the model reads only the last `history_keep` actions, the older
+        # ones as padding (0: none, as at an episode's start); None: the whole history, as trained
+        self.history_keep: int | None = None
         self.reset()
 
     @classmethod
@@ -194,7 +197,8 @@ class Policy:
         return self.encoders[m](prepare_frames(kind, x.to(self.device), self.info, self.pre))
 
     def _history(self) -> list[int]:
-        h = self.actions[-self.pre.history:]
+        keep = self.pre.history if self.history_keep is None else min(self.history_keep, self.pre.history)
+        h = self.actions[len(self.actions) - keep:] if keep else []
         return [-1] * (self.pre.history - len(h)) + h
 
     def _forget(self, i: int):

@@ -46,6 +46,10 @@ class ModelConfig:
     small_width: int = 16              # channels of the small CNN's first layer (doubling per layer, 4 layers)
     keypoints: bool = False            # the small CNN adds spatial-softmax keypoints to its pooled features
     downsample: int = 1                # average-pool the cropped frames by this factor (small preset: 2, 64x48)
+    # MS-Bot: in training, hide the action history (as at an episode's start) from this share of the samples, so
+    # the policy cannot act by repeating its last moves alone (ChauffeurNet's past-motion dropout against the
+    # copycat shortcut); at inference the history is always given
+    history_dropout: float = 0.0
 
     def check(self):
         if self.method not in METHODS:
@@ -58,6 +62,11 @@ class ModelConfig:
             raise UserError(f"encoder {self.encoder!r}: choose resnet18 or small")
         if self.dim % self.heads:
             raise UserError(f"dim {self.dim} is not divisible by heads {self.heads}")
+        if not 0 <= self.history_dropout < 1:
+            raise UserError(f"--history-dropout {self.history_dropout}: must be at least 0 and below 1")
+        if self.history_dropout and (self.method != "msbot" or not self.state):
+            raise UserError("--history-dropout applies to MS-Bot with its state tokenizer (no other model reads "
+                            "the action history)")
 
     # which MS-Bot parts are on
     @property
@@ -381,6 +390,9 @@ class MSBot(FusionModel):
             return self.query.expand(B, -1)
         h = batch["history"]
         onehot = F.one_hot(h.clamp(min=0), self.A).float() * (h >= 0).unsqueeze(-1)   # padding rows are all zero
+        if self.training and self.cfg.history_dropout > 0:
+            hidden = torch.rand(B, device=h.device) < self.cfg.history_dropout
+            onehot = onehot * ~hidden.view(B, 1, 1)            # all padding: what a fresh episode shows
         out, _ = self.lstm(onehot)
         return self.state_proj(torch.cat([out[:, -1], tok[:, :, -1].reshape(B, -1), cond], 1))
 

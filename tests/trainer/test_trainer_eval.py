@@ -79,6 +79,25 @@ def test_msbot_closed_loop_results_and_analysis(pouring_trainset):
                                  max_seconds=1.0, test_range=True), quiet=True)
 
 
+def test_history_keep_shows_the_model_only_the_last_k_actions(pouring_trainset, monkeypatch):
+    """The copycat check (`msbot eval --history-keep K`): each step's model input holds the policy's last K actions
+    and padding before them; the results are named after it."""
+    from trainer.evaluate import EvalConfig, evaluate
+    from trainer.model import MSBot
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    seen, fuse = [], MSBot.fuse
+    monkeypatch.setattr(MSBot, "fuse",
+                        lambda self, tok, batch: seen.append(batch["history"][0].tolist()) or fuse(self, tok, batch))
+    r = evaluate(run, EvalConfig(episodes=1, params={"initial_mass_g": "90", "target_mass_g": "40"},
+                                 max_seconds=2.0, history_keep=2), quiet=True)
+    assert r["name"] == "history2-initial_mass_g90-target_mass_g40" and len(seen) == r["episodes"][0]["steps"] > 3
+    for h in seen:
+        assert all(a == -1 for a in h[:-2]) and len(h) == 200
+    assert sum(a >= 0 for a in seen[-1]) == 2
+
+
 def test_method_without_attention_or_gate_writes_no_analysis(pouring_trainset):
     from trainer.evaluate import EvalConfig, evaluate
     run = tiny_run(pouring_trainset / "ts", pouring_trainset / "concat", "concat")
@@ -117,7 +136,7 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
     if not (run / "config.json").exists():
         tiny_run(pouring_trainset / "ts", run, "msbot")
     for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
-                 ["--episodes", "0"]):
+                 ["--episodes", "0"], ["--history-keep", "-1"]):
         assert msbot(["eval", str(run), *argv], monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err

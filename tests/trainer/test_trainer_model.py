@@ -4,6 +4,7 @@ import pytest
 import torch
 from trainer_testkit import tiny
 
+from collector.errors import UserError
 from trainer.model import Augment, LossConfig, ResNet18, build_model, loss_fn, penalty_weights, prepare
 from trainer.trainset import TrainSet
 
@@ -81,6 +82,38 @@ def test_blur_replaces_attention_with_uniform_at_rate_p(pouring_ts):
     with torch.no_grad():
         attn = no_blur.fuse(tok, batch)["attn"]
     assert not torch.isclose(attn, torch.full_like(attn, 1 / (M * T)), atol=1e-7).all(-1).all(-1).any()
+
+
+def test_history_dropout_hides_the_history_of_its_share_of_training_samples_only(pouring_ts):
+    """A sample whose history is hidden gets the state token of an episode's start (all padding); at inference
+    the history is always read."""
+    ts = TrainSet(pouring_ts / "ts")
+    torch.manual_seed(2)
+    cfg = tiny(ablate="no_blur").model
+    cfg.history_dropout = 0.3
+    model = build_model(ts.info, cfg, ts.pre.frames)
+    B = 2000
+    tok = torch.randn(B, model.M, model.T, model.D)
+    params = torch.zeros(B, len(ts.info.conditioned), dtype=torch.long)
+    history = torch.randint(0, model.A, (B, ts.pre.history))
+    with torch.no_grad():
+        cond = model.cond({"params": params}, B, "cpu")
+        model.eval()
+        empty = model.state_token(tok, {"history": torch.full_like(history, -1)}, cond)
+        given = model.state_token(tok, {"history": history}, cond)
+        model.train()
+        trained = model.state_token(tok, {"history": history}, cond)
+    hidden = torch.isclose(trained, empty, atol=1e-6).all(1)
+    assert abs(hidden.float().mean().item() - 0.3) < 0.04
+    assert torch.allclose(trained[~hidden], given[~hidden], atol=1e-6)
+    assert not torch.isclose(given, empty, atol=1e-6).all(1).any()
+    for bad in ({"history_dropout": 1.0}, {"history_dropout": 0.5, "ablate": "no_state"},
+                {"history_dropout": 0.5, "method": "mulsa"}):
+        c = tiny().model
+        for k, v in bad.items():
+            setattr(c, k, v)
+        with pytest.raises(UserError, match="--history-dropout"):
+            c.check()
 
 
 def test_penalty_weights_soft_window():
