@@ -46,6 +46,9 @@ def register(sub):
     p.add_argument("--history-dropout", type=float,
                    help="MS-Bot: share of training samples whose action history is hidden, so the policy cannot "
                         "act by repeating its last moves (default 0; peg, in the paper table: see README)")
+    p.add_argument("--ema", type=float, metavar="DECAY",
+                   help="validate, choose best.pt and act with an exponential moving average of the weights, "
+                        "updated every batch with this decay, e.g. 0.995 (default 0: off)")
     p.add_argument("--fixed-view", metavar="MODALITIES",
                    help="camera modalities (image or depth) trained without random crop or colour jitter, "
                         "comma-separated: a camera that never moves relative to what it measures, e.g. tactile "
@@ -101,6 +104,7 @@ def cmd_train(args):
                       loss__gamma_after=args.gamma_after, model__pretrained=args.pretrained,
                       loss__onset_weight=args.onset_weight, loss__logit_adjust=args.logit_adjust,
                       loss__stop_weight=args.stop_weight, model__history_dropout=args.history_dropout,
+                      train__ema=args.ema,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision)
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))

@@ -50,6 +50,8 @@ class TrainConfig:
     #   error, lower) | acc (validation accuracy)
     balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
     #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch
+    ema: float = 0.0              # decay of an exponential moving average of the weights, updated every batch;
+    #   validation, best.pt and inference use the average (0: off, the last weights)
 
 
 @dataclass
@@ -255,6 +257,43 @@ def stage_means(model, ts: TrainSet, idx, cfg: RunConfig, device, dist: Dist):
     return (sums / counts.clamp(min=1).unsqueeze(1)).float(), counts > 0
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights (Polyak averaging, as diffusion_policy keeps one): the
+    policy of the last few hundred batches, not of the last one, whose closed-loop behaviour swings from batch to
+    batch. Early updates use a smaller decay, (1 + n) / (10 + n), so the average does not keep the initial weights."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        import copy
+        if not 0 < decay < 1:
+            raise UserError(f"--ema {decay}: must be above 0 and below 1")
+        self.model, self.decay, self.updates = copy.deepcopy(model).eval(), decay, 0
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module):
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for avg, now in zip(self.model.state_dict().values(), model.state_dict().values()):
+            if avg.is_floating_point():
+                avg.lerp_(now, 1 - d)
+            else:
+                avg.copy_(now)      # counters and flags (BatchNorm's batches seen, MS-Bot's stage_ready)
+
+    @torch.no_grad()
+    def take(self, model: torch.nn.Module, prefix: str):
+        """Copy the weights under `prefix` as they are now (the stage tokens, set once after the warm-up)."""
+        mine = self.model.state_dict()
+        for k, v in model.state_dict().items():
+            if k.startswith(prefix):
+                mine[k].copy_(v)
+
+    def state(self) -> dict:
+        return {"model": self.model.state_dict(), "updates": self.updates}
+
+    def load(self, state: dict):
+        self.model.load_state_dict(state["model"])
+        self.updates = state["updates"]
+
+
 def save_torch(path: Path, obj):
     buf = io.BytesIO()
     torch.save(obj, buf)
@@ -310,8 +349,11 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         optim = torch.optim.Adam(model.parameters(), lr=tc.lr)
         sched = torch.optim.lr_scheduler.StepLR(optim, step_size=tc.lr_step, gamma=tc.lr_gamma)
         start, best = 0, -math.inf
+        ema = WeightAverage(model, tc.ema) if tc.ema else None
         if state is not None:
             model.load_state_dict(state["model"])
+            if ema is not None:
+                ema.load(state["ema"])
             optim.load_state_dict(state["optimizer"])
             sched.load_state_dict(state["scheduler"])
             start, best = state["epoch"], state["best"]
@@ -355,28 +397,34 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                     optim.zero_grad(set_to_none=True)
                     loss.backward()
                     optim.step()
+                    if ema is not None:
+                        ema.update(model)
                     add(total, stats)
                     bar.update(inner, advance=1, status=_status(summarise(total)))
                 bar.remove_task(inner)
                 if has_stage and epoch + 1 == tc.warmup_epochs:
                     model.set_stage_tokens(*stage_means(model, ts, train_idx, cfg, device, dist))
+                    if ema is not None:
+                        ema.take(model, "stage_")
                 sched.step()
                 train_m = summarise({k: float(dist.sum(torch.tensor(float(v))).item()) for k, v in total.items()})
                 metrics = {"epoch": epoch + 1, "lr": optim.param_groups[0]["lr"],
                            **{f"train_{k}": v for k, v in train_m.items()}}
                 if dist.main:
+                    policy = ema.model if ema is not None else model      # what validation and inference use
                     if len(val_idx):
-                        metrics.update({f"val_{k}": v for k, v in evaluate(model, ts, val_idx, cfg, device).items()})
+                        metrics.update({f"val_{k}": v for k, v in evaluate(policy, ts, val_idx, cfg, device).items()})
                     score = selection_score(metrics, tc.select)
                     with open(out / "metrics.jsonl", "a") as f:
                         f.write(json.dumps(metrics) + "\n")
                     if score >= best:
                         best = score
-                        save_torch(out / "best.pt", {"model": model.state_dict(), "epoch": epoch + 1,
+                        save_torch(out / "best.pt", {"model": policy.state_dict(), "epoch": epoch + 1,
                                                      "metrics": metrics})
                     save_torch(ckpt_path, {"epoch": epoch + 1, "best": best, "model": model.state_dict(),
                                            "optimizer": optim.state_dict(), "scheduler": sched.state_dict(),
-                                           "rng": rng_state(), "config": cfg.to_dict()})
+                                           "rng": rng_state(), "config": cfg.to_dict(),
+                                           **({"ema": ema.state()} if ema is not None else {})})
                     bar.update(task, advance=1, status=_status(metrics))
                 dist.barrier()
         return metrics
@@ -436,7 +484,8 @@ def load_run(run: str | Path, which: str = "best", device: str = "cpu"):
         raise UserError(f"{run}: has no checkpoint yet")
     model = build_model(info, cfg.model, pre.frames)
     try:
-        model.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+        model.load_state_dict(saved["ema"]["model"] if "ema" in saved else saved["model"])   # the policy's weights
     except RuntimeError as e:   # a checkpoint from another version of the model (torch's last line: which parameter)
         raise UserError(f"{path}: does not fit this version's {cfg.model.method} model "
                         f"({str(e).strip().splitlines()[-1].strip()})") from None

@@ -47,6 +47,30 @@ def test_resume_reaches_the_same_loss(pouring_ts, tmp_path, monkeypatch):
     assert len((tmp_path / "part" / "metrics.jsonl").read_text().splitlines()) == 2
 
 
+def test_weight_average_is_what_inference_loads_and_resumes_exactly(pouring_ts, tmp_path):
+    from trainer.train import WeightAverage
+    lin = torch.nn.Linear(2, 1)
+    w0 = lin.weight.detach().clone()
+    avg = WeightAverage(lin, 0.5)
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+    avg.update(lin)                                   # first update: decay (1 + 1) / (10 + 1), not 0.5
+    assert torch.allclose(avg.model.weight, w0 * 2 / 11 + 9 / 11)
+    with pytest.raises(Exception, match="--ema 1.0"):
+        WeightAverage(lin, 1.0)
+    full = train(pouring_ts / "ts", tmp_path / "full", tiny(train__epochs=2, train__ema=0.9), quiet=True)
+    train(pouring_ts / "ts", tmp_path / "part", tiny(train__epochs=1, train__ema=0.9), quiet=True)
+    resumed = train(pouring_ts / "ts", tmp_path / "part", tiny(train__epochs=2, train__ema=0.9), resume=True,
+                    quiet=True)
+    assert resumed == full
+    a, b = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=False) for r in ("full", "part"))
+    assert all(torch.equal(a["ema"]["model"][k], b["ema"]["model"][k]) for k in a["model"])
+    assert not all(torch.equal(a["ema"]["model"][k], a["model"][k]) for k in a["model"])   # it is an average
+    assert bool(a["ema"]["model"]["stage_ready"])
+    model = load_run(tmp_path / "full", "last")[0]
+    assert all(torch.equal(v, a["ema"]["model"][k]) for k, v in model.state_dict().items())
+
+
 def test_ddp_world_size_one_gloo(pouring_ts, tmp_path, monkeypatch):
     import torch.distributed as dist
     if not dist.is_available():
