@@ -78,6 +78,13 @@ class Plan:
     lr: float = 5e-4                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
     onset_weight: float = 10.0            # loss weight of the stage-ending decisions (trainer/model.py LossConfig)
     balance: float = 0.5                  # action-balanced sampling exponent (trainer/train.py TrainConfig)
+    # the peg: MS-Bot hides its action history from half its training samples (model.history_dropout), and every
+    # method validates and acts with a moving average of its weights (train.ema); over seeds 0-4 on the same data
+    # and episodes MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and
+    # 8, 8, 8, 9, 10 with both (README, "The action history, and averaging the weights"); with the average MULSA
+    # inserted 8 and 7 (seeds 0, 1; 10 and 10 without), Du et al. 10 (10), Concat 10 (7 on the earlier table's data)
+    history_dropout: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.5})
+    ema: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.995})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
@@ -97,6 +104,12 @@ class Plan:
         """The plan as plan.json (asdict through JSON) holds it: lists back to tuples."""
         d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         return cls(**dict(d, split={t: tuple(v) for t, v in d["split"].items()}))
+
+    def options(self, task: str, method: str, ablate: str | None) -> dict:
+        """The task's per-method training options, as make_config overrides."""
+        reads_history = method == "msbot" and ablate != "no_state"
+        return {"model__history_dropout": self.history_dropout[task] if reads_history else 0.0,
+                "train__ema": self.ema[task]}
 
     def demos(self, task: str) -> int:
         return sum(self.split[task])
@@ -237,7 +250,7 @@ def train_job(out: Path, plan: Plan, job: Job):
                       train__max_batches=plan.batches, train__seed=job.seed, train__lr=plan.lr,
                       train__balance=plan.balance,
                       train__val_episodes=plan.val_episodes, train__select=plan.select[job.task],
-                      loss__onset_weight=plan.onset_weight)
+                      loss__onset_weight=plan.onset_weight, **plan.options(job.task, job.method, job.ablate))
     m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists())
     print(f"    epoch {m['epoch']}: train acc {m['train_acc']:.2f}"
           + (f", val acc {m['val_acc']:.2f}, onset error {m['val_onset_err']:.1f} steps" if "val_acc" in m else ""),

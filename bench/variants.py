@@ -60,18 +60,21 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     epochs = int(o.pop("epochs", plan.epochs[task]))
     seed = int(o.pop("seed", 0))
     fixed = o.pop("fixed", None)
-    cfg = make_config(o.pop("method", "msbot"), o.pop("ablate", None), plan.config,
-                      train__epochs=min(epochs, 2) if quick else epochs,
-                      train__max_batches=int(o.pop("batches", plan.batches)), train__seed=seed, train__lr=plan.lr,
-                      train__balance=float(o.pop("balance", plan.balance)), train__threads=1,
-                      train__val_episodes=plan.val_episodes, train__select=plan.select[task],
-                      loss__onset_weight=float(o.pop("onset", plan.onset_weight)),
-                      **{k.replace(".", "__"): value(v) for k, v in o.items()})
+    method, ablate = o.pop("method", "msbot"), o.pop("ablate", None)
+    batches, balance = int(o.pop("batches", plan.batches)), float(o.pop("balance", plan.balance))
+    onset = float(o.pop("onset", plan.onset_weight))
+    options = plan.options(task, method, ablate) | {k.replace(".", "__"): value(v) for k, v in o.items()}
+    cfg = make_config(method, ablate, plan.config, train__epochs=min(epochs, 2) if quick else epochs,
+                      train__max_batches=batches, train__seed=seed, train__lr=plan.lr, train__balance=balance,
+                      train__threads=1, train__val_episodes=plan.val_episodes, train__select=plan.select[task],
+                      loss__onset_weight=onset, **options)
     if fixed:
         cfg.augment.fix(fixed.split("+"))
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
-    r = evaluate(run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name="in",
-                                     seed=10_000 + 100 * seed, max_seconds=plan.eval_max_seconds), quiet=True)
+    done = run_dir / "eval" / "in" / "results.json"     # a variant run again: its evaluation is reused
+    r = json.loads(done.read_text()) if done.exists() else evaluate(
+        run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name="in", seed=10_000 + 100 * seed,
+                            max_seconds=plan.eval_max_seconds), quiet=True)
     names = [a.name for a in pt.load_task(task).actions]
     rows = []
     for e in r["episodes"]:
