@@ -381,6 +381,10 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
              f"decisions weighted x{plan.onset_weight:g}), demonstrations per setting (train/validation) "
              + ", ".join(f"{t} {plan.split[t][0]}/{plan.split[t][1]}" for t in plan.tasks)
              + ", checkpoint chosen by " + ", ".join(f"{t} {plan.select[t]}" for t in plan.tasks)
+             + "".join(f", {t}: MS-Bot's history hidden from {plan.history_dropout[t]:g} of its samples"
+                       for t in plan.tasks if plan.history_dropout[t])
+             + "".join(f", {t}: every method acts with its weights' moving average ({plan.ema[t]:g})"
+                       for t in plan.tasks if plan.ema[t])
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "
