@@ -82,7 +82,7 @@ class Plan:
     # method validates and acts with a moving average of its weights (train.ema); over seeds 0-4 on the same data
     # and episodes MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and
     # 8, 8, 8, 9, 10 with both (README, "The action history, and averaging the weights"); with the average MULSA
-    # inserted 8 and 7 (seeds 0, 1; 10 and 10 without), Du et al. 10 (10), Concat 10 (7 on the earlier table's data)
+    # inserted 8, 7, 9 (seeds 0-2; 10 and 10 without, seeds 0, 1), Du et al. 10 (10), Concat 10 (7 on the earlier table's data)
     history_dropout: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.5})
     ema: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.995})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
