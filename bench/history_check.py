@@ -18,7 +18,10 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from paper_table import eval_seed  # noqa: E402
 
 
 def score(run: str, keep: int | None, episodes: int) -> dict:
@@ -29,7 +32,7 @@ def score(run: str, keep: int | None, episodes: int) -> dict:
     name = "in" if keep is None else f"in-history{keep}"
     done = Path(run) / "eval" / name / "results.json"
     r = (json.loads(done.read_text()) if done.exists() else
-         evaluate(run, EvalConfig(episodes=episodes, name=name, seed=10_000 + 100 * seed, history_keep=keep),
+         evaluate(run, EvalConfig(episodes=episodes, name=name, seed=eval_seed(seed), history_keep=keep),
                   quiet=True))
     return {k: v["mean"] for k, v in r["overall"]["scores"].items()} | {"episodes": len(r["episodes"])}
 

@@ -82,7 +82,8 @@ class Plan:
     # method validates and acts with a moving average of its weights (train.ema); over seeds 0-4 on the same data
     # and episodes MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and
     # 8, 8, 8, 9, 10 with both (README, "The action history, and averaging the weights"); with the average MULSA
-    # inserted 8, 7, 9 (seeds 0-2; 10 and 10 without, seeds 0, 1), Du et al. 10 (10), Concat 10 (7 on the earlier table's data)
+    # inserted 8, 7, 9 (seeds 0-2; 10 and 10 without, seeds 0, 1), Du et al. 10 (10), Concat 10 (7 on the earlier
+    # table's data)
     history_dropout: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.5})
     ema: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.995})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
@@ -129,6 +130,12 @@ class Job:
     @property
     def row(self) -> str:
         return self.ablate or self.method
+
+
+def eval_seed(seed: int) -> int:
+    """The first closed-loop episode's seed for a training seed: every table and variant of that seed meets the
+    same episodes, away from the demonstrations' small seeds."""
+    return 10_000 + 100 * seed
 
 
 def settings(spec) -> list[dict]:
@@ -265,7 +272,7 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
     from trainer.evaluate import evaluate as eval_run
     plan = Plan.from_dict(plan_d)
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
-                                                     max_seconds=plan.eval_max_seconds, seed=10_000 + 100 * job.seed),
+                                                     max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed)),
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())

@@ -73,7 +73,7 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
     done = run_dir / "eval" / "in" / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
-        run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name="in", seed=10_000 + 100 * seed,
+        run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name="in", seed=pt.eval_seed(seed),
                             max_seconds=plan.eval_max_seconds), quiet=True)
     names = [a.name for a in pt.load_task(task).actions]
     rows = []

@@ -198,7 +198,7 @@ class Policy:
 
     def _history(self) -> list[int]:
         keep = self.pre.history if self.history_keep is None else min(self.history_keep, self.pre.history)
-        h = self.actions[len(self.actions) - keep:] if keep else []
+        h = self.actions[-keep:] if keep else []
         return [-1] * (self.pre.history - len(h)) + h
 
     def _forget(self, i: int):

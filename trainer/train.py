@@ -267,24 +267,28 @@ class WeightAverage:
         if not 0 < decay < 1:
             raise UserError(f"--ema {decay}: must be above 0 and below 1")
         self.model, self.decay, self.updates = copy.deepcopy(model).eval(), decay, 0
+        # (name, average, live) once: state-dict tensors share storage with the modules, and both models are
+        # only ever updated in place (optimiser steps, load_state_dict)
+        live = model.state_dict()
+        self.pairs = [(k, a, live[k]) for k, a in self.model.state_dict().items()]
 
     @torch.no_grad()
-    def update(self, model: torch.nn.Module):
+    def update(self):
+        """After an optimiser step of the model it averages."""
         self.updates += 1
         d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        for avg, now in zip(self.model.state_dict().values(), model.state_dict().values()):
+        for _, avg, now in self.pairs:
             if avg.is_floating_point():
                 avg.lerp_(now, 1 - d)
             else:
                 avg.copy_(now)      # counters and flags (BatchNorm's batches seen, MS-Bot's stage_ready)
 
     @torch.no_grad()
-    def take(self, model: torch.nn.Module, prefix: str):
+    def take(self, prefix: str):
         """Copy the weights under `prefix` as they are now (the stage tokens, set once after the warm-up)."""
-        mine = self.model.state_dict()
-        for k, v in model.state_dict().items():
+        for k, avg, now in self.pairs:
             if k.startswith(prefix):
-                mine[k].copy_(v)
+                avg.copy_(now)
 
     def state(self) -> dict:
         return {"model": self.model.state_dict(), "updates": self.updates}
@@ -398,14 +402,14 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                     loss.backward()
                     optim.step()
                     if ema is not None:
-                        ema.update(model)
+                        ema.update()
                     add(total, stats)
                     bar.update(inner, advance=1, status=_status(summarise(total)))
                 bar.remove_task(inner)
                 if has_stage and epoch + 1 == tc.warmup_epochs:
                     model.set_stage_tokens(*stage_means(model, ts, train_idx, cfg, device, dist))
                     if ema is not None:
-                        ema.take(model, "stage_")
+                        ema.take("stage_")
                 sched.step()
                 train_m = summarise({k: float(dist.sum(torch.tensor(float(v))).item()) for k, v in total.items()})
                 metrics = {"epoch": epoch + 1, "lr": optim.param_groups[0]["lr"],

@@ -54,7 +54,7 @@ def test_weight_average_is_what_inference_loads_and_resumes_exactly(pouring_ts, 
     avg = WeightAverage(lin, 0.5)
     with torch.no_grad():
         lin.weight.fill_(1.0)
-    avg.update(lin)                                   # first update: decay (1 + 1) / (10 + 1), not 0.5
+    avg.update()                                   # first update: decay (1 + 1) / (10 + 1), not 0.5
     assert torch.allclose(avg.model.weight, w0 * 2 / 11 + 9 / 11)
     with pytest.raises(Exception, match="--ema 1.0"):
         WeightAverage(lin, 1.0)
