@@ -56,7 +56,7 @@ def main():
         for name, window, kp in (("foreground, keypoints", ts.info.depth_range_mm, True),
                                  ("foreground, avg pool", ts.info.depth_range_mm, False),
                                  ("whole frame, avg pool", whole, False)):
-            runs = [probe_pose(ts, "depth", 1, args.steps, window=window, seed=s, keypoints=kp)
+            runs = [probe_pose(ts, "depth", 1, steps=args.steps, window=window, seed=s, keypoints=kp)
                     for s in range(args.seeds)]
             rmse = [100 * r["rmse"] for r in runs]
             each = ", ".join(f"{x:.3f}" for x in rmse)
@@ -64,7 +64,7 @@ def main():
                   f"(runs {each}; y std {100 * runs[0]['std']:.2f} cm)", flush=True)
         print("x from the colour view (keypoints):")
         for name, downsample in (("64x48 (the policy's)", 2), ("128x96", 1)):
-            runs = [probe_pose(ts, "rgb", 0, args.steps, downsample=downsample, seed=s) for s in range(args.seeds)]
+            runs = [probe_pose(ts, "rgb", 0, steps=args.steps, downsample=downsample, seed=s) for s in range(args.seeds)]
             rmse = [100 * r["rmse"] for r in runs]
             each = ", ".join(f"{x:.3f}" for x in rmse)
             print(f"  {name:22s} x RMSE {statistics.median(rmse):.3f} cm (runs {each}; x std "
