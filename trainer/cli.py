@@ -46,6 +46,9 @@ def register(sub):
     p.add_argument("--history-dropout", type=float,
                    help="MS-Bot: share of training samples whose action history is hidden, so the policy cannot "
                         "act by repeating its last moves (default 0; peg, in the paper table: see README)")
+    p.add_argument("--progress", type=float, metavar="WEIGHT",
+                   help="add a head that regresses the steps until the stage ends, with this loss weight, e.g. 1: "
+                        "a dense target for the rare stage-ending decision (default: off)")
     p.add_argument("--ema", type=float, metavar="DECAY",
                    help="validate, choose best.pt and act with an exponential moving average of the weights, "
                         "updated every batch with this decay, e.g. 0.995 (default 0: off)")
@@ -89,7 +92,7 @@ def cmd_train(args):
             raise UserError(f"--{name.replace('_', '-')} {v}: must be at least 1")
     if args.lr is not None and args.lr <= 0:
         raise UserError(f"--lr {args.lr}: must be positive")
-    for name in ("onset_weight", "balance", "logit_adjust"):
+    for name in ("onset_weight", "balance", "logit_adjust", "progress"):
         v = getattr(args, name)
         if v is not None and v < 0:
             raise UserError(f"--{name.replace('_', '-')} {v}: must not be negative")
@@ -104,7 +107,8 @@ def cmd_train(args):
                       loss__gamma_after=args.gamma_after, model__pretrained=args.pretrained,
                       loss__onset_weight=args.onset_weight, loss__logit_adjust=args.logit_adjust,
                       loss__stop_weight=args.stop_weight, model__history_dropout=args.history_dropout,
-                      train__ema=args.ema,
+                      train__ema=args.ema, model__progress=None if args.progress is None else args.progress > 0,
+                      loss__progress_weight=args.progress,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision)
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))

@@ -12,6 +12,8 @@ embedding) -> Linear -> z. Gate = softmax(Linear(z.detach())) over the S stages.
 (the code's form; the paper also divides the sum by S). 8-head cross-attention, query z*, keys/values the M×T tokens
 (plus a learned embedding of each token's modality and time). In training, each sample's attention is replaced by
 the uniform 1/(M·T) with probability p ("blur"). Head: MLP 128->128->128->A with the parameter embedding at its input.
+Every method can add a progress head (`progress`, not in the paper): a linear readout of the action head's last hidden
+layer trained to regress the steps until the stage ends, a dense target for the one step per episode that ends it.
 Ablations, each removing one more (paper Table 2): no_blur; no_stage (no gate, no stage tokens: query z);
 no_state (no history either: the query is a learned token).
 """
@@ -50,6 +52,10 @@ class ModelConfig:
     # the policy cannot act by repeating its last moves alone (ChauffeurNet's past-motion dropout against the
     # copycat shortcut); at inference the history is always given
     history_dropout: float = 0.0
+    # an auxiliary head on the action head's last hidden layer regresses the steps until the stage ends (loss
+    # progress_weight): a dense target for what the one stage-ending step per episode decides (pouring: how much
+    # is still to pour); the actions are chosen as without it
+    progress: bool = False
 
     def check(self):
         if self.method not in METHODS:
@@ -341,6 +347,16 @@ class FusionModel(nn.Module):
         self.encoders = nn.ModuleDict({m: Encoder(c, cfg) for m, _, c in info.modalities})
         self.params_embed = nn.ModuleList(nn.Embedding(len(values), cfg.param_dim) for _, values in info.conditioned)
         self.cond_dim = cfg.param_dim if len(self.params_embed) else 0
+        self.progress = nn.Linear(cfg.dim, 1) if cfg.progress else None
+
+    def readout(self, h: torch.Tensor) -> dict:
+        """The action head (every method's is mlp(..., dim, A)) on its input; with `progress`, also the steps until
+        the stage ends, in units of LossConfig.progress_cap, read off the hidden layer the logits are read from."""
+        hidden = self.head[:-1](h)
+        out = {"logits": self.head[-1](hidden)}
+        if self.progress is not None:
+            out["progress"] = self.progress(hidden).squeeze(1)
+        return out
 
     def encode(self, modality: str, x: torch.Tensor) -> torch.Tensor:
         """Prepared frames [N, C, h, w] -> tokens [N, D]."""
@@ -415,7 +431,7 @@ class MSBot(FusionModel):
             blur = torch.rand(B, device=tok.device) < self.cfg.blur_p
             attn = torch.where(blur.view(B, 1, 1), torch.full_like(attn, 1.0 / (M * T)), attn)
         fused = self.o((attn.unsqueeze(-1) * v).sum(2).reshape(B, D))
-        return {"logits": self.head(torch.cat([fused, cond], 1)), "gate": gate, "attn": attn,
+        return {**self.readout(torch.cat([fused, cond], 1)), "gate": gate, "attn": attn,
                 "state": z if self.cfg.state else None}
 
     @torch.no_grad()
@@ -434,7 +450,7 @@ class Concat(FusionModel):
 
     def fuse(self, tok, batch):
         B = tok.shape[0]
-        return {"logits": self.head(torch.cat([tok.reshape(B, -1), self.cond(batch, B, tok.device)], 1)),
+        return {**self.readout(torch.cat([tok.reshape(B, -1), self.cond(batch, B, tok.device)], 1)),
                 "gate": None, "attn": None, "state": None}
 
 
@@ -453,7 +469,7 @@ class Du(FusionModel):
         pose = (batch["pose"].float() - self.pose_mean) / self.pose_std
         steps = torch.cat([tok.permute(0, 2, 1, 3).reshape(B, T, M * D), pose], -1)
         out, _ = self.lstm(steps)
-        return {"logits": self.head(torch.cat([out[:, -1], self.cond(batch, B, tok.device)], 1)),
+        return {**self.readout(torch.cat([out[:, -1], self.cond(batch, B, tok.device)], 1)),
                 "gate": None, "attn": None, "state": None}
 
 
@@ -471,8 +487,8 @@ class MULSA(FusionModel):
         x = tok.reshape(B, M * T, D) + self.token_embed
         y, w = self.attn(x, x, x, need_weights=True, average_attn_weights=True)   # w [B, N, N]
         x = x + y
-        logits = self.head(torch.cat([x.reshape(B, -1), self.cond(batch, B, tok.device)], 1))
-        return {"logits": logits, "gate": None, "attn": w.mean(1, keepdim=True), "state": None}
+        return {**self.readout(torch.cat([x.reshape(B, -1), self.cond(batch, B, tok.device)], 1)), "gate": None,
+                "attn": w.mean(1, keepdim=True), "state": None}
 
 
 MODELS = {"msbot": MSBot, "concat": Concat, "du": Du, "mulsa": MULSA}
@@ -497,6 +513,15 @@ class LossConfig:
     logit_adjust: float = 0.0    # tau: train on logits + tau * log(class prior) (Menon et al. 2021), infer on raw
     # ... and those that end no stage: a move that ends a run of another move (the peg's x run -> -z over the hole)
     stop_weight: float = 1.0
+    # with ModelConfig.progress: the L1 loss weight of the steps-until-the-stage-ends regression, on every sample
+    # with a next stage, the steps counted up to progress_cap (10 s at 5 Hz) and scaled by it
+    progress_weight: float = 1.0
+    progress_cap: int = 50
+
+
+def progress_target(batch, cap: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(steps until the sample's stage ends, at most `cap`, over `cap`; which samples have a next stage)."""
+    return batch["until_next"].clamp(max=cap).float() / cap, batch["stage_next"] >= 0
 
 
 def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
@@ -534,9 +559,14 @@ def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | N
         ce = ce.mean()
     parts = {"ce": ce.detach()}
     loss = ce
+    if out.get("progress") is not None and cfg.progress_weight:
+        y, has_next = progress_target(batch, cfg.progress_cap)
+        err = ((out["progress"].float() - y).abs() * has_next).sum() / has_next.sum().clamp(min=1)
+        loss = loss + cfg.progress_weight * err
+        parts["progress"] = err.detach()
     if out["gate"] is not None:
         pen = (out["gate"] * penalty_weights(batch, out["gate"].shape[1], cfg)).mean()
-        loss = ce + cfg.gate_lambda * pen
+        loss = loss + cfg.gate_lambda * pen
         parts["gate"] = pen.detach()
     return loss, parts
 

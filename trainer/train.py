@@ -27,7 +27,7 @@ from collector import UserError
 from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
-from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare, resolve_precision
+from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare, progress_target, resolve_precision
 from .trainset import TrainSet
 
 
@@ -186,6 +186,11 @@ def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen
     stats = {"n": len(idx), "loss": float(loss.detach()) * len(idx), "acc": int((pred == batch["action"]).sum())}
     if out["gate"] is not None:
         stats["stage_acc"] = int((out["gate"].argmax(1) == batch["stage"]).sum())
+    if out.get("progress") is not None:   # its error in steps, over the samples with a next stage
+        cap = cfg.loss.progress_cap
+        y, has_next = progress_target(batch, cap)
+        stats["progress_err"] = float(((out["progress"] - y).abs() * has_next).sum()) * cap
+        stats["progress_n"] = int(has_next.sum())
     if preds is not None:
         preds.append((batch["index"].cpu().numpy(), pred.cpu().numpy()))
     return loss, stats
@@ -196,6 +201,8 @@ def summarise(total: dict) -> dict:
     out = {"loss": total.get("loss", 0.0) / n, "acc": total.get("acc", 0) / n}
     if "stage_acc" in total:
         out["stage_acc"] = total["stage_acc"] / n
+    if total.get("progress_n"):
+        out["progress_err"] = total["progress_err"] / total["progress_n"]
     return out
 
 

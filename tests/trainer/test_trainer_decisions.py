@@ -170,3 +170,17 @@ def test_peg_lateral_offset_is_recoverable_from_the_depth_view(tmp_path):
     avg = probe_pose(ts, "depth", 1, steps=150, keypoints=False)
     assert kp["rmse"] < 0.3 * kp["std"], kp                      # measured: 0.23 of the spread, 0.42 cm
     assert kp["rmse"] < 0.5 * avg["rmse"], (kp, avg)             # average pooling: no better than the spread
+
+
+def test_progress_loss_regresses_the_steps_until_the_stage_ends_where_one_follows():
+    """L1 on min(until_next, cap) / cap, over the samples with a next stage only (the last stage never ends)."""
+    pred = torch.tensor([0.0, 0.5, 0.5], requires_grad=True)
+    batch = {"action": torch.tensor([0, 0, 0]), "until_next": torch.tensor([10, 7, 100]),
+             "stage_next": torch.tensor([1, -1, 2])}
+    cfg = LossConfig(progress_weight=2.0, progress_cap=50)
+    loss, parts = loss_fn({"logits": torch.zeros(3, 2), "gate": None, "progress": pred}, batch, cfg)
+    expected = (abs(0.0 - 10 / 50) + abs(0.5 - 1.0)) / 2                  # sample 1 has no next stage
+    assert torch.isclose(parts["progress"], torch.tensor(expected))
+    loss.backward()
+    assert pred.grad[1] == 0 and pred.grad[0] < 0 and pred.grad[2] < 0
+    assert torch.isclose(loss, torch.log(torch.tensor(2.0)) + 2.0 * expected)   # ce of uniform logits + weighted

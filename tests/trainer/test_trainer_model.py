@@ -174,3 +174,33 @@ def test_fixed_modalities_are_centre_cropped_and_unjittered_in_training(pouring_
     assert not torch.equal(train["rgb"], test["rgb"])
     moved = prepare(batch, ts.info, ts.pre, True, Augment(), torch.Generator().manual_seed(0))
     assert not torch.equal(moved["tactile"], test["tactile"])
+
+
+@pytest.mark.parametrize("method", ["msbot", "concat", "du", "mulsa"])
+def test_progress_head_learns_the_steps_until_the_stage_ends(pouring_ts, method):
+    """With `progress`, every method also regresses the steps until the stage ends off its action head's hidden
+    layer; without it the output has no such entry."""
+    from trainer.model import progress_target
+    ts = TrainSet(pouring_ts / "ts")
+    torch.manual_seed(0)
+    cfg = tiny(method).model
+    assert "progress" not in build_model(ts.info, cfg, ts.pre.frames)(fixed_batch(ts))
+    cfg.progress = True
+    model = build_model(ts.info, cfg, ts.pre.frames)
+    batch = fixed_batch(ts, 16)
+    y, has_next = progress_target(batch, LossConfig().progress_cap)
+    assert has_next.any() and y[has_next].std() > 0.05                 # the batch spans stages and their ends
+
+    def err():
+        model.eval()
+        with torch.no_grad():
+            return float((model(batch)["progress"] - y).abs()[has_next].mean())
+    first = err()
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
+    for _ in range(120):
+        model.train()
+        loss, parts = loss_fn(model(batch), batch, LossConfig(progress_weight=1.0))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert "progress" in parts and err() < 0.5 * first, (first, err())
