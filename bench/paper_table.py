@@ -78,14 +78,16 @@ class Plan:
     lr: float = 5e-4                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
     onset_weight: float = 10.0            # loss weight of the stage-ending decisions (trainer/model.py LossConfig)
     balance: float = 0.5                  # action-balanced sampling exponent (trainer/train.py TrainConfig)
-    # the peg: MS-Bot hides its action history from half its training samples (model.history_dropout), and every
-    # method validates and acts with a moving average of its weights (train.ema); over seeds 0-4 on the same data
-    # and episodes MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and
+    # both tasks: MS-Bot hides its action history from half its training samples (model.history_dropout), and
+    # every method validates and acts with a moving average of its weights (train.ema). Peg, seeds 0-4 on the same
+    # data and episodes: MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and
     # 8, 8, 8, 9, 10 with both (README, "The action history, and averaging the weights"); with the average MULSA
     # inserted 8, 7, 9 (seeds 0-2; 10 and 10 without, seeds 0, 1), Du et al. 10 (10), Concat 10 (7 on the earlier
-    # table's data)
-    history_dropout: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.5})
-    ema: dict = field(default_factory=lambda: {"pouring": 0.0, "peg_insertion": 0.995})
+    # table's data). Pouring, seed 0, 20 episodes: 25.9 g off with neither, 14.4 with the average, 7.5 with both
+    # (seed 1 with both: 17.2): without the dropout MS-Bot held 16-21 steps whatever the target (README, "Pouring on
+    # the current code")
+    history_dropout: dict = field(default_factory=lambda: {"pouring": 0.5, "peg_insertion": 0.5})
+    ema: dict = field(default_factory=lambda: {"pouring": 0.995, "peg_insertion": 0.995})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution

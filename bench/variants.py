@@ -11,8 +11,8 @@ which shows whether a pour tilts back too early or never, or whether a peg cycle
 A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
 fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), and any config field as
 section.field (model.downsample=1, model.blur_p=0.5). Unset keys take the paper table's plan for the task. Default
-variants: pouring, the table's setting, with --fixed-view tactile, and plain weighting for 10 epochs; peg, the
-table's setting and no_state.
+variants: pouring, the table's setting, without its history dropout, with the progress head, and with --fixed-view
+tactile; peg, the table's setting and no_state.
 """
 from __future__ import annotations
 
@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import paper_table as pt  # noqa: E402
 
 DEFAULT = {
-    "pouring": ["table", "table-fixed:fixed=tactile", "plain10:epochs=10,balance=0,onset=3",
-                "plain10-fixed:epochs=10,balance=0,onset=3,fixed=tactile"],
+    "pouring": ["table", "no-dropout:model.history_dropout=0", "progress:model.progress=true",
+                "table-fixed:fixed=tactile"],
     "peg_insertion": ["table", "no_state:ablate=no_state"],
 }
 EPISODES = {"pouring": 3, "peg_insertion": 10}   # per setting (pouring has four settings, ~10 s an episode)

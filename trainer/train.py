@@ -189,7 +189,7 @@ def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen
     if out.get("progress") is not None:   # its error in steps, over the samples with a next stage
         cap = cfg.loss.progress_cap
         y, has_next = progress_target(batch, cap)
-        stats["progress_err"] = float(((out["progress"] - y).abs() * has_next).sum()) * cap
+        stats["progress_err"] = float(((out["progress"].detach() - y).abs() * has_next).sum()) * cap
         stats["progress_n"] = int(has_next.sum())
     if preds is not None:
         preds.append((batch["index"].cpu().numpy(), pred.cpu().numpy()))
