@@ -51,7 +51,7 @@ SENSORS = {"rgb_size": [160, 120], "depth_size": [160, 120], "tactile_size": [16
            "rgb_hz": 10, "depth_hz": 10, "tactile_hz": 10}
 
 # Costs measured on this 2-core machine (seconds); they size the plan.
-COST = {"record": {"pouring": 3.0, "peg_insertion": 1.3},     # per scripted episode
+COST = {"record": {"pouring": 6.1, "peg_insertion": 1.3},     # per scripted episode (pouring: 120 in 12.2 min)
         "steps": {"pouring": 145, "peg_insertion": 150},       # control steps per demonstration
         "build": 0.008,                                        # per sample (decode, resize, log-mel)
         "batch": {"msbot": 0.19, "concat": 0.15, "du": 0.16, "mulsa": 0.16},   # per training batch of 32
