@@ -34,9 +34,8 @@ def held_mass(ts) -> np.ndarray:
             truth = {t.value["step"]: t.value["state"]["source_mass_g"] for t in ep.read("truth")}
         rows = np.flatnonzero(episode == k)
         known = np.array(sorted(truth))
-        for r in rows:   # the newest truth at or before the step
-            at = known[max(np.searchsorted(known, step[r], side="right") - 1, 0)]
-            out[r] = truth[at]
+        newest = np.maximum(np.searchsorted(known, step[rows], side="right") - 1, 0)   # at or before the step
+        out[rows] = np.array([truth[t] for t in known])[newest]
     return out
 
 

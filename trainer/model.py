@@ -524,6 +524,13 @@ def progress_target(batch, cap: int) -> tuple[torch.Tensor, torch.Tensor]:
     return batch["until_next"].clamp(max=cap).float() / cap, batch["stage_next"] >= 0
 
 
+def progress_error(out: dict, batch, cap: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The progress head's summed absolute error (in units of `cap`) and the count, over the samples with a next
+    stage: the loss takes their ratio, the training statistics the sums."""
+    y, has_next = progress_target(batch, cap)
+    return ((out["progress"].float() - y).abs() * has_next).sum(), has_next.sum()
+
+
 def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
     """w [B, S]: 1 for stages the gate must not pick; 0 at the true stage and, near a boundary, at its neighbour."""
     stage = batch["stage"]
@@ -560,8 +567,8 @@ def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | N
     parts = {"ce": ce.detach()}
     loss = ce
     if out.get("progress") is not None and cfg.progress_weight:
-        y, has_next = progress_target(batch, cfg.progress_cap)
-        err = ((out["progress"].float() - y).abs() * has_next).sum() / has_next.sum().clamp(min=1)
+        total, n = progress_error(out, batch, cfg.progress_cap)
+        err = total / n.clamp(min=1)
         loss = loss + cfg.progress_weight * err
         parts["progress"] = err.detach()
     if out["gate"] is not None:

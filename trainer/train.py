@@ -27,7 +27,7 @@ from collector import UserError
 from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
-from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare, progress_target, resolve_precision
+from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare, progress_error, resolve_precision
 from .trainset import TrainSet
 
 
@@ -187,10 +187,9 @@ def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen
     if out["gate"] is not None:
         stats["stage_acc"] = int((out["gate"].argmax(1) == batch["stage"]).sum())
     if out.get("progress") is not None:   # its error in steps, over the samples with a next stage
-        cap = cfg.loss.progress_cap
-        y, has_next = progress_target(batch, cap)
-        stats["progress_err"] = float(((out["progress"].detach() - y).abs() * has_next).sum()) * cap
-        stats["progress_n"] = int(has_next.sum())
+        total, n = progress_error(out, batch, cfg.loss.progress_cap)
+        stats["progress_err"] = float(total.detach()) * cfg.loss.progress_cap
+        stats["progress_n"] = int(n)
     if preds is not None:
         preds.append((batch["index"].cpu().numpy(), pred.cpu().numpy()))
     return loss, stats
