@@ -58,7 +58,12 @@ def register(sub):
                         "(its markers' position is the signal) or a fixed depth camera; default: the task spec's "
                         "fixed_cameras; none: every camera cropped")
     p.add_argument("--select", help="best.pt by onset (validation onset error of the stage-ending actions, "
-                                    "default) | decisions (onset plus stop error) | acc (validation accuracy)")
+                                    "default) | decisions (onset plus stop error) | acc (validation accuracy) | "
+                                    "rollout (the closed-loop rollouts' error, or success rate; needs --rollouts)")
+    p.add_argument("--rollouts", type=int, metavar="N",
+                   help="after every epoch past the warm-up, run the policy for N episodes per task setting in the "
+                        "simulator (the same episodes each epoch, kept in OUT/rollouts/) and log their scores "
+                        "(default 0: none)")
     p.add_argument("--precision", help="training arithmetic: auto (bf16 autocast where native, default) | fp32 | bf16")
     p.add_argument("--pretrained", help="torchvision ResNet-18 state-dict file to start the encoders from")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu); torchrun for several GPUs")
@@ -109,7 +114,8 @@ def cmd_train(args):
                       loss__stop_weight=args.stop_weight, model__history_dropout=args.history_dropout,
                       train__ema=args.ema, model__progress=None if args.progress is None else args.progress > 0,
                       loss__progress_weight=args.progress,
-                      train__balance=args.balance, train__select=args.select, train__precision=args.precision)
+                      train__balance=args.balance, train__select=args.select, train__precision=args.precision,
+                      train__rollouts=args.rollouts)
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
     m = train(args.trainset, args.out, cfg, resume=args.resume)

@@ -56,8 +56,10 @@ class EvalConfig:
         return "-".join(p for p in parts if p) or "default"
 
 
-def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
-    """Evaluate a run in closed loop; returns (and writes) the results document."""
+def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None, out: Path | None = None) -> dict:
+    """Evaluate a run in closed loop; returns (and writes) the results document. policy: a Policy to drive instead
+    of the run's checkpoint (training's rollouts: the weights of the epoch that just ended); out: where the results
+    and the episodes go instead of RUN/eval/<name>."""
     from collector.record.devices.sim import SimRobot
     from collector.record.recorder import Session
 
@@ -71,7 +73,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
     check_device(cfg.device)
     if cfg.history_keep is not None and cfg.history_keep < 0:
         raise UserError(f"--history-keep {cfg.history_keep}: must not be negative")
-    policy = Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
+    policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     policy.history_keep = cfg.history_keep
     spec = policy.spec
     run_cfg = json.loads((run / "config.json").read_text())
@@ -81,11 +83,11 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False) -> dict:
     settings = parameter_settings(spec, cfg.params)
 
     name = cfg.name or cfg.default_name()
-    out = run / "eval" / name
+    out = out or run / "eval" / name
     if (out / "results.json").exists():
         raise UserError(f"{out}: evaluated already (results.json); choose another --name")
     if out.exists():   # an evaluation that was interrupted: kept aside, never deleted
-        out.rename(out.with_name(f"{name}.unfinished-{time.strftime('%Y%m%d-%H%M%S')}"))
+        out.rename(out.with_name(f"{out.name}.unfinished-{time.strftime('%Y%m%d-%H%M%S')}"))
     out.mkdir(parents=True)
 
     method = "-".join(x for x in (run_cfg["model"]["method"], run_cfg["model"].get("ablate")) if x)

@@ -17,6 +17,7 @@ import json
 import math
 import os
 import random
+import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -47,7 +48,11 @@ class TrainConfig:
     eval_batch_size: int = 64
     val_episodes: int | None = None   # validate on this many validation episodes, evenly spread (None: all)
     select: str = "onset"         # best.pt by: onset (validation onset error, lower) | decisions (onset + stop
-    #   error, lower) | acc (validation accuracy)
+    #   error, lower) | acc (validation accuracy) | rollout (the closed-loop rollouts' score, needs rollouts)
+    rollouts: int = 0             # closed-loop episodes per task setting in the simulator after every epoch past the
+    #   warm-up (and after the last), with seeds of their own (ROLLOUT_SEED): the task done, not the next action guessed, as
+    #   diffusion_policy scores its checkpoints; their scores go to metrics.jsonl as rollout_*
+    rollout_seconds: float | None = None   # a rollout's time limit (None: msbot eval's, 1.5 x the longest demo)
     balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
     #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch
     ema: float = 0.0              # decay of an exponential moving average of the weights, updated every batch;
@@ -237,9 +242,33 @@ def balanced_weights(ts: TrainSet, idx, prior: torch.Tensor, balance: float) -> 
     return torch.exp(-balance * prior)[torch.from_numpy(np.asarray(ts.a["action"][idx], np.int64))].double()
 
 
+ROLLOUT_SEED = 50_000   # training seed s rolls out episodes 50_000 + 100 s + k: apart from the demonstrations' seeds
+#   (1000 per setting) and from `msbot eval`'s (10_000 on)
+
+
+def check_selection(tc: TrainConfig):
+    if tc.select not in ("onset", "decisions", "acc", "rollout"):
+        raise UserError(f"--select {tc.select!r}: choose onset, decisions, acc or rollout")
+    if tc.rollouts < 0:
+        raise UserError(f"--rollouts {tc.rollouts}: must not be negative")
+    if tc.select == "rollout" and tc.rollouts < 1:
+        raise UserError("--select rollout: needs --rollouts, at least 1 episode per setting")
+
+
+def rollout_score(scores: dict) -> float:
+    """Higher is better: the negated mean of the simulator's error scores where it reports any (pouring: error_g),
+    else the success rate (the peg)."""
+    errors = [v for k, v in scores.items() if k.startswith("error")]
+    return -float(np.mean(errors)) if errors else float(scores.get("success", 0.0))
+
+
 def selection_score(metrics: dict, select: str) -> float:
-    """Higher is better: the negated validation onset error (`decisions`: plus the stop error), or the validation
-    accuracy (training accuracy without a validation split)."""
+    """Higher is better: the negated validation onset error (`decisions`: plus the stop error), the rollouts'
+    score, or the validation accuracy (training accuracy without a validation split). An epoch without rollouts
+    (the warm-up) never beats one with them."""
+    if select == "rollout":
+        scores = {k[len("rollout_"):]: v for k, v in metrics.items() if k.startswith("rollout_")}
+        return rollout_score(scores) if scores else -math.inf
     if select == "decisions" and "val_stop_err" in metrics:
         return -metrics["val_onset_err"] - metrics["val_stop_err"] + 1e-3 * metrics["val_balanced_acc"]
     if select in ("onset", "decisions") and "val_onset_err" in metrics:
@@ -325,6 +354,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     """Train (or resume) a run; returns the last epoch's metrics."""
     out = Path(out)
     check_device(cfg.train.device)
+    check_selection(cfg.train)
     ts = TrainSet(trainset)
     views = {m for m, kind, _ in ts.info.modalities if kind in ("image", "depth")}   # what the crop moves
     if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none)
@@ -388,8 +418,6 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
         resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
-        if tc.select not in ("onset", "decisions", "acc"):
-            raise UserError(f"--select {tc.select!r}: choose onset, decisions or acc")
         prior = log_prior(ts, train_idx, ts.info.num_actions).to(device)
         sample_weights = balanced_weights(ts, train_idx, prior.cpu(), tc.balance) if tc.balance else None
         metrics = {}
@@ -424,6 +452,10 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                     policy = ema.model if ema is not None else model      # what validation and inference use
                     if len(val_idx):
                         metrics.update({f"val_{k}": v for k, v in evaluate(policy, ts, val_idx, cfg, device).items()})
+                    if tc.rollouts and (epoch + 1 > tc.warmup_epochs or epoch + 1 == tc.epochs):
+                        bar.update(task, status=f"epoch {epoch + 1}: rollouts in the simulator")
+                        metrics.update({f"rollout_{k}": v for k, v in
+                                        rollouts(out, policy, ts, tc, epoch + 1, device).items()})
                     score = selection_score(metrics, tc.select)
                     with open(out / "metrics.jsonl", "a") as f:
                         f.write(json.dumps(metrics) + "\n")
@@ -440,6 +472,22 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         return metrics
     finally:
         dist.close()
+
+
+def rollouts(out: Path, model, ts: TrainSet, tc: TrainConfig, epoch: int, device) -> dict:
+    """The epoch's policy in closed loop (trainer/evaluate.py): `tc.rollouts` episodes per setting, the same
+    episodes every epoch, recorded in RUN/rollouts/epoch-N; returns the mean of every score."""
+    from .evaluate import EvalConfig
+    from .evaluate import evaluate as closed_loop
+    from .infer import Policy
+    where = out / "rollouts" / f"epoch-{epoch}"
+    if (where / "results.json").exists():   # an epoch redone after a crash: its first rollouts are kept aside
+        where.rename(where.with_name(f"{where.name}.superseded-{time.strftime('%Y%m%d-%H%M%S')}"))
+    policy = Policy(model, ts.info, ts.pre, ts.spec, str(device))
+    cfg = EvalConfig(episodes=tc.rollouts, seed=ROLLOUT_SEED + 100 * tc.seed, device=str(device),
+                     name=f"epoch-{epoch}", max_seconds=tc.rollout_seconds)
+    r = closed_loop(out, cfg, quiet=True, policy=policy, out=where)
+    return {k: v["mean"] for k, v in r["overall"]["scores"].items()}
 
 
 def _order(train_idx, gen, dist: Dist, seed: int, epoch: int, weights=None) -> np.ndarray:
@@ -466,6 +514,9 @@ def _status(m: dict) -> str:
     if "val_acc" in m:
         s += (f" | val acc {m['val_acc']:.2f} bal {m['val_balanced_acc']:.2f} onset {m['val_onset_err']:.1f}"
               f" stop {m['val_stop_err']:.1f}")
+    rollout = {k[len("rollout_"):]: v for k, v in m.items() if k.startswith("rollout_")}
+    if rollout:
+        s += " | rollouts " + " ".join(f"{k} {v:.2f}" for k, v in rollout.items())
     return s
 
 

@@ -169,3 +169,52 @@ def test_test_range_comes_from_the_spec(tmp_path):
     bad = parse_task(spec.source.replace("target_offset_range_m = [", "target_offset_cm = ["), "bad.toml")
     with pytest.raises(UserError, match=r"bad.toml: field 'test_sim.target_offset_cm'"):
         simulator_config(bad, {}, EvalConfig(test_range=True), 30.0)
+
+
+def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_trainset):
+    """--rollouts: after the warm-up epoch the epoch's policy pours in the simulator on episodes of its own; the
+    scores land in metrics.jsonl, the episodes in RUN/rollouts/, and best.pt is the epoch whose pours were closest.
+    The rollouts drive the very policy that is saved: `msbot eval` of the last checkpoint on the same seeds repeats
+    them exactly."""
+    from trainer.evaluate import EvalConfig, evaluate
+    from trainer.train import ROLLOUT_SEED, make_config, train
+    out = pouring_trainset / "rollouts"
+    cfg = make_config("msbot", None, "small", model__dim=16, model__heads=2, model__small_width=4,
+                      model__param_dim=8, train__batch_size=8, train__threads=1, train__max_batches=2,
+                      train__epochs=3, train__ema=0.9, train__rollouts=1, train__rollout_seconds=2.0,
+                      train__select="rollout")
+    train(pouring_trainset / "ts", out, cfg, quiet=True)
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert "rollout_error_g" not in lines[0]                      # the warm-up epoch is not rolled out
+    errors = {m["epoch"]: m["rollout_error_g"] for m in lines[1:]}
+    assert set(errors) == {2, 3}
+    for epoch, err in errors.items():
+        r = json.loads((out / "rollouts" / f"epoch-{epoch}" / "results.json").read_text())
+        assert len(r["episodes"]) == 4                             # one per setting (initial x target mass)
+        assert {e["seed"] for e in r["episodes"]} == {ROLLOUT_SEED}
+        assert err == pytest.approx(np.mean([e["scores"]["error_g"] for e in r["episodes"]]))
+        with Dataset(out / "rollouts" / f"epoch-{epoch}" / "dataset") as ds:
+            assert len(ds.catalog.episodes()) == 4
+    best = torch.load(out / "best.pt", weights_only=False)
+    assert best["epoch"] == min(errors, key=lambda e: (errors[e], -e))   # ties: the later epoch (score >= best)
+    again = evaluate(out, EvalConfig(episodes=1, seed=ROLLOUT_SEED, max_seconds=2.0, checkpoint="last", name="last"),
+                     quiet=True)
+    last = json.loads((out / "rollouts" / "epoch-3" / "results.json").read_text())
+    assert [e["scores"] for e in again["episodes"]] == [e["scores"] for e in last["episodes"]]
+
+
+def test_select_rollout_needs_rollouts(pouring_trainset, tmp_path, monkeypatch, capsys):
+    from trainer.train import selection_score
+    ts = str(pouring_trainset / "ts")
+    for argv in (["--select", "rollout"], ["--rollouts", "-1"], ["--select", "rollouts", "--rollouts", "2"]):
+        # checked before anything is written: each try may use the same directory
+        assert msbot(["train", ts, str(tmp_path / "r"), "--max-batches", "1", "--epochs", "1", *argv],
+                     monkeypatch) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("msbot: error: --") and "rollout" in err[0], err
+    assert not (tmp_path / "r").exists()
+    # the simulator's error where it has one (lower is better), else its success rate; no rollouts never wins
+    assert selection_score({"rollout_error_g": 3.0, "rollout_success": 0.0}, "rollout") > \
+        selection_score({"rollout_error_g": 4.0, "rollout_success": 1.0}, "rollout")
+    assert selection_score({"rollout_success": 0.7, "rollout_inserted": 0.7}, "rollout") == 0.7
+    assert selection_score({"val_acc": 0.9, "train_acc": 0.9}, "rollout") == -float("inf")
