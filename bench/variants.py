@@ -63,11 +63,11 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     method, ablate = o.pop("method", "msbot"), o.pop("ablate", None)
     batches, balance = int(o.pop("batches", plan.batches)), float(o.pop("balance", plan.balance))
     onset = float(o.pop("onset", plan.onset_weight))
-    options = plan.options(task, method, ablate) | {k.replace(".", "__"): value(v) for k, v in o.items()}
-    cfg = make_config(method, ablate, plan.config, train__epochs=min(epochs, 2) if quick else epochs,
-                      train__max_batches=batches, train__seed=seed, train__lr=plan.lr, train__balance=balance,
-                      train__threads=1, train__val_episodes=plan.val_episodes, train__select=plan.select[task],
-                      loss__onset_weight=onset, **options)
+    options = dict(train__epochs=min(epochs, 2) if quick else epochs, train__max_batches=batches, train__seed=seed,
+                   train__lr=plan.lr, train__balance=balance, train__threads=1, train__val_episodes=plan.val_episodes,
+                   train__select=plan.select[task], loss__onset_weight=onset, **plan.options(task, method, ablate))
+    options |= {k.replace(".", "__"): value(v) for k, v in o.items()}   # the variant's own settings win
+    cfg = make_config(method, ablate, plan.config, **options)
     if fixed:
         cfg.augment.fix(fixed.split("+"))
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)

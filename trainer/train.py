@@ -50,8 +50,8 @@ class TrainConfig:
     select: str = "onset"         # best.pt by: onset (validation onset error, lower) | decisions (onset + stop
     #   error, lower) | acc (validation accuracy) | rollout (the closed-loop rollouts' score, needs rollouts)
     rollouts: int = 0             # closed-loop episodes per task setting in the simulator after every epoch past the
-    #   warm-up (and after the last), with seeds of their own (ROLLOUT_SEED): the task done, not the next action guessed, as
-    #   diffusion_policy scores its checkpoints; their scores go to metrics.jsonl as rollout_*
+    #   warm-up (and after the last), with seeds of their own (ROLLOUT_SEED): the task done, not the next action
+    #   guessed, as diffusion_policy scores its checkpoints; their scores go to metrics.jsonl as rollout_*
     rollout_seconds: float | None = None   # a rollout's time limit (None: msbot eval's, 1.5 x the longest demo)
     balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
     #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch

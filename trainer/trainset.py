@@ -31,6 +31,7 @@ Files in a training set directory (all .npy memory-mapped for reading):
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -110,6 +111,19 @@ def mel_filterbank(n_fft: int, n_mels: int, rate: int) -> np.ndarray:
 _MEL: dict = {}
 
 
+@functools.cache
+def _blas():
+    from threadpoolctl import ThreadpoolController
+    return ThreadpoolController()
+
+
+def one_blas_thread():
+    """A context in which numpy's BLAS runs on one thread. OpenBLAS splits even a log-mel piece's 48x201x64
+    product over every core, and its threads spin on after it, slowing what follows: a piece cost 1.6 ms instead
+    of 0.14, a closed-loop pouring step 1.4-1.8x as long (bench/eval_speed.py)."""
+    return _blas().limit(limits=1, user_api="blas")
+
+
 def log_mel(x: np.ndarray, pre: Preprocess) -> np.ndarray:
     """Power log-mel spectrogram of a 1-D signal without centring: [n_mels, frames]."""
     key = (pre.n_fft, pre.n_mels, pre.audio_rate)
@@ -146,7 +160,8 @@ def audio_pieces(chunks, rate: int, t_ns: int, pre: Preprocess) -> np.ndarray:
         spec = np.fft.rfft(x)[: n_out // 2 + 1]
         x = (np.fft.irfft(spec, n_out) * (n_out / len(x))).astype(np.float32)
     pieces = np.split(x[: n_out - n_out % pre.frames], pre.frames)
-    return np.stack([log_mel(p, pre) for p in pieces]).astype(np.float16)
+    with one_blas_thread():
+        return np.stack([log_mel(p, pre) for p in pieces]).astype(np.float16)
 
 
 def audio_piece(chunks, rate: int, t_ns: int, pre: Preprocess) -> np.ndarray:
@@ -156,7 +171,8 @@ def audio_piece(chunks, rate: int, t_ns: int, pre: Preprocess) -> np.ndarray:
     n_out = int(round(seconds * pre.audio_rate))
     if rate != pre.audio_rate:
         x = (np.fft.irfft(np.fft.rfft(x)[: n_out // 2 + 1], n_out) * (n_out / len(x))).astype(np.float32)
-    return log_mel(x, pre).astype(np.float16)
+    with one_blas_thread():
+        return log_mel(x, pre).astype(np.float16)
 
 
 DEPTH_MOVING_MM = 20      # a depth pixel this much nearer than the farthest it reads in an episode shows a mover

@@ -95,3 +95,25 @@ def test_trainer_reads_data_only_through_collector():
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
             for n in names:
                 assert n.split(".")[0] not in forbidden, f"{path.name} imports {n}"
+
+
+def test_log_mel_runs_numpy_blas_on_one_thread_and_gives_the_same_pieces():
+    """OpenBLAS splits even a log-mel piece's small product over every core (and its threads spin after it);
+    audio_pieces limits it to one thread for the call and restores it after, with identical pieces."""
+    from threadpoolctl import threadpool_info
+
+    from trainer.trainset import Preprocess, audio_pieces, log_mel, one_blas_thread
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+    before = blas_threads()
+    with one_blas_thread():
+        assert blas_threads() and set(blas_threads()) == {1}
+    assert blas_threads() == before
+    pre = Preprocess()
+    rng = np.random.default_rng(0)
+    pcm = (rng.standard_normal(16000 * 4) * 3000).astype(np.int16)
+    pieces = audio_pieces([(0, pcm)], 16000, 3_500_000_000, pre)
+    x = pcm[8000:8000 + 48000] / 32768.0
+    expected = np.stack([log_mel(p, pre) for p in np.split(x.astype(np.float32), pre.frames)]).astype(np.float16)
+    np.testing.assert_array_equal(pieces, expected)
