@@ -56,8 +56,9 @@ COST = {"record": {"pouring": 6.1, "peg_insertion": 1.3},     # per scripted epi
         "build": 0.008,                                        # per sample (decode, resize, log-mel)
         "batch": {"msbot": 0.19, "concat": 0.15, "du": 0.16, "mulsa": 0.16},   # per training batch of 32
         "val": 0.006,                                          # per validation sample (forward only)
-        "eval_step": {"pouring": 0.062, "peg_insertion": 0.03},   # per closed-loop step (sim, policy, recording)
-        "eval_parallel": 1.8}                                   # two evaluations side by side: throughput gain
+        # per closed-loop step (sim, policy, recording) of one of the two evaluations that run side by side
+        # (bench/eval_speed.py, pouring, 2026-12-19: 95.6 ms with the log-mel's BLAS on one thread, 206.5 before)
+        "eval_step": {"pouring": 0.096, "peg_insertion": 0.033}}
 
 
 @dataclass
@@ -176,7 +177,7 @@ def estimate(plan: Plan) -> dict:
             train_s = plan.epochs[task] * (plan.batches * COST["batch"][m] + val * COST["val"])
             if m == "msbot":
                 train_s += n_set * plan.split[task][0] * steps * COST["val"]   # stage tokens: a training-set pass
-            eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task] / COST["eval_parallel"]
+            eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task] / 2
             per_job[(task, m)] = (train_s, eval_s)
     for j in first_jobs(plan):
         tr, ev = per_job[(j.task, j.method)]

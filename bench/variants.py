@@ -10,7 +10,8 @@ which shows whether a pour tilts back too early or never, or whether a peg cycle
 
 A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
 fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), and any config field as
-section.field (model.downsample=1, model.blur_p=0.5). Unset keys take the paper table's plan for the task. Default
+section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop
+rollouts after every epoch). Unset keys take the paper table's plan for the task. Default
 variants: pouring, the table's setting, without its history dropout, with the progress head, and with --fixed-view
 tactile; peg, the table's setting and no_state.
 """
