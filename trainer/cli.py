@@ -39,6 +39,8 @@ def register(sub):
                         "(default 1; small config 10)")
     p.add_argument("--balance", type=float, help="draw samples with probability ~ frequency(action)^-BALANCE "
                                                  "(default 0: uniform; small config 0.5)")
+    p.add_argument("--balance-by", help="what balanced sampling evens out: action (default) | stage_action (each "
+                                        "action within each stage, e.g. pouring's one-step nudges while holding)")
     p.add_argument("--logit-adjust", type=float, help="tau of logit-adjusted cross-entropy (default 0: off)")
     p.add_argument("--stop-weight", type=float, help="loss weight of the samples at which a move ends a run of "
                                                      "another move, e.g. the peg's x run ending over the hole "
@@ -115,7 +117,7 @@ def cmd_train(args):
                       train__ema=args.ema, model__progress=None if args.progress is None else args.progress > 0,
                       loss__progress_weight=args.progress,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision,
-                      train__rollouts=args.rollouts)
+                      train__rollouts=args.rollouts, train__balance_by=args.balance_by)
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
     m = train(args.trainset, args.out, cfg, resume=args.resume)

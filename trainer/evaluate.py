@@ -69,7 +69,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
         raise UserError("--episodes must be at least 1")
     if cfg.distractor is not None and cfg.distractor not in DISTRACTORS:
         raise UserError(f"--distractor {cfg.distractor!r}: choose one of {', '.join(DISTRACTORS)}")
-    from .train import check_device
+    from .config import check_device
     check_device(cfg.device)
     if cfg.history_keep is not None and cfg.history_keep < 0:
         raise UserError(f"--history-keep {cfg.history_keep}: must not be negative")

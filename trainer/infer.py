@@ -82,7 +82,7 @@ class Policy:
     @classmethod
     def load(cls, run: str | Path, which: str = "best", device: str = "cpu", cache: bool = True,
              precision: str = "auto") -> "Policy":
-        from .train import load_run
+        from .config import load_run
         model, _, d, info, pre = load_run(run, which, device)
         return cls(model, info, pre, parse_task(d["spec"], f"{run}/config.json#spec"), device, cache, precision)
 

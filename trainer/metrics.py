@@ -6,6 +6,8 @@ observations at every step, the model's argmax as its prediction):
 
   recall[action]     the share of the steps labelled with that action that the model predicts as it
   balanced_acc       the mean recall over the actions that occur
+  stage_recall[stage][action]  the recall within each stage: pouring's nudges (one phi- when the stream dries,
+                     holding_still) are as rare as its stop, and the overall recall of phi- is the first tilt's
   onset[stage]       for every label boundary (a step b where stage X begins, with the action a_b taken there): the
                      predicted onset is the first step from the start of the previous stage up to b at which the
                      model predicts a_b; its error is b minus that step (0: on time; positive: early). A boundary
@@ -36,6 +38,12 @@ def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray,
         hit = action == a
         if hit.any():
             recall[name] = float((pred[hit] == a).mean())
+    stage_recall: dict[str, dict] = {}
+    for si, sname in enumerate(stage_names):
+        for a, name in enumerate(action_names):
+            hit = (stage == si) & (action == a)
+            if hit.any():
+                stage_recall.setdefault(sname, {})[name] = float((pred[hit] == a).mean())
     onset: dict[str, list] = {}
     stops: dict[str, list] = {}
     misses = 0
@@ -62,6 +70,7 @@ def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray,
     errs = [x for v in onset.values() for x in v]
     stop_errs = [x for v in stops.values() for x in v]
     return {"recall": recall, "balanced_acc": float(np.mean(list(recall.values()))) if recall else 0.0,
+            "stage_recall": stage_recall,
             "onset": {k: float(np.mean(v)) for k, v in onset.items()},
             "onset_err": float(np.mean(errs)) if errs else 0.0, "onset_misses": misses,
             "boundaries": len(errs), "stop": {k: float(np.mean(v)) for k, v in stops.items()},

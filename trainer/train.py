@@ -18,7 +18,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,84 +28,10 @@ from collector import UserError
 from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
-from .model import Augment, LossConfig, ModelConfig, build_model, loss_fn, prepare, progress_error, resolve_precision
+from .config import PRESETS, RunConfig, TrainConfig, check_device, load_run, make_config  # noqa: F401 (also
+#   imported from here)
+from .model import build_model, loss_fn, prepare, progress_error, resolve_precision
 from .trainset import TrainSet
-
-
-@dataclass
-class TrainConfig:
-    epochs: int = 75
-    batch_size: int = 32
-    lr: float = 1e-4
-    lr_step: int = 2              # epochs between learning-rate decays (paper; the code used 3)
-    lr_gamma: float = 0.9
-    warmup_epochs: int = 1        # then the stage tokens are set to the per-stage mean state token
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 0              # torch CPU threads; 0: all cores this process may use
-    precision: str = "auto"       # autocast: auto (bf16 where native: CUDA, AVX512-BF16/AMX CPUs) | fp32 | bf16
-    max_batches: int | None = None   # per epoch (dry runs, tests)
-    eval_batch_size: int = 64
-    val_episodes: int | None = None   # validate on this many validation episodes, evenly spread (None: all)
-    select: str = "onset"         # best.pt by: onset (validation onset error, lower) | decisions (onset + stop
-    #   error, lower) | acc (validation accuracy) | rollout (the closed-loop rollouts' score, needs rollouts)
-    rollouts: int = 0             # closed-loop episodes per task setting in the simulator after every epoch past the
-    #   warm-up (and after the last), with seeds of their own (ROLLOUT_SEED): the task done, not the next action
-    #   guessed, as diffusion_policy scores its checkpoints; their scores go to metrics.jsonl as rollout_*
-    rollout_seconds: float | None = None   # a rollout's time limit (None: msbot eval's, 1.5 x the longest demo)
-    balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
-    #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch
-    ema: float = 0.0              # decay of an exponential moving average of the weights, updated every batch;
-    #   validation, best.pt and inference use the average (0: off, the last weights)
-
-
-@dataclass
-class RunConfig:
-    model: ModelConfig = field(default_factory=ModelConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    augment: Augment = field(default_factory=Augment)
-
-    def to_dict(self) -> dict:
-        return {"model": asdict(self.model), "train": asdict(self.train), "loss": asdict(self.loss),
-                "augment": asdict(self.augment)}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "RunConfig":
-        def make(kind, values):
-            names = {f.name for f in fields(kind)}
-            return kind(**{k: tuple(v) if isinstance(v, list) and k != "jitter" else v
-                           for k, v in values.items() if k in names})
-        aug = d.get("augment", {})
-        return cls(make(ModelConfig, d["model"]), make(TrainConfig, d["train"]), make(LossConfig, d["loss"]),
-                   Augment({k: tuple(v) for k, v in aug.get("jitter", {}).items()},
-                           tuple(aug.get("default", Augment().default)), tuple(aug.get("fixed") or ())))
-
-
-PRESETS = {
-    # paper: ResNet-18 encoders, 75 epochs (a GPU job)
-    "paper": {"model": {"encoder": "resnet18"}, "train": {"epochs": 75}},
-    # small: a small CNN with keypoints at half resolution, a few epochs, a faster learning rate and the rare
-    # stage-ending decisions weighted and sampled more often: a CPU stand-in (README, "deviates from the paper")
-    "small": {"model": {"encoder": "small", "downsample": 2, "keypoints": True},
-              "train": {"epochs": 8, "lr": 5e-4, "balance": 0.5}, "loss": {"onset_weight": 10.0}},
-}
-
-
-def make_config(method="msbot", ablate=None, preset="small", **overrides) -> RunConfig:
-    """A preset with overrides given as section__field=value, e.g. train__epochs=3, model__dim=32."""
-    if preset not in PRESETS:
-        raise UserError(f"--config {preset!r}: choose one of {', '.join(PRESETS)}")
-    cfg = RunConfig(ModelConfig(method=method, ablate=ablate))
-    for section, values in PRESETS[preset].items():
-        for k, v in values.items():
-            setattr(getattr(cfg, section), k, v)
-    for key, v in overrides.items():
-        section, name = key.split("__")
-        if v is not None:
-            setattr(getattr(cfg, section), name, v)
-    cfg.model.check()
-    return cfg
 
 
 # ---------------------------------------------------------------- distributed
@@ -148,15 +74,6 @@ class Dist:
             import torch.distributed as dist
             if dist.is_initialized():
                 dist.destroy_process_group()
-
-
-def check_device(device: str):
-    if device == "cpu":
-        return
-    if not device.startswith("cuda"):
-        raise UserError(f"--device {device!r}: choose cpu or cuda")
-    if not torch.cuda.is_available():
-        raise UserError(f"--device {device}: no CUDA device is available here")
 
 
 # ---------------------------------------------------------------- the loop
@@ -237,9 +154,16 @@ def log_prior(ts: TrainSet, idx, num_actions: int) -> torch.Tensor:
     return torch.from_numpy(np.log(counts / counts.sum())).float()
 
 
-def balanced_weights(ts: TrainSet, idx, prior: torch.Tensor, balance: float) -> torch.Tensor:
-    """Per training sample: frequency(its action)^-balance, the drawing weights of balanced sampling."""
-    return torch.exp(-balance * prior)[torch.from_numpy(np.asarray(ts.a["action"][idx], np.int64))].double()
+def balanced_weights(ts: TrainSet, idx, prior: torch.Tensor, balance: float, by: str = "action") -> torch.Tensor:
+    """Per training sample: frequency(its action)^-balance, the drawing weights of balanced sampling; by
+    "stage_action", the frequency of its (stage, action) pair, so an action rare within one stage (pouring's nudge,
+    one phi- while holding) is drawn as often as one rare overall."""
+    action = np.asarray(ts.a["action"][idx], np.int64)
+    if by == "action":
+        return torch.exp(-balance * prior)[torch.from_numpy(action)].double()
+    pair = np.asarray(ts.a["stage"][idx], np.int64) * ts.info.num_actions + action
+    _, inverse, counts = np.unique(pair, return_inverse=True, return_counts=True)
+    return torch.from_numpy((counts / counts.sum()) ** -balance)[torch.from_numpy(inverse.ravel())].double()
 
 
 ROLLOUT_SEED = 50_000   # training seed s rolls out episodes 50_000 + 100 s + k: apart from the demonstrations' seeds
@@ -249,6 +173,8 @@ ROLLOUT_SEED = 50_000   # training seed s rolls out episodes 50_000 + 100 s + k:
 def check_selection(tc: TrainConfig):
     if tc.select not in ("onset", "decisions", "acc", "rollout"):
         raise UserError(f"--select {tc.select!r}: choose onset, decisions, acc or rollout")
+    if tc.balance_by not in ("action", "stage_action"):
+        raise UserError(f"--balance-by {tc.balance_by!r}: choose action or stage_action")
     if tc.rollouts < 0:
         raise UserError(f"--rollouts {tc.rollouts}: must not be negative")
     if tc.select == "rollout" and tc.rollouts < 1:
@@ -419,7 +345,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
         resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
         prior = log_prior(ts, train_idx, ts.info.num_actions).to(device)
-        sample_weights = balanced_weights(ts, train_idx, prior.cpu(), tc.balance) if tc.balance else None
+        sample_weights = balanced_weights(ts, train_idx, prior.cpu(), tc.balance, tc.balance_by) if tc.balance else None
         metrics = {}
         with progress(enabled=dist.main and not quiet) as bar:
             task = bar.add_task("training", total=max(0, tc.epochs - start), status="")
@@ -526,28 +452,3 @@ def _trim_metrics(path: Path, start: int):
         return
     keep = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["epoch"] <= start]
     write_text(path, "".join(line + "\n" for line in keep))
-
-
-def load_run(run: str | Path, which: str = "best", device: str = "cpu"):
-    """(model in eval mode, RunConfig, config.json dict) of a run directory."""
-    from .trainset import Preprocess, TaskInfo
-    run = Path(run)
-    cj = run / "config.json"
-    if not cj.exists():
-        raise UserError(f"{run}: not a training run (no config.json)")
-    d = json.loads(cj.read_text())
-    cfg = RunConfig.from_dict(d)
-    cfg.model.pretrained = None   # the weights come from the checkpoint
-    info = TaskInfo(**d["info"])
-    pre = Preprocess(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["preprocess"].items()})
-    path = run / ("best.pt" if which == "best" and (run / "best.pt").exists() else "checkpoint.pt")
-    if not path.exists():
-        raise UserError(f"{run}: has no checkpoint yet")
-    model = build_model(info, cfg.model, pre.frames)
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=False)
-        model.load_state_dict(saved["ema"]["model"] if "ema" in saved else saved["model"])   # the policy's weights
-    except RuntimeError as e:   # a checkpoint from another version of the model (torch's last line: which parameter)
-        raise UserError(f"{path}: does not fit this version's {cfg.model.method} model "
-                        f"({str(e).strip().splitlines()[-1].strip()})") from None
-    return model.to(device).eval(), cfg, d, info, pre

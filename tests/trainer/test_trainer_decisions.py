@@ -35,6 +35,17 @@ def test_onset_error_on_time_early_and_missed():
     assert repeat["recall"]["b"] == 0.0
 
 
+def test_stage_recall_shows_a_rare_action_within_one_stage():
+    """Action a in stage s1 (a nudge, as pouring's phi- while holding) is missed although a's overall recall is
+    high: only the per-stage recall shows it."""
+    action = np.array([0, 0, 0, 0, 0, 1, 1, 0, 1, 1])
+    stage = np.array([0] * 5 + [1] * 5)
+    pred = np.array([0, 0, 0, 0, 0, 1, 1, 1, 1, 1])
+    m = decision_metrics(action, stage, np.zeros(10, int), np.arange(10), pred, ACTIONS, STAGES)
+    assert m["recall"]["a"] == 5 / 6
+    assert m["stage_recall"] == {"s0": {"a": 1.0}, "s1": {"a": 0.0, "b": 1.0}}
+
+
 def test_stop_error_of_moves_that_the_next_move_ends():
     """The x run that should end over the hole: stopped on time, early or never; a run cut by a pause (the
     demonstrator's chance hesitation) is not a decision."""
@@ -127,6 +138,11 @@ def test_balanced_sampling_draws_rare_actions_more_and_checkpoints_by_onset(pour
     present = natural > 0
     share = counts[present] / counts.sum()
     assert share.max() / share.min() < (natural[present].max() / natural[present].min())
+    # by (stage, action): each pair drawn alike at balance 1, however rare within its stage
+    w = balanced_weights(ts, idx, log_prior(ts, idx, ts.info.num_actions), 1.0, "stage_action")
+    pair = np.asarray(ts.a["stage"])[idx] * ts.info.num_actions + np.asarray(ts.a["action"])[idx]
+    mass = {int(k): float(w[pair == k].sum()) for k in np.unique(pair)}
+    assert max(mass.values()) == pytest.approx(min(mass.values()))
     m = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
     best = torch.load(tmp_path / "run" / "best.pt", weights_only=False)
     assert best["metrics"]["val_onset_err"] == m["val_onset_err"] and m["val_boundaries"] > 0

@@ -197,10 +197,13 @@ def test_progress_head_learns_the_steps_until_the_stage_ends(pouring_ts, method)
             return float((model(batch)["progress"] - y).abs()[has_next].mean())
     first = err()
     opt = torch.optim.Adam(model.parameters(), lr=5e-3)
-    for _ in range(120):
+    late = []   # at lr 5e-3 the eval-mode error swings from step to step (BatchNorm's running statistics lag)
+    for i in range(200):
         model.train()
         loss, parts = loss_fn(model(batch), batch, LossConfig(progress_weight=1.0))
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert "progress" in parts and err() < 0.5 * first, (first, err())
+        if i >= 149 and (i + 1) % 10 == 0:
+            late.append(err())
+    assert "progress" in parts and np.median(late) < 0.5 * first, (first, late)
