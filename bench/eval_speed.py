@@ -15,6 +15,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,9 +56,9 @@ def prepare(root: Path) -> Path:
 
 
 def once(run: Path, baseline: bool, name: str, seconds: float, parallel: int) -> list[float]:
-    code = ONE.format(root=str(ROOT), baseline=baseline, run=str(run), seconds=seconds, name=name)
-    procs = [subprocess.Popen([sys.executable, "-c", code.replace(repr(name), repr(f"{name}-{k}"))],
-                              stdout=subprocess.PIPE, text=True) for k in range(parallel)]
+    codes = [ONE.format(root=str(ROOT), baseline=baseline, run=str(run), seconds=seconds, name=f"{name}-{k}")
+             for k in range(parallel)]   # each process its own evaluation folder
+    procs = [subprocess.Popen([sys.executable, "-c", c], stdout=subprocess.PIPE, text=True) for c in codes]
     return [json.loads(p.communicate()[0].strip().splitlines()[-1])["ms"] for p in procs]
 
 
@@ -71,14 +72,14 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.out or tmp)
         run = root / "run" if (root / "run" / "best.pt").exists() else prepare(root)
-        times = {}
+        times, stamp = {}, time.strftime("%Y%m%d-%H%M%S")
         cases = [(b, n) for n in (1, 2) for b in (True, False)]
         with progress() as bar:
             t = bar.add_task("closed-loop episodes", total=args.repeats * len(cases), status="")
             for i in range(args.repeats):
                 for baseline, parallel in cases:
                     key = ("BLAS default (baseline)" if baseline else "BLAS one thread", parallel)
-                    name = f"speed-{'base' if baseline else 'one'}-{parallel}-{i}"
+                    name = f"speed-{stamp}-{'base' if baseline else 'one'}-{parallel}-{i}"   # new per run
                     times.setdefault(key, []).extend(once(run, baseline, name, args.steps / 5, parallel))
                     bar.update(t, advance=1, status=f"{key[0]}, {parallel} at once")
     print("closed-loop pouring step, MS-Bot small, one torch thread each: median ms per step (ratio to baseline)")

@@ -170,7 +170,7 @@ ROLLOUT_SEED = 50_000   # training seed s rolls out episodes 50_000 + 100 s + k:
 #   (1000 per setting) and from `msbot eval`'s (10_000 on)
 
 
-def check_selection(tc: TrainConfig):
+def check_train_options(tc: TrainConfig):
     if tc.select not in ("onset", "decisions", "acc", "rollout"):
         raise UserError(f"--select {tc.select!r}: choose onset, decisions, acc or rollout")
     if tc.balance_by not in ("action", "stage_action"):
@@ -179,6 +179,11 @@ def check_selection(tc: TrainConfig):
         raise UserError(f"--rollouts {tc.rollouts}: must not be negative")
     if tc.select == "rollout" and tc.rollouts < 1:
         raise UserError("--select rollout: needs --rollouts, at least 1 episode per setting")
+
+
+def rollout_scores(metrics: dict) -> dict:
+    """The rollouts' mean scores in an epoch's metrics (rollout_error_g -> error_g); empty for an epoch without."""
+    return {k[len("rollout_"):]: v for k, v in metrics.items() if k.startswith("rollout_")}
 
 
 def rollout_score(scores: dict) -> float:
@@ -193,7 +198,7 @@ def selection_score(metrics: dict, select: str) -> float:
     score, or the validation accuracy (training accuracy without a validation split). An epoch without rollouts
     (the warm-up) never beats one with them."""
     if select == "rollout":
-        scores = {k[len("rollout_"):]: v for k, v in metrics.items() if k.startswith("rollout_")}
+        scores = rollout_scores(metrics)
         return rollout_score(scores) if scores else -math.inf
     if select == "decisions" and "val_stop_err" in metrics:
         return -metrics["val_onset_err"] - metrics["val_stop_err"] + 1e-3 * metrics["val_balanced_acc"]
@@ -280,7 +285,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     """Train (or resume) a run; returns the last epoch's metrics."""
     out = Path(out)
     check_device(cfg.train.device)
-    check_selection(cfg.train)
+    check_train_options(cfg.train)
     ts = TrainSet(trainset)
     views = {m for m, kind, _ in ts.info.modalities if kind in ("image", "depth")}   # what the crop moves
     if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none)
@@ -440,7 +445,7 @@ def _status(m: dict) -> str:
     if "val_acc" in m:
         s += (f" | val acc {m['val_acc']:.2f} bal {m['val_balanced_acc']:.2f} onset {m['val_onset_err']:.1f}"
               f" stop {m['val_stop_err']:.1f}")
-    rollout = {k[len("rollout_"):]: v for k, v in m.items() if k.startswith("rollout_")}
+    rollout = rollout_scores(m)
     if rollout:
         s += " | rollouts " + " ".join(f"{k} {v:.2f}" for k, v in rollout.items())
     return s

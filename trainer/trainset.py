@@ -120,7 +120,7 @@ def _blas():
 def one_blas_thread():
     """A context in which numpy's BLAS runs on one thread. OpenBLAS splits even a log-mel piece's 48x201x64
     product over every core, and its threads spin on after it, slowing what follows: a piece cost 1.6 ms instead
-    of 0.14, a closed-loop pouring step 1.4-1.8x as long (bench/eval_speed.py)."""
+    of 0.14, a closed-loop pouring step 2.2-2.4x as long (bench/eval_speed.py)."""
     return _blas().limit(limits=1, user_api="blas")
 
 
