@@ -9,9 +9,10 @@ scores and, per episode, the score and the action sequence run-length compressed
 which shows whether a pour tilts back too early or never, or whether a peg cycles over the hole.
 
 A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
-fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), and any config field as
-section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop
-rollouts after every epoch). Unset keys take the paper table's plan for the task. Default
+fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the
+evaluation draws each action from softmax(logits / T); a variant already trained is only evaluated again), and any
+config field as section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt
+by closed-loop rollouts after every epoch). Unset keys take the paper table's plan for the task. Default
 variants: pouring, the table's setting, without its history dropout, with the progress head, and with --fixed-view
 tactile; peg, the table's setting and no_state.
 """
@@ -64,6 +65,7 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     method, ablate = o.pop("method", "msbot"), o.pop("ablate", None)
     batches, balance = int(o.pop("batches", plan.batches)), float(o.pop("balance", plan.balance))
     onset = float(o.pop("onset", plan.onset_weight))
+    temperature = float(o.pop("temperature", 0))   # evaluation only: act by drawing from softmax(logits / T)
     options = dict(train__epochs=min(epochs, 2) if quick else epochs, train__max_batches=batches, train__seed=seed,
                    train__lr=plan.lr, train__balance=balance, train__threads=1, train__val_episodes=plan.val_episodes,
                    train__select=plan.select[task], loss__onset_weight=onset, **plan.options(task, method, ablate))
@@ -72,14 +74,15 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     if fixed:
         cfg.augment.fix(fixed.split("+"))
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
-    done = run_dir / "eval" / "in" / "results.json"     # a variant run again: its evaluation is reused
+    ev = f"in-t{temperature:g}" if temperature else "in"
+    done = run_dir / "eval" / ev / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
-        run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name="in", seed=pt.eval_seed(seed),
-                            max_seconds=plan.eval_max_seconds), quiet=True)
+        run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name=ev, seed=pt.eval_seed(seed),
+                            max_seconds=plan.eval_max_seconds, temperature=temperature), quiet=True)
     names = [a.name for a in pt.load_task(task).actions]
     rows = []
     for e in r["episodes"]:
-        with Episode(run_dir / "eval" / "in" / "dataset" / "episodes" / f"{e['episode_id']}.mcap") as ep:
+        with Episode(run_dir / "eval" / ev / "dataset" / "episodes" / f"{e['episode_id']}.mcap") as ep:
             acts = ep.actions()
         rows.append({"setting": e["setting"], "scores": e["scores"],
                      "actions": " ".join(f"{names[k]}x{len(list(g))}" for k, g in itertools.groupby(acts))})

@@ -48,6 +48,9 @@ def register(sub):
     p.add_argument("--history-dropout", type=float,
                    help="MS-Bot: share of training samples whose action history is hidden, so the policy cannot "
                         "act by repeating its last moves (default 0; peg, in the paper table: see README)")
+    p.add_argument("--residual", action="store_true", default=None,
+                   help="MS-Bot: the head reads the attention's query (state token: history and newest tokens) "
+                        "beside the attended tokens, as a transformer block's residual (not in the paper)")
     p.add_argument("--progress", type=float, metavar="WEIGHT",
                    help="add a head that regresses the steps until the stage ends, with this loss weight, e.g. 1: "
                         "a dense target for the rare stage-ending decision (default: off)")
@@ -114,7 +117,8 @@ def cmd_train(args):
                       loss__gamma_after=args.gamma_after, model__pretrained=args.pretrained,
                       loss__onset_weight=args.onset_weight, loss__logit_adjust=args.logit_adjust,
                       loss__stop_weight=args.stop_weight, model__history_dropout=args.history_dropout,
-                      train__ema=args.ema, model__progress=None if args.progress is None else args.progress > 0,
+                      train__ema=args.ema, model__residual=args.residual,
+                      model__progress=None if args.progress is None else args.progress > 0,
                       loss__progress_weight=args.progress,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision,
                       train__rollouts=args.rollouts, train__balance_by=args.balance_by)

@@ -25,6 +25,9 @@ def register(sub):
     p.add_argument("--history-keep", type=int, metavar="K",
                    help="MS-Bot reads only its last K actions, the older as padding (0: none): does the policy act "
                         "by repeating its own moves? (default: the whole history, as trained)")
+    p.add_argument("--temperature", type=float, default=0.0, metavar="T",
+                   help="act by drawing from softmax(logits / T), seeded per episode, instead of the most likely "
+                        "action (default 0: argmax, as the paper)")
     p.set_defaults(func=cmd_eval)
 
 
@@ -46,7 +49,8 @@ def cmd_eval(args):
     cfg = EvalConfig(episodes=args.episodes, seed=args.seed, params=parse_params(args.params),
                      distractor=args.distractor, test_range=args.test_range, sim_params=sim,
                      max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device,
-                     precision=args.precision, history_keep=args.history_keep)
+                     precision=args.precision, history_keep=args.history_keep,
+                     temperature=args.temperature)
     r = evaluate(args.run, cfg)
     for s in r["settings"]:
         setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"

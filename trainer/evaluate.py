@@ -48,10 +48,12 @@ class EvalConfig:
     device: str = "cpu"
     precision: str = "auto"            # encoders' arithmetic at inference: auto | fp32 | bf16 (trainer/infer.py)
     history_keep: int | None = None    # MS-Bot reads only its last K actions (0: none); None: all, as trained
+    temperature: float = 0.0           # 0: act by argmax (the paper); T > 0: draw from softmax(logits / T)
 
     def default_name(self) -> str:
         parts = [self.distractor or "", "test-range" if self.test_range else "",
                  f"history{self.history_keep}" if self.history_keep is not None else "",
+                 f"temperature{self.temperature:g}" if self.temperature else "",
                  "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
         return "-".join(p for p in parts if p) or "default"
 
@@ -73,8 +75,10 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     check_device(cfg.device)
     if cfg.history_keep is not None and cfg.history_keep < 0:
         raise UserError(f"--history-keep {cfg.history_keep}: must not be negative")
+    if cfg.temperature < 0:
+        raise UserError(f"--temperature {cfg.temperature}: must not be negative")
     policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
-    policy.history_keep = cfg.history_keep
+    policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
     spec = policy.spec
     run_cfg = json.loads((run / "config.json").read_text())
     demo_sim, longest_s = demonstrations(run_cfg)
@@ -124,7 +128,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
 
 def run_episode(session, robot, policy, spec, params: dict, seed: int, audio_rate: int, limit: float) -> dict:
     take = session.begin(seed)
-    policy.reset(params, audio_rate=audio_rate)
+    policy.reset(params, audio_rate=audio_rate, seed=seed)
     try:
         ended_by_task = False
         while not take.done:

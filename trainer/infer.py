@@ -77,6 +77,9 @@ class Policy:
         # a diagnosis of the copycat shortcut: the model reads only the last `history_keep` actions, the older
         # ones as padding (0: none, as at an episode's start); None: the whole history, as trained
         self.history_keep: int | None = None
+        # 0: the most likely action (argmax, as the paper acts); T > 0: an action drawn from softmax(logits / T),
+        # from a generator seeded per episode (reset's seed), so an evaluation repeats
+        self.temperature = 0.0
         self.reset()
 
     @classmethod
@@ -87,8 +90,10 @@ class Policy:
         return cls(model, info, pre, parse_task(d["spec"], f"{run}/config.json#spec"), device, cache, precision)
 
     # ------------------------------------------------------------------ episode state
-    def reset(self, params: dict | None = None, audio_rate: int = 44100):
-        """Start a new episode. params: the task parameters (those the model is conditioned on are required)."""
+    def reset(self, params: dict | None = None, audio_rate: int = 44100, seed: int = 0):
+        """Start a new episode. params: the task parameters (those the model is conditioned on are required);
+        seed: of the draws when the policy samples (temperature > 0)."""
+        self.draws = torch.Generator().manual_seed(seed)
         params = dict(params or {})
         if self.spec is not None:
             params = self.spec.resolve_params({k: str(v) for k, v in params.items()})
@@ -181,7 +186,11 @@ class Policy:
                  "pose": torch.from_numpy(np.stack([np.asarray(self.chosen["pose"][j][1], np.float32)
                                                     [: self.info.pose_dim] for j in anchors]))[None].to(self.device)}
         out = self.model.fuse(tok, batch)
-        action = int(out["logits"].argmax(1))
+        if self.temperature > 0:
+            p = torch.softmax(out["logits"].float().cpu() / self.temperature, 1)
+            action = int(torch.multinomial(p, 1, generator=self.draws))
+        else:
+            action = int(out["logits"].argmax(1))
         self._forget(i)
         self.actions.append(action)
         self.step += 1

@@ -56,6 +56,9 @@ class ModelConfig:
     # progress_weight): a dense target for what the one stage-ending step per episode decides (pouring: how much
     # is still to pour); the actions are chosen as without it
     progress: bool = False
+    # MS-Bot: the fused output adds its query (z*), as a transformer block's residual does (not in the paper's
+    # code): the head then sees the state token (history, newest tokens) itself, not only what the query attends to
+    residual: bool = False
 
     def check(self):
         if self.method not in METHODS:
@@ -73,6 +76,8 @@ class ModelConfig:
         if self.history_dropout and (self.method != "msbot" or not self.state):
             raise UserError("--history-dropout applies to MS-Bot with its state tokenizer (no other model reads "
                             "the action history)")
+        if self.residual and self.method != "msbot":
+            raise UserError(f"residual applies to MS-Bot's cross-attention, not {self.method}")
 
     # which MS-Bot parts are on
     @property
@@ -431,6 +436,8 @@ class MSBot(FusionModel):
             blur = torch.rand(B, device=tok.device) < self.cfg.blur_p
             attn = torch.where(blur.view(B, 1, 1), torch.full_like(attn, 1.0 / (M * T)), attn)
         fused = self.o((attn.unsqueeze(-1) * v).sum(2).reshape(B, D))
+        if self.cfg.residual:
+            fused = fused + query
         return {**self.readout(torch.cat([fused, cond], 1)), "gate": gate, "attn": attn,
                 "state": z if self.cfg.state else None}
 

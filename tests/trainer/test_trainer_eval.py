@@ -98,6 +98,31 @@ def test_history_keep_shows_the_model_only_the_last_k_actions(pouring_trainset, 
     assert sum(a >= 0 for a in seen[-1]) == 2
 
 
+def test_temperature_draws_actions_from_the_softmax_seeded_per_episode(pouring_trainset):
+    """`--temperature T`: each action is drawn from softmax(logits / T) with the episode's seed: the same seed
+    repeats the episode, another draws other actions, and the draws are not the argmax (a tiny model's
+    probabilities are spread); T = 0 acts by argmax."""
+    from trainer.evaluate import EvalConfig, evaluate
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    one = {"initial_mass_g": "90", "target_mass_g": "40"}
+
+    def actions(name, seed, temperature):
+        r = evaluate(run, EvalConfig(episodes=1, params=one, max_seconds=3.0, name=name, seed=seed,
+                                     temperature=temperature), quiet=True)
+        (e,) = r["episodes"]
+        with Dataset(r["dataset"]) as ds, ds.open(e["episode_id"]) as ep:
+            return [int(x) for x in ep.actions()], r
+    a, r = actions("t1-a", 5, 1.0)
+    b, _ = actions("t1-b", 5, 1.0)
+    c, _ = actions("t1-c", 6, 1.0)
+    g, _ = actions("argmax", 5, 0.0)
+    assert r["config"]["temperature"] == 1.0 and len(a) > 10
+    assert a == b and a != c
+    assert len(set(a)) > len(set(g)) or a != g
+
+
 def test_method_without_attention_or_gate_writes_no_analysis(pouring_trainset):
     from trainer.evaluate import EvalConfig, evaluate
     run = tiny_run(pouring_trainset / "ts", pouring_trainset / "concat", "concat")
@@ -136,7 +161,7 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
     if not (run / "config.json").exists():
         tiny_run(pouring_trainset / "ts", run, "msbot")
     for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
-                 ["--episodes", "0"], ["--history-keep", "-1"]):
+                 ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"]):
         assert msbot(["eval", str(run), *argv], monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err

@@ -116,6 +116,32 @@ def test_history_dropout_hides_the_history_of_its_share_of_training_samples_only
             c.check()
 
 
+def test_residual_gives_the_head_the_state_token_itself(pouring_ts):
+    """With the residual the head reads the query (z*: history, newest tokens) beside what it attends to: with the
+    attention's values zeroed, the history still moves the logits; without the residual it cannot."""
+    ts = TrainSet(pouring_ts / "ts")
+    B = 16
+    batch = {"params": torch.zeros(B, len(ts.info.conditioned), dtype=torch.long)}
+    moved = {}
+    for residual in (False, True):
+        torch.manual_seed(3)
+        cfg = tiny().model
+        cfg.residual = residual
+        model = build_model(ts.info, cfg, ts.pre.frames).eval()
+        tok = torch.randn(B, model.M, model.T, model.D)
+        with torch.no_grad():
+            model.v.weight.zero_()
+            model.v.bias.zero_()
+            a = model.fuse(tok, {**batch, "history": torch.full((B, ts.pre.history), -1)})["logits"]
+            b = model.fuse(tok, {**batch, "history": torch.randint(0, model.A, (B, ts.pre.history))})["logits"]
+        moved[residual] = float((a - b).abs().max())
+    assert moved[False] < 1e-6 < 1e-3 < moved[True]
+    bad = tiny("mulsa").model
+    bad.residual = True
+    with pytest.raises(UserError, match="residual"):
+        bad.check()
+
+
 def test_penalty_weights_soft_window():
     S = 3
     # steps 0..39: stage 0 until 20, then stage 1; sample at 10 steps before and 3 after the boundary, and far away
