@@ -288,8 +288,8 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     check_train_options(cfg.train)
     ts = TrainSet(trainset)
     views = {m for m, kind, _ in ts.info.modalities if kind in ("image", "depth")}   # what the crop moves
-    if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none)
-        cfg.augment.fixed = tuple(ts.info.fixed_cameras)
+    if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none):
+        cfg.augment.fix(ts.info.fixed_cameras)   # no crop and, as --fixed-view, no colour jitter
     for m in cfg.augment.fixed:
         if m not in views:
             raise UserError(f"--fixed-view {m!r}: not a camera modality of {ts.root} ({', '.join(sorted(views))})")

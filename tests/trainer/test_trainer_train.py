@@ -31,6 +31,22 @@ def test_stage_tokens_equal_the_per_stage_mean_after_warmup(pouring_ts, tmp_path
                                  "val_onset_err"} <= json.loads(lines[0]).keys()
 
 
+def test_a_spec_fixed_camera_is_neither_cropped_nor_jittered(pouring_ts, tmp_path):
+    """A camera the task spec names in fixed_cameras trains as --fixed-view trains it: no random crop and no colour
+    jitter (the gel's intensities are its signal); the other cameras keep theirs."""
+    import shutil
+    shutil.copytree(pouring_ts / "ts", tmp_path / "ts")
+    mf = tmp_path / "ts" / "manifest.json"
+    m = json.loads(mf.read_text())
+    m["info"]["fixed_cameras"] = ["tactile"]
+    mf.write_text(json.dumps(m))
+    cfg = tiny(train__epochs=1)
+    train(tmp_path / "ts", tmp_path / "run", cfg, quiet=True)
+    aug = json.loads((tmp_path / "run" / "config.json").read_text())["augment"]
+    assert aug["fixed"] == ["tactile"] and aug["jitter"]["tactile"] == [0.0, 0.0, 0.0]
+    assert aug["jitter"]["rgb"] == [0.2, 0.02, 0.02]
+
+
 def test_resume_reaches_the_same_loss(pouring_ts, tmp_path, monkeypatch):
     import trainer.train as tt
     full = train(pouring_ts / "ts", tmp_path / "full", tiny(train__epochs=2), quiet=True)
