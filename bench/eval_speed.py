@@ -42,7 +42,8 @@ def prepare(root: Path) -> Path:
     from collector import Dataset, load_task
     from collector.record.scripted import record_scripted
     from paper_table import SENSORS
-    from trainer.train import make_config, train
+    from trainer.config import make_config
+    from trainer.train import train
     from trainer.trainset import BuildOptions, build
     spec = load_task("pouring")
     with Dataset(root / "demos", create=True) as ds:

@@ -88,7 +88,7 @@ def main() -> int:
     import torch
 
     from collector.errors import UserError
-    from trainer.train import load_run
+    from trainer.config import load_run
     from trainer.trainset import TrainSet
     torch.set_num_threads(2)
     for run in args.runs:

@@ -250,7 +250,7 @@ def results(out: Path, job: Job, dist: str) -> dict | None:
 
 
 def train_job(out: Path, plan: Plan, job: Job):
-    from trainer.train import make_config
+    from trainer.config import make_config
     from trainer.train import train as train_run
     run = run_dir(out, job)
     if trained(run, plan, job.task):

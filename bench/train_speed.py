@@ -29,7 +29,8 @@ TIMER = r'''
 import json, sys, time
 import numpy as np, torch
 sys.path.insert(0, sys.argv[1])
-from trainer.train import make_config, run_batch, batches, epoch_generator
+from trainer.config import make_config
+from trainer.train import run_batch, batches, epoch_generator
 from trainer.trainset import TrainSet
 from trainer.model import build_model
 ts_path, method, n_batches, repeats, threads = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])

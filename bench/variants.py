@@ -55,7 +55,8 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     torch.set_num_threads(1)
     from collector.format.episode import Episode
     from trainer.evaluate import EvalConfig, evaluate
-    from trainer.train import make_config, train
+    from trainer.config import make_config
+    from trainer.train import train
     name, o = parse(variant)
     plan = pt.Plan.quick() if quick else pt.Plan()
     run_dir = Path(out) / "variants" / task / name

@@ -95,7 +95,8 @@ def cmd_trainset_build(args):
 def cmd_train(args):
     from collector import UserError
 
-    from .train import make_config, train
+    from .config import make_config
+    from .train import train
     for name in ("epochs", "batch_size", "threads", "max_batches"):
         v = getattr(args, name)
         if v is not None and v < 1:

@@ -28,8 +28,7 @@ from collector import UserError
 from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
-from .config import PRESETS, RunConfig, TrainConfig, check_device, load_run, make_config  # noqa: F401 (also
-#   imported from here)
+from .config import RunConfig, TrainConfig, check_device
 from .model import build_model, loss_fn, prepare, progress_error, resolve_precision
 from .trainset import TrainSet
 

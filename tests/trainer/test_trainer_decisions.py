@@ -10,7 +10,8 @@ from trainer_testkit import tiny
 from collector.format.episode import as_stored, encode_image
 from trainer.metrics import decision_metrics
 from trainer.model import LossConfig, _gray, color_jitter, loss_fn
-from trainer.train import load_run, train
+from trainer.config import load_run
+from trainer.train import train
 from trainer.trainset import TrainSet, depth_extent, depth_window
 
 ACTIONS = ["a", "b", "c"]

@@ -16,7 +16,8 @@ TINY_SENSORS = {"rgb_size": [80, 60], "tactile_size": [80, 60], "depth_size": [8
 
 
 def tiny_run(ts, out, method):
-    from trainer.train import make_config, train
+    from trainer.config import make_config
+    from trainer.train import train
     cfg = make_config(method, None, "small", model__dim=16, model__heads=2, model__small_width=4,
                       model__param_dim=8, train__batch_size=8, train__threads=1, train__max_batches=2,
                       train__epochs=1)
@@ -202,7 +203,8 @@ def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_tra
     The rollouts drive the very policy that is saved: `msbot eval` of the last checkpoint on the same seeds repeats
     them exactly."""
     from trainer.evaluate import EvalConfig, evaluate
-    from trainer.train import ROLLOUT_SEED, make_config, train
+    from trainer.config import make_config
+    from trainer.train import ROLLOUT_SEED, train
     out = pouring_trainset / "rollouts"
     cfg = make_config("msbot", None, "small", model__dim=16, model__heads=2, model__small_width=4,
                       model__param_dim=8, train__batch_size=8, train__threads=1, train__max_batches=2,

@@ -11,7 +11,8 @@ from collector import Dataset
 from collector.cli import main as msbot
 from trainer.infer import Policy, replay
 from trainer.model import prepare
-from trainer.train import load_run, train
+from trainer.config import load_run
+from trainer.train import train
 from trainer.trainset import TrainSet
 
 

@@ -43,7 +43,7 @@ def pouring_ts(tmp_path_factory):
 
 
 def tiny(method="msbot", ablate=None, **kw):
-    from trainer.train import make_config
+    from trainer.config import make_config
     base = dict(model__dim=16, model__heads=2, model__small_width=4, model__param_dim=8, train__batch_size=8,
                 train__threads=1, train__max_batches=2, train__epochs=2, train__eval_batch_size=64)
     base.update(kw)
