@@ -89,6 +89,13 @@ class Plan:
     # the current code")
     history_dropout: dict = field(default_factory=lambda: {"pouring": 0.5, "peg_insertion": 0.5})
     ema: dict = field(default_factory=lambda: {"pouring": 0.995, "peg_insertion": 0.995})
+    # pouring: MS-Bot's fused output adds its query (model.residual) and every method acts by drawing from
+    # softmax(logits) (EvalConfig.temperature 1) with the gel uncropped (the spec's fixed_cameras): with the argmax
+    # the policy with the best-timed stop never takes the demonstrator's nudge (p ~0.1 a step) and holds; seeds 1-3,
+    # 20 episodes: 8.57, 5.17, 8.75 g against the plan before's 11.85, 12.93, 11.78 (README, "The argmax never
+    # nudges"). The peg keeps the argmax and no residual (8-10 of 10 inserted with them; drawing is untested there)
+    residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
+    temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 0.0})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
@@ -113,7 +120,7 @@ class Plan:
         """The task's per-method training options, as make_config overrides."""
         reads_history = method == "msbot" and ablate != "no_state"
         return {"model__history_dropout": self.history_dropout[task] if reads_history else 0.0,
-                "train__ema": self.ema[task]}
+                "model__residual": self.residual[task] and method == "msbot", "train__ema": self.ema[task]}
 
     def demos(self, task: str) -> int:
         return sum(self.split[task])
@@ -275,7 +282,8 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
     from trainer.evaluate import evaluate as eval_run
     plan = Plan.from_dict(plan_d)
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
-                                                     max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed)),
+                                                     max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
+                                                     temperature=plan.temperature[job.task]),
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())

@@ -21,6 +21,9 @@ SPOUT = 0.95                                         # spout gap (cm)
 # image, what a soft gel shows; at 0.08 it was half a pixel, under the colour jitter's reach, and the held mass
 # (initial - poured) could not be read by a policy at the small configuration's resolution
 SHEAR = 0.4
+# tilt-back steps from the deepest tilt that, with the stream stopped, end a pour: the demonstrator's shortest return
+# is 2 (2 of 120 demonstrations; most take 4-5); one step can stop the stream without ending the pour
+RETURNED_STEPS = 2
 WHITE, RED = (235, 235, 230), (200, 40, 35)
 
 
@@ -189,7 +192,15 @@ class PouringEnv(Env):
                 "target_mass_g": c.target_mass_g, "initial_mass_g": c.initial_mass_g}
 
     def _terminated(self):
-        return "flow_stop" in self.fired and not self.moving.any() or not self.in_src.any()
+        """The pour is over once the cup has been tilted back (RETURNED_STEPS from its deepest tilt, the shortest
+        demonstrated return) and nothing has left it for 0.5 s, or once it is empty. A single tilt-back step that
+        stops the stream for a moment is not an end: the policy may still tilt forward again, as a robot would."""
+        if not self.in_src.any():
+            return True
+        stopped = (self.t_exit is not None and (self.tick / PHYSICS_HZ) - self.t_exit >= 0.5
+                   and not self.moving.any())
+        returned = self.cup.angle - self.angle_min >= (RETURNED_STEPS - 0.5) * self.step_sizes[3] * self.scale[3]
+        return "flow_stop" in self.fired and stopped and returned
 
     def _pose_vec(self):
         x, z = self.cup.position

@@ -36,7 +36,7 @@ def test_shipped_specs_describe_the_paper_tasks():
     assert pour.rule_set("code").trim_leading_holds == 10
     assert pour.resolve_params({"target_mass_g": "60"}) == {"initial_mass_g": 90, "target_mass_g": 60}
     assert pour.action_for_signs([0, 0, 0, -1]).name == "phi-"
-    assert peg.fixed_cameras == ("depth",) and pour.fixed_cameras == ()
+    assert peg.fixed_cameras == ("depth",) and pour.fixed_cameras == ("tactile",)
     assert peg.frames == 1 and pour.frames is None          # None: the paper's brief history of 6
 
 

@@ -83,6 +83,31 @@ def test_pouring_mass_conservation_and_events():
     assert stages == sorted(stages) and set(stages) == {0, 1, 2, 3}
 
 
+def test_one_tilt_back_step_that_stops_the_stream_does_not_end_the_pour():
+    env = sim.make("pouring", sensors=NONE)
+    obs, info = env.reset(1), None
+    expert = env.expert(1)
+    while expert.phase != "hold" or expert.since_tilt < 3:      # the expert's pour, up to a few steps of holding
+        obs, _, term, _, info = env.step(env.move_for(expert.act(obs, info)))
+    up, down, hold = (env.move_for(s) for s in (np.eye(4)[3], -np.eye(4)[3], np.zeros(4)))
+    _, _, term, _, info = env.step(up)
+    for _ in range(6):                                           # one step back: the stream stops, 1.2 s of it
+        _, _, term, _, info = env.step(hold)
+        assert not term
+    assert "flow_stop" in env.fired and not env.moving.any()     # what used to end the episode here
+    held = info["truth"]["source_mass_g"]
+    for _ in range(2):
+        env.step(down)
+    for _ in range(4):
+        _, _, term, _, info = env.step(hold)
+    assert not term and info["truth"]["source_mass_g"] < held    # tilted forward again: it pours on
+    for n in range(1, 30):
+        _, _, term, _, info = env.step(up)
+        if term:
+            break
+    assert term and n >= 2                                       # a real tilt back ends it
+
+
 def test_peg_events_in_order():
     env, info, log = run_expert("peg_insertion", 2)
     events = [e for _, inf in log for e in inf["truth"]["events"]]

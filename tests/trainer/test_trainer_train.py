@@ -33,16 +33,10 @@ def test_stage_tokens_equal_the_per_stage_mean_after_warmup(pouring_ts, tmp_path
 
 
 def test_a_spec_fixed_camera_is_neither_cropped_nor_jittered(pouring_ts, tmp_path):
-    """A camera the task spec names in fixed_cameras trains as --fixed-view trains it: no random crop and no colour
-    jitter (the gel's intensities are its signal); the other cameras keep theirs."""
-    import shutil
-    shutil.copytree(pouring_ts / "ts", tmp_path / "ts")
-    mf = tmp_path / "ts" / "manifest.json"
-    m = json.loads(mf.read_text())
-    m["info"]["fixed_cameras"] = ["tactile"]
-    mf.write_text(json.dumps(m))
-    cfg = tiny(train__epochs=1)
-    train(tmp_path / "ts", tmp_path / "run", cfg, quiet=True)
+    """The pouring spec names the gel in fixed_cameras: it trains as --fixed-view trains it, with no random crop and
+    no colour jitter (the gel's intensities are its signal); the colour camera keeps both."""
+    assert json.loads((pouring_ts / "ts" / "manifest.json").read_text())["info"]["fixed_cameras"] == ["tactile"]
+    train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=1), quiet=True)
     aug = json.loads((tmp_path / "run" / "config.json").read_text())["augment"]
     assert aug["fixed"] == ["tactile"] and aug["jitter"]["tactile"] == [0.0, 0.0, 0.0]
     assert aug["jitter"]["rgb"] == [0.2, 0.02, 0.02]
