@@ -403,6 +403,9 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
                        for t in plan.tasks if plan.history_dropout[t])
              + "".join(f", {t}: every method acts with its weights' moving average ({plan.ema[t]:g})"
                        for t in plan.tasks if plan.ema[t])
+             + "".join(f", {t}: MS-Bot's fused output adds its query" for t in plan.tasks if plan.residual[t])
+             + "".join(f", {t}: actions drawn from softmax(logits / {plan.temperature[t]:g}), not the argmax"
+                       for t in plan.tasks if plan.temperature[t])
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "
