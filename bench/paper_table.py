@@ -92,8 +92,9 @@ class Plan:
     # pouring: MS-Bot's fused output adds its query (model.residual) and every method acts by drawing from
     # softmax(logits) (EvalConfig.temperature 1) with the gel uncropped (the spec's fixed_cameras): with the argmax
     # the policy with the best-timed stop never takes the demonstrator's nudge (p ~0.1 a step) and holds; seeds 1-3,
-    # 20 episodes: 8.57, 5.17, 8.75 g against the plan before's 11.85, 12.93, 11.78 (README, "The argmax never
-    # nudges"). The peg keeps the argmax and no residual (8-10 of 10 inserted with them; drawing is untested there)
+    # 20 episodes: 8.57, 5.17, 8.75 g against the plan before's 10.82, 11.88, 11.40 (both with a pour ending two
+    # tilt-back steps in; README, "The argmax never nudges"). The peg keeps the argmax and no residual (8-10 of 10
+    # inserted with them; drawing is untested there)
     residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
     temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 0.0})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more

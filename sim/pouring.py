@@ -24,6 +24,7 @@ SHEAR = 0.4
 # tilt-back steps from the deepest tilt that, with the stream stopped, end a pour: the demonstrator's shortest return
 # is 2 (2 of 120 demonstrations; most take 4-5); one step can stop the stream without ending the pour
 RETURNED_STEPS = 2
+DRY_S = 0.5      # a stream with no bead leaving the cup for this long has stopped (flow_stop, the end of a pour)
 WHITE, RED = (235, 235, 230), (200, 40, 35)
 
 
@@ -172,8 +173,12 @@ class PouringEnv(Env):
             self._event("flow_start", t)
             self.t_exit = t
         self._n_src = n_src
-        if "return_start" in self.fired and self.t_exit is not None and t - self.t_exit >= 0.5:
-            self._event("flow_stop", self.t_exit)   # stamped when the last bead left, found 0.5 s later
+        if "return_start" in self.fired and self._dry(t):
+            self._event("flow_stop", self.t_exit)   # stamped when the last bead left, found DRY_S later
+
+    def _dry(self, t: float) -> bool:
+        """Nothing has left the cup for DRY_S at time t (and something had)."""
+        return self.t_exit is not None and t - self.t_exit >= DRY_S
 
     # ---- truth --------------------------------------------------------------------------------------------------
     def _info(self):
@@ -193,12 +198,11 @@ class PouringEnv(Env):
 
     def _terminated(self):
         """The pour is over once the cup has been tilted back (RETURNED_STEPS from its deepest tilt, the shortest
-        demonstrated return) and nothing has left it for 0.5 s, or once it is empty. A single tilt-back step that
+        demonstrated return) and nothing has left it for DRY_S, or once it is empty. A single tilt-back step that
         stops the stream for a moment is not an end: the policy may still tilt forward again, as a robot would."""
         if not self.in_src.any():
             return True
-        stopped = (self.t_exit is not None and (self.tick / PHYSICS_HZ) - self.t_exit >= 0.5
-                   and not self.moving.any())
+        stopped = self._dry(self.tick / PHYSICS_HZ) and not self.moving.any()
         returned = self.cup.angle - self.angle_min >= (RETURNED_STEPS - 0.5) * self.step_sizes[3] * self.scale[3]
         return "flow_stop" in self.fired and stopped and returned
 
