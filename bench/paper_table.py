@@ -96,6 +96,11 @@ class Plan:
     # tilt-back steps in; README, "The argmax never nudges"). The peg keeps the argmax and no residual (8-10 of 10
     # inserted with them; drawing is untested there)
     residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
+    # pouring: every method adds the progress head (model.progress: the steps until the stage ends, regressed from the
+    # action head's last hidden layer), a target at every step for where the cup must stop and how much is still to
+    # pour. MS-Bot, held-out episodes (bench/variants.py eval_seed), seeds 0-2: 7.92, 12.68, 8.28 g against the
+    # plan before's 15.62, 17.35, 7.95 (README, "Where the pours go wrong")
+    progress: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
     temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 0.0})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
@@ -121,7 +126,8 @@ class Plan:
         """The task's per-method training options, as make_config overrides."""
         reads_history = method == "msbot" and ablate != "no_state"
         return {"model__history_dropout": self.history_dropout[task] if reads_history else 0.0,
-                "model__residual": self.residual[task] and method == "msbot", "train__ema": self.ema[task]}
+                "model__residual": self.residual[task] and method == "msbot", "model__progress": self.progress[task],
+                "train__ema": self.ema[task]}
 
     def demos(self, task: str) -> int:
         return sum(self.split[task])
@@ -405,6 +411,8 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
              + "".join(f", {t}: every method acts with its weights' moving average ({plan.ema[t]:g})"
                        for t in plan.tasks if plan.ema[t])
              + "".join(f", {t}: MS-Bot's fused output adds its query" for t in plan.tasks if plan.residual[t])
+             + "".join(f", {t}: every method regresses the steps until its stage ends (progress head)"
+                       for t in plan.tasks if plan.progress[t])
              + "".join(f", {t}: actions drawn from softmax(logits / {plan.temperature[t]:g}), not the argmax"
                        for t in plan.tasks if plan.temperature[t])
              + f", {plan.eval_episodes} closed-loop episodes per setting. "

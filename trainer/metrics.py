@@ -14,18 +14,48 @@ observations at every step, the model's argmax as its prediction):
                      at which a_b is never predicted by b is a miss and counts the whole previous stage's length,
                      as a policy that never starts the next stage would.
   onset_err          the mean onset error in steps over every boundary (lower is better; checkpoints choose by it)
-  stop[action]       for every run of a move that the next move ends (not a pause: where the demonstrator pauses
-                     is chance), e.g. the x run that ends over the peg's hole: the predicted stop is the first step
-                     from the run's second step up to the step after it at which the model predicts anything else;
-                     its error is the step after the run minus that step (a move not stopped by then is a miss and
-                     counts the run's length: teacher-forced, the next step's history already holds the true stop).
-                     Such decisions end no stage, so onset[] misses them; a policy that stops by the run's length
-                     instead of where the hole is shows here.
+  stop[action]       for every run of a move that the demonstrator stops on purpose (run_stops: the next move
+                     is another one, straight away or after a pause; a pause after which the same move resumes
+                     is a hesitation, chance), e.g. the x run that ends over the peg's hole or over the target
+                     cup: the predicted stop is the first step from the run's second step up to the step after it
+                     at which the model predicts anything else; its error is the step after the run minus that
+                     step (a move not stopped by then is a miss and counts the run's length: teacher-forced, the
+                     next step's history already holds the true stop). Such decisions end no stage, so onset[]
+                     misses them; a policy that stops by the run's length instead of where the hole is shows here.
   stop_err           the mean stop error in steps over those runs
 """
 from __future__ import annotations
 
 import numpy as np
+
+
+def run_stops(action: np.ndarray, idle: int | None) -> list[tuple[int, int]]:
+    """(start, end) of every run action[start:end] of a move, two steps or more, that the demonstrator stops on
+    purpose at `end`: the next move differs from the run's, taken at `end` or after a pause there (or the episode
+    ends in that pause). A pause after which the run's move resumes is a hesitation, where the demonstrator pauses
+    by chance; a single step is a nudge, not a run stopped somewhere."""
+    action = np.asarray(action)
+    edges = [0] + [i for i in range(1, len(action)) if action[i] != action[i - 1]] + [len(action)]
+    out = []
+    for r, (r0, end) in enumerate(zip(edges[:-2], edges[1:-1])):
+        if action[r0] == idle or end - r0 < 2:
+            continue
+        after = action[end] if action[end] != idle else (action[edges[r + 2]] if r + 2 < len(edges) - 1 else None)
+        if after != action[r0]:
+            out.append((r0, end))
+    return out
+
+
+def stop_flags(action: np.ndarray, episode: np.ndarray, step: np.ndarray, idle: int | None) -> np.ndarray:
+    """Per sample: whether it is a stop, the `end` of a run_stops run in its episode (LossConfig.stop_weight)."""
+    action, episode, step = (np.asarray(a, np.int64) for a in (action, episode, step))
+    flags = np.zeros(len(action), bool)
+    for e in np.unique(episode):
+        rows = np.flatnonzero(episode == e)
+        rows = rows[np.argsort(step[rows])]
+        for _, end in run_stops(action[rows], idle):
+            flags[rows[end]] = True
+    return flags
 
 
 def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray, step: np.ndarray,
@@ -60,10 +90,7 @@ def decision_metrics(action: np.ndarray, stage: np.ndarray, episode: np.ndarray,
             else:
                 err, misses = b - r0, misses + 1
             onset.setdefault(stage_names[s[b]], []).append(err)
-        edges = [0] + [i for i in range(1, len(a)) if a[i] != a[i - 1]] + [len(a)]
-        for r0, end in zip(edges[:-2], edges[1:-1]):   # a run [r0, end) that a different move ends at `end`
-            if a[r0] == idle or a[end] == idle or end - r0 < 2:
-                continue
+        for r0, end in run_stops(a, idle):
             other = np.flatnonzero(p[r0 + 1:end + 1] != a[r0])
             err = end - (r0 + 1 + int(other[0])) if len(other) else end - r0
             stops.setdefault(action_names[a[r0]], []).append(err)

@@ -518,7 +518,8 @@ class LossConfig:
     # The decisions that end a stage (first tilt back, first rotation) are one step per episode. Options for them:
     onset_weight: float = 1.0    # weight of the samples at which a label run begins (the stage-ending action)
     logit_adjust: float = 0.0    # tau: train on logits + tau * log(class prior) (Menon et al. 2021), infer on raw
-    # ... and those that end no stage: a move that ends a run of another move (the peg's x run -> -z over the hole)
+    # ... and those that end no stage: where a run of a move is stopped on purpose (trainer/metrics.py run_stops:
+    # the peg's x run -> -z over the hole, pouring's x run -> pause -> tilt over the target), not a hesitation
     stop_weight: float = 1.0
     # with ModelConfig.progress: the L1 loss weight of the steps-until-the-stage-ends regression, on every sample
     # with a next stage, the steps counted up to progress_cap (10 s at 5 Hz) and scaled by it
@@ -551,9 +552,8 @@ def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
     return w
 
 
-def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | None = None,
-            idle: int | None = None) -> tuple[torch.Tensor, dict]:
-    """`idle`: the hold action's id; a move after a pause (or a pause) is chance, not a stop decision."""
+def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    """With stop_weight, batch["stop"] flags the stop decisions (TrainSet.batch, trainer/metrics.py stop_flags)."""
     logits = out["logits"]
     if cfg.logit_adjust and log_prior is not None:
         logits = logits + cfg.logit_adjust * log_prior.to(logits)
@@ -564,10 +564,7 @@ def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | N
             onset = (batch["since_start"] == 0) & (batch["stage_prev"] >= 0)
             w = torch.where(onset, cfg.onset_weight, w)
         if cfg.stop_weight != 1.0:
-            a, prev = batch["action"], batch["history"][:, -1].long()
-            hold = -2 if idle is None else idle
-            stop = (prev >= 0) & (prev != a) & (prev != hold) & (a != hold)
-            w = torch.where(stop, torch.clamp(w, min=cfg.stop_weight), w)
+            w = torch.where(batch["stop"].bool(), torch.clamp(w, min=cfg.stop_weight), w)
         ce = (ce * w).sum() / w.sum()
     else:
         ce = ce.mean()

@@ -101,7 +101,7 @@ def run_batch(model, ts: TrainSet, idx, cfg: RunConfig, device, train: bool, gen
     dtype = resolve_precision(cfg.train.precision, torch.device(device))
     with torch.autocast(torch.device(device).type, dtype=dtype, enabled=dtype != torch.float32):
         out = model(batch)
-        loss, parts = loss_fn(out, batch, cfg.loss, log_prior, ts.spec.hold.id)
+        loss, parts = loss_fn(out, batch, cfg.loss, log_prior)
     out = {k: v.float() if torch.is_tensor(v) else v for k, v in out.items()}
     pred = out["logits"].argmax(1)
     stats = {"n": len(idx), "loss": float(loss.detach()) * len(idx), "acc": int((pred == batch["action"]).sum())}

@@ -49,6 +49,8 @@ from collector.format.catalog import DEFAULT_PREFERENCE
 from collector.format.spec import MAX_FRAMES
 from collector.progress import progress
 
+from .metrics import stop_flags
+
 FORMAT = "msbot-trainset/1"
 KINDS = {"image": "image", "depth": "depth", "audio": "audio"}
 
@@ -503,6 +505,8 @@ class TrainSet:
                 self.a[name] = np.load(self.root / f"{name}.npy", mmap_mode="r")
             except (OSError, ValueError) as e:
                 raise UserError(f"{self.root / (name + '.npy')}: unreadable ({e})") from None
+        # where the demonstrator stops a move on purpose (LossConfig.stop_weight): a few ms, so derived, not stored
+        self.stop = stop_flags(self.a["action"], self.a["episode"], self.a["step"], self.spec.hold.id)
 
     def __len__(self):
         return int(self.manifest["samples"])
@@ -528,5 +532,6 @@ class TrainSet:
         for name in ("history", "action", "stage", "stage_prev", "stage_next", "since_start", "until_next",
                      "params"):
             out[name] = torch.from_numpy(np.asarray(self.a[name][idx], np.int64))
+        out["stop"] = torch.from_numpy(self.stop[idx])
         out["index"] = torch.from_numpy(idx)
         return out

@@ -8,7 +8,7 @@ import torch
 from trainer_testkit import tiny
 
 from collector.format.episode import as_stored, encode_image
-from trainer.metrics import decision_metrics
+from trainer.metrics import decision_metrics, run_stops, stop_flags
 from trainer.model import LossConfig, _gray, color_jitter, loss_fn
 from trainer.config import load_run
 from trainer.train import train
@@ -48,18 +48,32 @@ def test_stage_recall_shows_a_rare_action_within_one_stage():
 
 
 def test_stop_error_of_moves_that_the_next_move_ends():
-    """The x run that should end over the hole: stopped on time, early or never; a run cut by a pause (the
-    demonstrator's chance hesitation) is not a decision."""
+    """The x run that should end over the hole: stopped on time, early or never; a run cut by a pause after which
+    the same move resumes (the demonstrator's chance hesitation) is not a decision."""
     names = ["x+", "z-", "hold"]
     action = np.array([0, 0, 0, 0, 1, 1, 2, 0, 0, 1])   # x+ x4 -> z- x2 (stop at 4), hold, x+ x2 -> z- (stop at 9)
     ep = (action, np.zeros(10, int), np.zeros(10, int), np.arange(10))
     on_time = decision_metrics(*ep, np.array([0, 0, 0, 0, 1, 1, 2, 0, 0, 1]), names, ["s0"], idle=2)
-    assert on_time["stop"] == {"x+": 0.0} and on_time["stop_runs"] == 2   # z- x2 ends at hold: not counted
+    # z- x2 ends at a pause, then x+: stopped on purpose, as predicted (the hold at 6)
+    assert on_time["stop"] == {"x+": 0.0, "z-": 0.0} and on_time["stop_runs"] == 3
     late = decision_metrics(*ep, np.array([0, 0, 0, 0, 0, 1, 2, 0, 0, 0]), names, ["s0"], idle=2)
     # teacher-forced, the step after the run already holds the true stop: late is a miss, counted as the run's length
-    assert late["stop"] == {"x+": (4 + 2) / 2} and late["stop_runs"] == 2
+    assert late["stop"] == {"x+": (4 + 2) / 2, "z-": 0.0} and late["stop_runs"] == 3
     early = decision_metrics(*ep, np.array([0, 0, 1, 1, 1, 1, 2, 0, 0, 1]), names, ["s0"], idle=2)
-    assert early["stop_err"] == 1.0                                       # z- predicted at step 2: two early
+    assert early["stop"]["x+"] == 1.0                                     # z- predicted at step 2: two early
+
+
+def test_a_pause_is_a_stop_when_another_move_follows_and_a_hesitation_when_the_same_resumes():
+    """Pouring's aligning: x- x3, a hesitation, x- x2, then a pause before the tilt: only the second pause stops x-."""
+    x, phi, hold = 0, 1, 2
+    action = np.array([x, x, x, hold, x, x, hold, hold, phi, phi, hold])
+    assert run_stops(action, hold) == [(4, 6), (8, 10)]                   # the tilt's run ends in the episode's pause
+    flags = stop_flags(action, np.zeros(11, int), np.arange(11), hold)
+    assert np.flatnonzero(flags).tolist() == [6, 10]
+    # a second episode, its samples stored out of order, is read in its own steps
+    order = np.r_[np.arange(11), 11 + np.arange(4)[::-1]]
+    two = stop_flags(np.r_[action, [x, x, phi, phi][::-1]], np.r_[np.zeros(11, int), np.ones(4, int)], order, hold)
+    assert np.flatnonzero(two).tolist() == [6, 10, 12]                    # the phi at step 2 (stored third)
 
 
 def test_onset_weight_scales_the_stage_ending_samples():
@@ -73,16 +87,15 @@ def test_onset_weight_scales_the_stage_ending_samples():
     assert torch.isclose(g[2], 10 * g[0]) and torch.isclose(g[1], g[0])
 
 
-def test_stop_weight_scales_a_move_that_ends_another_moves_run():
-    """Action 2 is hold: only sample 1 (move 1 after a run of move 0) is a stop; a move after a pause, a pause, and
-    a repeat are not."""
+def test_stop_weight_scales_the_flagged_stop_decisions():
+    """Only the samples TrainSet flags as stops (trainer/metrics.py stop_flags) are weighted."""
     logits = torch.zeros(4, 3, requires_grad=True)
-    batch = {"action": torch.tensor([0, 1, 1, 2]), "history": torch.tensor([[0, 0], [0, 0], [2, 2], [0, 0]]),
+    batch = {"action": torch.tensor([0, 1, 2, 0]), "stop": torch.tensor([False, True, True, False]),
              "since_start": torch.tensor([3, 3, 3, 3]), "stage_prev": torch.tensor([0, 0, 0, 0])}
-    loss, _ = loss_fn({"logits": logits, "gate": None}, batch, LossConfig(stop_weight=5.0), idle=2)
+    loss, _ = loss_fn({"logits": logits, "gate": None}, batch, LossConfig(stop_weight=5.0))
     loss.backward()
     g = logits.grad.norm(dim=1)
-    assert torch.isclose(g[1], 5 * g[0]) and torch.isclose(g[2], g[0]) and torch.isclose(g[3], g[0])
+    assert torch.isclose(g[1], 5 * g[0]) and torch.isclose(g[2], 5 * g[0]) and torch.isclose(g[3], g[0])
 
 
 def test_fused_jitter_equals_brightness_contrast_saturation_in_turn():
