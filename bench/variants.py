@@ -14,8 +14,8 @@ evaluation draws each action from softmax(logits / T); a variant already trained
 plan's: pouring 1, peg 0), eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any
 config field as section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt
 by closed-loop rollouts after every epoch). Unset keys take the paper table's plan for the task. Default
-variants: pouring, the table's setting, without its history dropout, with the progress head, and with --fixed-view
-tactile; peg, the table's setting and no_state.
+variants: pouring, the table's setting, without its history dropout, without its progress head, and without its
+weighting (balance 0, onset weight 1); peg, the table's setting and no_state.
 """
 from __future__ import annotations
 
@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import paper_table as pt  # noqa: E402
 
 DEFAULT = {
-    "pouring": ["table", "no-dropout:model.history_dropout=0", "progress:model.progress=true",
-                "table-fixed:fixed=tactile"],
+    "pouring": ["table", "no-dropout:model.history_dropout=0", "no-progress:model.progress=false",
+                "unweighted:balance=0,onset=1"],
     "peg_insertion": ["table", "no_state:ablate=no_state"],
 }
 EPISODES = {"pouring": 3, "peg_insertion": 10}   # per setting (pouring has four settings, ~10 s an episode)
