@@ -35,9 +35,13 @@ REACH_CM = 7.0   # sim/pouring.py POUR_LEAD: the stream meets the target's axis 
 
 def episodes(arg: str) -> list[tuple[Path, float | None]]:
     """(episode file, target mass or None where only the truth says) for a results.json or a dataset."""
+    from collector import UserError
     p = Path(arg)
     if p.suffix == ".json":
-        d = json.loads(p.read_text())
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"{p}: not a readable results.json ({type(e).__name__})") from None
         return [(p.parent / "dataset" / "episodes" / f"{e['episode_id']}.mcap", float(e["setting"]["target_mass_g"]))
                 for e in d["episodes"]]
     return [(Path(f), None) for f in sorted(glob.glob(str(p / "episodes" / "*.mcap")))]
