@@ -552,7 +552,8 @@ def penalty_weights(batch, S: int, cfg: LossConfig) -> torch.Tensor:
     return w
 
 
-def loss_fn(out: dict, batch: dict, cfg: LossConfig, log_prior: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+def loss_fn(out: dict, batch: dict, cfg: LossConfig,
+            log_prior: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """With stop_weight, batch["stop"] flags the stop decisions (TrainSet.batch, trainer/metrics.py stop_flags)."""
     logits = out["logits"]
     if cfg.logit_adjust and log_prior is not None:
