@@ -30,7 +30,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-REACH_CM = 7.0   # sim/pouring.py POUR_LEAD: the stream meets the target's axis this far right of the cup
 
 
 def episodes(arg: str) -> list[tuple[Path, float | None]]:
@@ -40,15 +39,16 @@ def episodes(arg: str) -> list[tuple[Path, float | None]]:
     if p.suffix == ".json":
         try:
             d = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise UserError(f"{p}: not a readable results.json ({type(e).__name__})") from None
-        return [(p.parent / "dataset" / "episodes" / f"{e['episode_id']}.mcap", float(e["setting"]["target_mass_g"]))
-                for e in d["episodes"]]
+            return [(p.parent / "dataset" / "episodes" / f"{e['episode_id']}.mcap",
+                     float(e["setting"]["target_mass_g"])) for e in d["episodes"]]
+        except (OSError, ValueError, KeyError, TypeError) as e:   # JSONDecodeError is a ValueError
+            raise UserError(f"{p}: not a pouring evaluation's results.json ({type(e).__name__})") from None
     return [(Path(f), None) for f in sorted(glob.glob(str(p / "episodes" / "*.mcap")))]
 
 
 def one(path: Path, target: float | None, phi_minus: int, hz: float) -> dict:
     from collector.format.episode import Episode
+    from sim.pouring import POUR_LEAD   # the stream meets the target's axis this far right of the cup (cm)
     with Episode(path) as ep:
         truth, actions = ep.truth(), np.asarray(ep.actions())
     st = [t["state"] for t in truth]
@@ -63,7 +63,7 @@ def one(path: Path, target: float | None, phi_minus: int, hz: float) -> dict:
     f0 = int(left[0]) if len(left) else len(st) - 1
     tx = st[0]["target_x_m"] * 100
     r = {"err": st[-1]["poured_mass_g"] - target, "spill": st[-1]["spilled_mass_g"], "tx": tx,
-         "x": st[f0]["pose"][0] * 100, "align": st[f0]["pose"][0] * 100 - (tx - REACH_CM)}
+         "x": st[f0]["pose"][0] * 100, "align": st[f0]["pose"][0] * 100 - (tx - POUR_LEAD)}
     r0 = int(round(events["return_start"] * hz)) if "return_start" in events else None
     if r0 is not None and r0 > f0:
         out = -np.diff(src)[f0:min(r0, len(src) - 1)]
@@ -87,7 +87,7 @@ def main() -> int:
             rows = [one(p, t, names.index("phi-"), spec.control_hz) for p, t in episodes(arg)]
             if not rows:
                 raise UserError(f"{arg}: no pouring episodes")
-            col = {k: np.array([r.get(k, np.nan) for r in rows], float) for k in rows[0] | rows[-1]}
+            col = {k: np.array([r.get(k, np.nan) for r in rows], float) for k in set().union(*rows)}
             slope = np.polyfit(col["tx"], col["x"], 1)[0] if np.ptp(col["tx"]) > 0 else np.nan
             label = arg if len(arg) <= 58 else "…" + arg[-57:]
             print(f"{label:58s} {len(rows):3d} {np.abs(col['err']).mean():6.2f} {col['err'].mean():+7.2f} "

@@ -505,11 +505,14 @@ class TrainSet:
                 self.a[name] = np.load(self.root / f"{name}.npy", mmap_mode="r")
             except (OSError, ValueError) as e:
                 raise UserError(f"{self.root / (name + '.npy')}: unreadable ({e})") from None
-        # where the demonstrator stops a move on purpose (LossConfig.stop_weight): a few ms, so derived, not stored
-        self.stop = stop_flags(self.a["action"], self.a["episode"], self.a["step"], self.spec.hold.id)
 
     def __len__(self):
         return int(self.manifest["samples"])
+
+    @functools.cached_property
+    def stop(self) -> np.ndarray:
+        """Per sample: where the demonstrator stops a move on purpose (LossConfig.stop_weight); derived, not stored."""
+        return stop_flags(self.a["action"], self.a["episode"], self.a["step"], self.spec.hold.id)
 
     def indices(self, split: str) -> np.ndarray:
         return np.flatnonzero(np.asarray(self.a["split"]) == {"train": 0, "val": 1}[split])
