@@ -102,6 +102,11 @@ class Plan:
     # plan before's 15.62, 17.35, 7.95 (README, "Where the pours go wrong")
     progress: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
     temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 0.0})
+    # pouring: every method draws from logits - TAU * log(loss-weighted / demonstrated action frequency)
+    # (EvalConfig.prior_correction): the onset weight taught a tilt back ~10 times likelier than the demonstrator's
+    # while holding, so a drawn pour stopped early. MS-Bot, held-out episodes, seeds 0-2: TAU 2.4 3.40, 6.65, 4.50 g
+    # against 7.92, 12.68, 8.28 without (README, "Drawn too early")
+    prior_correction: dict = field(default_factory=lambda: {"pouring": 2.4, "peg_insertion": 0.0})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
@@ -290,7 +295,8 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
     plan = Plan.from_dict(plan_d)
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
                                                      max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
-                                                     temperature=plan.temperature[job.task]),
+                                                     temperature=plan.temperature[job.task],
+                                                     prior_correction=plan.prior_correction[job.task]),
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())
@@ -415,6 +421,8 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
                        for t in plan.tasks if plan.progress[t])
              + "".join(f", {t}: actions drawn from softmax(logits / {plan.temperature[t]:g}), not the argmax"
                        for t in plan.tasks if plan.temperature[t])
+             + "".join(f", {t}: the loss weights' share taken out of the logits (prior correction "
+                       f"{plan.prior_correction[t]:g})" for t in plan.tasks if plan.prior_correction[t])
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "

@@ -28,6 +28,9 @@ def register(sub):
     p.add_argument("--temperature", type=float, default=0.0, metavar="T",
                    help="act by drawing from softmax(logits / T), seeded per episode, instead of the most likely "
                         "action (default 0: argmax, as the paper)")
+    p.add_argument("--prior-correction", type=float, default=0.0, metavar="TAU",
+                   help="act on logits - TAU * log(trained / demonstrated action frequency): undoes what the "
+                        "balanced drawing and the loss weights of training taught (default 0: the logits as trained)")
     p.set_defaults(func=cmd_eval)
 
 
@@ -50,7 +53,7 @@ def cmd_eval(args):
                      distractor=args.distractor, test_range=args.test_range, sim_params=sim,
                      max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device,
                      precision=args.precision, history_keep=args.history_keep,
-                     temperature=args.temperature)
+                     temperature=args.temperature, prior_correction=args.prior_correction)
     r = evaluate(args.run, cfg)
     for s in r["settings"]:
         setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"

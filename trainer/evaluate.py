@@ -49,11 +49,13 @@ class EvalConfig:
     precision: str = "auto"            # encoders' arithmetic at inference: auto | fp32 | bf16 (trainer/infer.py)
     history_keep: int | None = None    # MS-Bot reads only its last K actions (0: none); None: all, as trained
     temperature: float = 0.0           # 0: act by argmax (the paper); T > 0: draw from softmax(logits / T)
+    prior_correction: float = 0.0      # tau: act on logits - tau * log(trained / raw action frequency) (infer.py)
 
     def default_name(self) -> str:
         parts = [self.distractor or "", "test-range" if self.test_range else "",
                  f"history{self.history_keep}" if self.history_keep is not None else "",
                  f"temperature{self.temperature:g}" if self.temperature else "",
+                 f"prior{self.prior_correction:g}" if self.prior_correction else "",
                  "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
         return "-".join(p for p in parts if p) or "default"
 
@@ -78,7 +80,11 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     if cfg.temperature < 0:
         raise UserError(f"--temperature {cfg.temperature}: must not be negative")
     policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
+    if cfg.prior_correction < 0:
+        raise UserError(f"--prior-correction {cfg.prior_correction}: must not be negative")
     policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
+    policy.prior_correction = cfg.prior_correction
+    policy.logit_shift()   # a run without the frequencies fails here, in one line
     spec = policy.spec
     run_cfg = json.loads((run / "config.json").read_text())
     demo_sim, longest_s = demonstrations(run_cfg)

@@ -60,7 +60,7 @@ def stored_looks(pre: Preprocess, kinds: dict[str, str]) -> dict:
 
 class Policy:
     def __init__(self, model: FusionModel, info: TaskInfo, pre: Preprocess, spec=None, device="cpu",
-                 cache: bool = True, precision: str = "auto"):
+                 cache: bool = True, precision: str = "auto", action_prior: dict | None = None):
         self.model = model.to(device).eval()
         self.info, self.pre, self.spec, self.device, self.cache = info, pre, spec, torch.device(device), cache
         self.dtype = resolve_precision(precision, self.device)
@@ -80,6 +80,10 @@ class Policy:
         # 0: the most likely action (argmax, as the paper acts); T > 0: an action drawn from softmax(logits / T),
         # from a generator seeded per episode (reset's seed), so an evaluation repeats
         self.temperature = 0.0
+        # tau > 0: act on logits - tau * log(trained / raw action frequency) (train.py action_priors), undoing what
+        # the balanced drawing and the loss weights taught; action_prior: the run's config.json "action_prior"
+        self.prior_correction = 0.0
+        self.action_prior = action_prior
         self.reset()
 
     @classmethod
@@ -87,13 +91,25 @@ class Policy:
              precision: str = "auto") -> "Policy":
         from .config import load_run
         model, _, d, info, pre = load_run(run, which, device)
-        return cls(model, info, pre, parse_task(d["spec"], f"{run}/config.json#spec"), device, cache, precision)
+        return cls(model, info, pre, parse_task(d["spec"], f"{run}/config.json#spec"), device, cache, precision,
+                   d.get("action_prior"))
+
+    def logit_shift(self) -> torch.Tensor | None:
+        """What prior_correction subtracts from the logits (None: nothing)."""
+        if not self.prior_correction:
+            return None
+        if self.action_prior is None:
+            raise UserError("--prior-correction: this run records no action frequencies (config.json "
+                            "action_prior); it was trained before they were kept")
+        p = self.action_prior
+        return self.prior_correction * (torch.tensor(p["trained"]) - torch.tensor(p["raw"]))
 
     # ------------------------------------------------------------------ episode state
     def reset(self, params: dict | None = None, audio_rate: int = 44100, seed: int = 0):
         """Start a new episode. params: the task parameters (those the model is conditioned on are required);
         seed: of the draws when the policy samples (temperature > 0)."""
         self.draws = torch.Generator().manual_seed(seed)
+        self.shift = self.logit_shift()
         params = dict(params or {})
         if self.spec is not None:
             params = self.spec.resolve_params({k: str(v) for k, v in params.items()})
@@ -186,11 +202,14 @@ class Policy:
                  "pose": torch.from_numpy(np.stack([np.asarray(self.chosen["pose"][j][1], np.float32)
                                                     [: self.info.pose_dim] for j in anchors]))[None].to(self.device)}
         out = self.model.fuse(tok, batch)
+        logits = out["logits"].float().cpu()
+        if self.shift is not None:
+            out["logits"] = logits = logits - self.shift   # what the policy acts on is what its analysis shows
         if self.temperature > 0:
-            p = torch.softmax(out["logits"].float().cpu() / self.temperature, 1)
+            p = torch.softmax(logits / self.temperature, 1)
             action = int(torch.multinomial(p, 1, generator=self.draws))
         else:
-            action = int(out["logits"].argmax(1))
+            action = int(logits.argmax(1))
         self._forget(i)
         self.actions.append(action)
         self.step += 1

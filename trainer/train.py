@@ -153,6 +153,23 @@ def log_prior(ts: TrainSet, idx, num_actions: int) -> torch.Tensor:
     return torch.from_numpy(np.log(counts / counts.sum())).float()
 
 
+def action_priors(ts: TrainSet, idx, cfg: RunConfig) -> dict:
+    """log frequencies of the actions in the training samples idx, as they occur ("raw") and as the loss weighs
+    them ("trained": the onset and stop weights). A policy's probabilities learn the weighted frequencies, so a
+    stage-ending action drawn from them comes early; EvalConfig.prior_correction moves them back (post-hoc logit
+    adjustment, Menon et al. 2021). The balanced drawing (train.balance) is left in: undone as well, it made the
+    pouring's rare x+ corrections rarer and the aligning worse (README, "Drawn too early")."""
+    lc, A = cfg.loss, ts.info.num_actions
+    idx = np.asarray(idx, np.int64)
+    action = np.asarray(ts.a["action"][idx], np.int64)
+    prior = log_prior(ts, idx, A)
+    onset = (np.asarray(ts.a["since_start"][idx]) == 0) & (np.asarray(ts.a["stage_prev"][idx]) >= 0)
+    w = np.where(onset, lc.onset_weight, 1.0)
+    w = np.where(ts.stop[idx], np.maximum(w, lc.stop_weight), w)   # as loss_fn: the stop weight is a floor
+    trained = np.bincount(action, weights=w, minlength=A) + w.mean()   # add-one smoothed, as log_prior
+    return {"raw": prior.tolist(), "trained": np.log(trained / trained.sum()).tolist()}
+
+
 def balanced_weights(ts: TrainSet, idx, prior: torch.Tensor, balance: float, by: str = "action") -> torch.Tensor:
     """Per training sample: frequency(its action)^-balance, the drawing weights of balanced sampling; by
     "stage_action", the frequency of its (stage, action) pair, so an action rare within one stage (pouring's nudge,
@@ -276,6 +293,7 @@ def rng_state() -> dict:
 def run_config_json(cfg: RunConfig, ts: TrainSet) -> dict:
     return {"format": "msbot-run/1", **cfg.to_dict(), "trainset": str(ts.root.resolve()), "task": ts.info.name,
             "info": asdict(ts.info), "preprocess": asdict(ts.pre), "spec": ts.manifest["spec"],
+            "action_prior": action_priors(ts, ts.indices("train"), cfg),
             "episodes": [{k: e[k] for k in ("id", "checksum", "split", "label_revision", "label_source")}
                          for e in ts.manifest["episodes"]]}
 

@@ -162,7 +162,8 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
     if not (run / "config.json").exists():
         tiny_run(pouring_trainset / "ts", run, "msbot")
     for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
-                 ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"]):
+                 ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"],
+                 ["--prior-correction", "-1"]):
         assert msbot(["eval", str(run), *argv], monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
@@ -245,3 +246,60 @@ def test_select_rollout_needs_rollouts(pouring_trainset, tmp_path, monkeypatch, 
         selection_score({"rollout_error_g": 4.0, "rollout_success": 1.0}, "rollout")
     assert selection_score({"rollout_success": 0.7, "rollout_inserted": 0.7}, "rollout") == 0.7
     assert selection_score({"val_acc": 0.9, "train_acc": 0.9}, "rollout") == -float("inf")
+
+
+def test_action_priors_record_what_training_weighed(pouring_trainset):
+    """config.json keeps the demonstrated action frequencies and those the loss weights made of them: equal
+    without weights; with an onset weight the stage-ending actions weigh more."""
+    from trainer.config import make_config
+    from trainer.train import action_priors
+    from trainer.trainset import TrainSet
+    ts = TrainSet(pouring_trainset / "ts")
+    idx = ts.indices("train")
+    plain = action_priors(ts, idx, make_config("msbot", None, "small", train__balance=0.0, loss__onset_weight=1.0))
+    assert np.allclose(plain["raw"], plain["trained"])
+    weighted = action_priors(ts, idx, make_config("msbot", None, "small", train__balance=0.0,
+                                                  loss__onset_weight=10.0))
+    shift = np.subtract(weighted["trained"], weighted["raw"])
+    onset = (np.asarray(ts.a["since_start"][idx]) == 0) & (np.asarray(ts.a["stage_prev"][idx]) >= 0)
+    ends = set(np.asarray(ts.a["action"][idx])[onset].tolist())
+    others = set(range(ts.info.num_actions)) - ends
+    assert min(shift[a] for a in ends) > max(shift[a] for a in others)
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    assert set(json.loads((run / "config.json").read_text())["action_prior"]) == {"raw", "trained"}
+
+
+def test_prior_correction_moves_the_logits_by_the_recorded_frequencies(pouring_trainset, tmp_path):
+    """--prior-correction TAU acts on logits - TAU * (trained - raw): a run whose record says training weighed
+    every action but one far more acts only by that one; a run without the record is one line of error."""
+    import shutil
+
+    from trainer.evaluate import EvalConfig, evaluate
+    src = pouring_trainset / "msbot"
+    if not (src / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", src, "msbot")
+    run = tmp_path / "run"
+    shutil.copytree(src, run, ignore=shutil.ignore_patterns("eval"))
+    d = json.loads((run / "config.json").read_text())
+    keep = 1   # x+: rare in the demonstrations, so never the argmax of the run as trained
+    A = len(d["action_prior"]["raw"])
+    d["action_prior"]["trained"] = [r + (0.0 if a == keep else 50.0) for a, r in enumerate(d["action_prior"]["raw"])]
+    (run / "config.json").write_text(json.dumps(d))
+    one = {"initial_mass_g": "90", "target_mass_g": "40"}
+
+    def actions(name, tau):
+        r = evaluate(run, EvalConfig(episodes=1, params=one, max_seconds=2.0, name=name, prior_correction=tau),
+                     quiet=True)
+        (e,) = r["episodes"]
+        with Dataset(r["dataset"]) as ds, ds.open(e["episode_id"]) as ep:
+            return [int(x) for x in ep.actions()], r
+    plain, _ = actions("plain", 0.0)
+    corrected, r = actions("corrected", 1.0)
+    assert A > 2 and len(corrected) > 5 and set(corrected) == {keep} and set(plain) != {keep}
+    assert r["name"] == "corrected" and r["config"]["prior_correction"] == 1.0
+    del d["action_prior"]
+    (run / "config.json").write_text(json.dumps(d))
+    with pytest.raises(UserError, match="action_prior"):
+        actions("unrecorded", 1.0)
