@@ -29,8 +29,8 @@ def register(sub):
                    help="act by drawing from softmax(logits / T), seeded per episode, instead of the most likely "
                         "action (default 0: argmax, as the paper)")
     p.add_argument("--prior-correction", type=float, default=0.0, metavar="TAU",
-                   help="act on logits - TAU * log(trained / demonstrated action frequency): undoes what the "
-                        "balanced drawing and the loss weights of training taught (default 0: the logits as trained)")
+                   help="act on logits - TAU * log(loss-weighted / demonstrated action frequency): takes the onset "
+                        "and stop weights' share back out (default 0: the logits as trained)")
     p.set_defaults(func=cmd_eval)
 
 

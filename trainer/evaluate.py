@@ -79,9 +79,9 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
         raise UserError(f"--history-keep {cfg.history_keep}: must not be negative")
     if cfg.temperature < 0:
         raise UserError(f"--temperature {cfg.temperature}: must not be negative")
-    policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     if cfg.prior_correction < 0:
         raise UserError(f"--prior-correction {cfg.prior_correction}: must not be negative")
+    policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
     policy.prior_correction = cfg.prior_correction
     policy.logit_shift()   # a run without the frequencies fails here, in one line
