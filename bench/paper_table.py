@@ -105,8 +105,12 @@ class Plan:
     # pouring: every method draws from logits - TAU * log(loss-weighted / demonstrated action frequency)
     # (EvalConfig.prior_correction): the onset weight taught a tilt back ~10 times likelier than the demonstrator's
     # while holding, so a drawn pour stopped early. MS-Bot, held-out episodes, seeds 0-2: TAU 2.4 3.40, 6.65, 4.50 g
-    # against 7.92, 12.68, 8.28 without (README, "Drawn too early")
-    prior_correction: dict = field(default_factory=lambda: {"pouring": 2.4, "peg_insertion": 0.0})
+    # against 7.92, 12.68, 8.28 without (README, "Drawn too early"). Counted per stage the decision is taken in
+    # (prior_by "stage"), TAU 1 is the exact adjustment and also takes the weight off the aligning's first phi-,
+    # which over all samples weighs ~1x. Held-out, seeds 0-2 of runs/t23: 6.00, 2.55, 3.85 g (mean 4.13) against
+    # TAU 2.4 over all samples' 6.58, 5.92, 4.25 (5.58) (README, "Drawn too early, per stage")
+    prior_correction: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 0.0})
+    prior_by: dict = field(default_factory=lambda: {"pouring": "stage", "peg_insertion": "all"})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
@@ -296,7 +300,8 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
                                                      max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
                                                      temperature=plan.temperature[job.task],
-                                                     prior_correction=plan.prior_correction[job.task]),
+                                                     prior_correction=plan.prior_correction[job.task],
+                                                     prior_by=plan.prior_by[job.task]),
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())
@@ -422,7 +427,8 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
              + "".join(f", {t}: actions drawn from softmax(logits / {plan.temperature[t]:g}), not the argmax"
                        for t in plan.tasks if plan.temperature[t])
              + "".join(f", {t}: the loss weights' share taken out of the logits (prior correction "
-                       f"{plan.prior_correction[t]:g})" for t in plan.tasks if plan.prior_correction[t])
+                       f"{plan.prior_correction[t]:g}" + (", per stage" if plan.prior_by[t] == "stage" else "") + ")"
+                       for t in plan.tasks if plan.prior_correction[t])
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "

@@ -1,4 +1,4 @@
-"""The rule labeler: stage boundaries from the task spec's rule set, found with array operations on the action ids.
+"""The rule labeler: stage boundaries from the task spec's rule set (collector.format.stages.rule_boundaries).
 
 Boundary k is the first step of stage k+1: the first (or last) step at or after boundary k-1 whose action is one of
 the rule's actions, plus its offset. With `trim_leading_holds = N`, the leading hold steps with index <= N are
@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from collector.format.stages import labels_from_boundaries
+from collector.format.stages import labels_from_boundaries, rule_boundaries
 
 from .store import label_each, load_target, select_rows
 
@@ -34,30 +34,10 @@ class RuleResult:
         return out
 
 
-def leading_holds(actions: np.ndarray, hold_id: int, limit: int) -> int:
-    """How many leading steps are holds with index <= limit."""
-    head = np.asarray(actions[: limit + 1]) != hold_id
-    return int(np.argmax(head)) if head.any() else len(head)
-
-
 def rule_labels(spec, actions, rules: str | None = None) -> RuleResult:
-    rs = spec.rule_set(rules)
-    a = np.asarray(actions, dtype=np.int64)
-    n = len(a)
-    start = leading_holds(a, spec.hold.id, rs.trim_leading_holds) if rs.trim_leading_holds else 0
-    prev, bounds, missing = start, [], []
-    for b in rs.boundaries:
-        ids = [spec.action(name).id for name in b.actions]
-        hits = np.flatnonzero(np.isin(a[prev:], ids))
-        if len(hits) == 0:
-            missing.append(b.enters)
-            at = n
-        else:
-            at = prev + int(hits[0] if b.at == "first" else hits[-1]) + b.offset
-            at = min(max(at, prev), n)
-        bounds.append(at)
-        prev = at
-    return RuleResult(labels_from_boundaries(bounds, n), bounds, missing, start, rs.name)
+    bounds, missing, trimmed = rule_boundaries(spec, actions, rules)
+    return RuleResult(labels_from_boundaries(bounds, len(actions)), bounds, missing, trimmed,
+                      spec.rule_set(rules).name)
 
 
 def label_dataset(ds, rules: str | None = None, episodes=None, spec_override: str | None = None,

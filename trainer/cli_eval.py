@@ -31,6 +31,9 @@ def register(sub):
     p.add_argument("--prior-correction", type=float, default=0.0, metavar="TAU",
                    help="act on logits - TAU * log(loss-weighted / demonstrated action frequency): takes the onset "
                         "and stop weights' share back out (default 0: the logits as trained)")
+    p.add_argument("--prior-by", default="all", metavar="all|stage",
+                   help="those frequencies over every training sample (all, the default), or per stage the "
+                        "decision is taken in (stage: the stage the spec's rules give the actions taken so far)")
     p.set_defaults(func=cmd_eval)
 
 
@@ -53,7 +56,8 @@ def cmd_eval(args):
                      distractor=args.distractor, test_range=args.test_range, sim_params=sim,
                      max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device,
                      precision=args.precision, history_keep=args.history_keep,
-                     temperature=args.temperature, prior_correction=args.prior_correction)
+                     temperature=args.temperature, prior_correction=args.prior_correction,
+                     prior_by=args.prior_by)
     r = evaluate(args.run, cfg)
     for s in r["settings"]:
         setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"

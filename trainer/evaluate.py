@@ -50,12 +50,14 @@ class EvalConfig:
     history_keep: int | None = None    # MS-Bot reads only its last K actions (0: none); None: all, as trained
     temperature: float = 0.0           # 0: act by argmax (the paper); T > 0: draw from softmax(logits / T)
     prior_correction: float = 0.0      # tau: act on logits - tau * log(trained / raw action frequency) (infer.py)
+    prior_by: str = "all"              # those frequencies over every sample, or per stage the decision is taken in
 
     def default_name(self) -> str:
         parts = [self.distractor or "", "test-range" if self.test_range else "",
                  f"history{self.history_keep}" if self.history_keep is not None else "",
                  f"temperature{self.temperature:g}" if self.temperature else "",
                  f"prior{self.prior_correction:g}" if self.prior_correction else "",
+                 "by-stage" if self.prior_correction and self.prior_by == "stage" else "",
                  "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
         return "-".join(p for p in parts if p) or "default"
 
@@ -81,9 +83,11 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
         raise UserError(f"--temperature {cfg.temperature}: must not be negative")
     if cfg.prior_correction < 0:
         raise UserError(f"--prior-correction {cfg.prior_correction}: must not be negative")
+    if cfg.prior_by not in ("all", "stage"):
+        raise UserError(f"--prior-by {cfg.prior_by!r}: choose all or stage")
     policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
-    policy.prior_correction = cfg.prior_correction
+    policy.prior_correction, policy.prior_by = cfg.prior_correction, cfg.prior_by
     policy.logit_shift()   # a run without the frequencies fails here, in one line
     spec = policy.spec
     run_cfg = json.loads((run / "config.json").read_text())

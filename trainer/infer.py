@@ -31,6 +31,7 @@ import torch
 from collector import UserError, parse_task
 from collector.format.codecs import StoredLook, parse_encoding
 from collector.format.episode import as_stored
+from collector.format.stages import rule_boundaries
 
 from .model import FusionModel, InferenceEncoder, modality_attention, prepare_frames, resolve_precision
 from .trainset import Preprocess, TaskInfo, audio_piece, audio_pieces, resize_image
@@ -58,6 +59,19 @@ def stored_looks(pre: Preprocess, kinds: dict[str, str]) -> dict:
             for m, k in kinds.items() if k in ("image", "depth")}
 
 
+def run_priors(d: dict, cfg) -> dict | None:
+    """A run's action frequencies (config.json "action_prior"). A run trained before the per-stage ones were kept
+    gets those from its training set while it is still there (the same function of the set and the loss weights)."""
+    p = d.get("action_prior")
+    root = Path(d.get("trainset", ""))
+    if p is None or "by_stage" in p or not (root / "manifest.json").is_file():
+        return p
+    from .train import action_priors
+    from .trainset import TrainSet
+    ts = TrainSet(root)
+    return {**p, "by_stage": action_priors(ts, ts.indices("train"), cfg)["by_stage"]}
+
+
 class Policy:
     def __init__(self, model: FusionModel, info: TaskInfo, pre: Preprocess, spec=None, device="cpu",
                  cache: bool = True, precision: str = "auto", action_prior: dict | None = None):
@@ -83,6 +97,9 @@ class Policy:
         # tau > 0: act on logits - tau * log(trained / raw action frequency) (train.py action_priors), taking the
         # loss weights' share back out (not the balanced drawing's); action_prior: the run's config.json "action_prior"
         self.prior_correction = 0.0
+        # "all": one shift from the frequencies over every sample; "stage": per stage the decision is taken in, the
+        # stage being what the spec's rules make of the actions taken so far (as the training labels were made)
+        self.prior_by = "all"
         self.action_prior = action_prior
         self.reset()
 
@@ -90,19 +107,35 @@ class Policy:
     def load(cls, run: str | Path, which: str = "best", device: str = "cpu", cache: bool = True,
              precision: str = "auto") -> "Policy":
         from .config import load_run
-        model, _, d, info, pre = load_run(run, which, device)
+        model, cfg, d, info, pre = load_run(run, which, device)
         return cls(model, info, pre, parse_task(d["spec"], f"{run}/config.json#spec"), device, cache, precision,
-                   d.get("action_prior"))
+                   run_priors(d, cfg))
 
     def logit_shift(self) -> torch.Tensor | None:
-        """What prior_correction subtracts from the logits (None: nothing)."""
+        """What prior_correction subtracts from the logits (None: nothing): [A], or with prior_by "stage" [S, A],
+        one row per stage the decision is taken in."""
         if not self.prior_correction:
             return None
-        if self.action_prior is None:
+        if self.prior_by not in ("all", "stage"):
+            raise UserError(f"--prior-by {self.prior_by!r}: choose all or stage")
+        p = self.action_prior
+        if p is None:
             raise UserError("--prior-correction: this run records no action frequencies (config.json "
                             "action_prior); it was trained before they were kept")
-        p = self.action_prior
+        if self.prior_by == "stage":
+            if "by_stage" not in p or self.spec is None:
+                raise UserError("--prior-by stage: this run records no per-stage action frequencies (config.json "
+                                "action_prior.by_stage) and its training set is gone")
+            p = p["by_stage"]
         return self.prior_correction * (torch.tensor(p["trained"]) - torch.tensor(p["raw"]))
+
+    def stage_now(self) -> int:
+        """The stage the spec's rules give the actions taken so far (0 before the first): where the next decision
+        is taken, as the per-stage frequencies count it."""
+        if not self.actions:
+            return 0
+        bounds, _, _ = rule_boundaries(self.spec, self.actions)
+        return sum(b < len(self.actions) for b in bounds)
 
     # ------------------------------------------------------------------ episode state
     def reset(self, params: dict | None = None, audio_rate: int = 44100, seed: int = 0):
@@ -203,8 +236,9 @@ class Policy:
                                                     [: self.info.pose_dim] for j in anchors]))[None].to(self.device)}
         out = self.model.fuse(tok, batch)
         logits = out["logits"].float().cpu()
-        if self.shift is not None:
-            out["logits"] = logits = logits - self.shift   # what the policy acts on is what its analysis shows
+        if self.shift is not None:   # what the policy acts on is what its analysis shows
+            shift = self.shift[self.stage_now()] if self.shift.dim() == 2 else self.shift
+            out["logits"] = logits = logits - shift
         if self.temperature > 0:
             p = torch.softmax(logits / self.temperature, 1)
             action = int(torch.multinomial(p, 1, generator=self.draws))

@@ -158,16 +158,28 @@ def action_priors(ts: TrainSet, idx, cfg: RunConfig) -> dict:
     them ("trained": the onset and stop weights). A policy's probabilities learn the weighted frequencies, so a
     stage-ending action drawn from them comes early; EvalConfig.prior_correction moves them back (post-hoc logit
     adjustment, Menon et al. 2021). The balanced drawing (train.balance) is left in: undone as well, it made the
-    pouring's rare x+ corrections rarer and the aligning worse (README, "Drawn too early")."""
-    lc, A = cfg.loss, ts.info.num_actions
+    pouring's rare x+ corrections rarer and the aligning worse (README, "Drawn too early").
+    "by_stage": the same per stage the decision is taken in (the previous step's stage), S rows of A: the weight
+    falls on one action per stage (pouring's first phi- while aligning, first hold while tilting, first phi+ while
+    holding), which the frequencies over all samples dilute (phi+ 2.6x) or miss (phi- ~1x)."""
+    lc, A, S = cfg.loss, ts.info.num_actions, ts.info.num_stages
     idx = np.asarray(idx, np.int64)
     action = np.asarray(ts.a["action"][idx], np.int64)
     prior = log_prior(ts, idx, A)
     onset = (np.asarray(ts.a["since_start"][idx]) == 0) & (np.asarray(ts.a["stage_prev"][idx]) >= 0)
     w = np.where(onset, lc.onset_weight, 1.0)
     w = np.where(ts.stop[idx], np.maximum(w, lc.stop_weight), w)   # as loss_fn: the stop weight is a floor
-    trained = np.bincount(action, weights=w, minlength=A) + w.mean()   # add-one smoothed, as log_prior
-    return {"raw": prior.tolist(), "trained": np.log(trained / trained.sum()).tolist()}
+    context = np.where(onset, ts.a["stage_prev"][idx], ts.a["stage"][idx]).astype(np.int64)
+
+    def log_freq(m, weights=None):   # add-one smoothed (one mean weight per action), as log_prior
+        c = np.bincount(action[m], weights=None if weights is None else weights[m], minlength=A)
+        c = c + (1.0 if weights is None else (weights[m].mean() if m.any() else 1.0))
+        return np.log(c / c.sum()).tolist()
+
+    every = np.ones(len(idx), bool)
+    return {"raw": prior.tolist(), "trained": log_freq(every, w),
+            "by_stage": {"raw": [log_freq(context == s) for s in range(S)],
+                         "trained": [log_freq(context == s, w) for s in range(S)]}}
 
 
 def balanced_weights(ts: TrainSet, idx, prior: torch.Tensor, balance: float, by: str = "action") -> torch.Tensor:

@@ -26,3 +26,29 @@ def boundaries_from_labels(labels, num_stages: int) -> list[int]:
         above = np.flatnonzero(lab > k)
         out.append(int(above[0]) if len(above) else len(lab))
     return out
+
+
+def rule_boundaries(spec, actions, rules: str | None = None) -> tuple[list[int], list[str], int]:
+    """Where a spec's rule set puts the stage boundaries in an action-id sequence: (boundaries, the stages whose
+    boundary was not found (put at the end), leading hold steps trimmed before the search). Boundary k is the first
+    (or last) step at or after boundary k-1 whose action is one of the rule's actions, plus its offset. The labeler
+    stores these; a policy tracks its own stage with them (trainer/infer.py: the stage of the actions so far)."""
+    rs = spec.rule_set(rules)
+    a = np.asarray(actions, dtype=np.int64)
+    n = len(a)
+    start = 0
+    if rs.trim_leading_holds:   # the leading holds with index <= N (the official code's cleanup)
+        head = a[: rs.trim_leading_holds + 1] != spec.hold.id
+        start = int(np.argmax(head)) if head.any() else len(head)
+    prev, bounds, missing = start, [], []
+    for b in rs.boundaries:
+        ids = [spec.action(name).id for name in b.actions]
+        hits = np.flatnonzero(np.isin(a[prev:], ids))
+        if len(hits) == 0:
+            missing.append(b.enters)
+            at = n
+        else:
+            at = min(max(prev + int(hits[0] if b.at == "first" else hits[-1]) + b.offset, prev), n)
+        bounds.append(at)
+        prev = at
+    return bounds, missing, start

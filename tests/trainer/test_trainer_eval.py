@@ -163,7 +163,7 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
         tiny_run(pouring_trainset / "ts", run, "msbot")
     for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
                  ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"],
-                 ["--prior-correction", "-1"]):
+                 ["--prior-correction", "-1"], ["--prior-by", "episode"]):
         assert msbot(["eval", str(run), *argv], monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
@@ -265,10 +265,19 @@ def test_action_priors_record_what_training_weighed(pouring_trainset):
     ends = set(np.asarray(ts.a["action"][idx])[onset].tolist())
     others = set(range(ts.info.num_actions)) - ends
     assert min(shift[a] for a in ends) > max(shift[a] for a in others)
+    # per stage the decision is taken in (the previous step's): there the action that ends the stage weighs most
+    by = weighted["by_stage"]
+    assert np.shape(by["raw"]) == np.shape(by["trained"]) == (ts.info.num_stages, ts.info.num_actions)
+    prev = np.asarray(ts.a["stage_prev"][idx])
+    for s in range(ts.info.num_stages):
+        enter = set(np.asarray(ts.a["action"][idx])[onset & (prev == s)].tolist())
+        if enter:
+            shift = np.subtract(by["trained"][s], by["raw"][s])
+            assert min(shift[a] for a in enter) > max(shift[a] for a in set(range(len(shift))) - enter)
     run = pouring_trainset / "msbot"
     if not (run / "config.json").exists():
         tiny_run(pouring_trainset / "ts", run, "msbot")
-    assert set(json.loads((run / "config.json").read_text())["action_prior"]) == {"raw", "trained"}
+    assert set(json.loads((run / "config.json").read_text())["action_prior"]) == {"raw", "trained", "by_stage"}
 
 
 def test_prior_correction_moves_the_logits_by_the_recorded_frequencies(pouring_trainset, tmp_path):
@@ -303,3 +312,42 @@ def test_prior_correction_moves_the_logits_by_the_recorded_frequencies(pouring_t
     (run / "config.json").write_text(json.dumps(d))
     with pytest.raises(UserError, match="action_prior"):
         actions("unrecorded", 1.0)
+
+
+def test_prior_by_stage_follows_the_stage_the_rules_give_the_policys_own_actions(pouring_trainset, tmp_path):
+    """--prior-by stage takes each step's shift from the row of the stage the spec's rules make of the actions
+    taken so far: a record that leaves one action unweighted per stage (aligning phi-, start_pouring hold,
+    holding_still phi+, end_pouring x+) walks the pour through the paper's rules, one step a stage. A run trained
+    before the per-stage record gets it from its training set; without that set, one line of error."""
+    import shutil
+
+    from trainer.evaluate import EvalConfig, evaluate
+    from trainer.infer import Policy
+    src = pouring_trainset / "msbot"
+    if not (src / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", src, "msbot")
+    run = tmp_path / "run"
+    shutil.copytree(src, run, ignore=shutil.ignore_patterns("eval"))
+    d = json.loads((run / "config.json").read_text())
+    spec = Policy.load(run).spec
+    keep = [spec.action(n).id for n in ("phi-", "hold", "phi+", "x+")]
+    raw = d["action_prior"]["by_stage"]["raw"]
+    d["action_prior"]["by_stage"]["trained"] = [[r + (0.0 if a == keep[s] else 50.0) for a, r in enumerate(row)]
+                                                for s, row in enumerate(raw)]
+    (run / "config.json").write_text(json.dumps(d))
+    r = evaluate(run, EvalConfig(episodes=1, params={"initial_mass_g": "90", "target_mass_g": "40"},
+                                 max_seconds=2.0, name="staged", prior_correction=1.0, prior_by="stage"), quiet=True)
+    (e,) = r["episodes"]
+    with Dataset(r["dataset"]) as ds, ds.open(e["episode_id"]) as ep:
+        acts = [int(x) for x in ep.actions()]
+    assert acts[:3] == keep[:3] and set(acts[3:]) == {keep[3]} and len(acts) > 5
+    assert EvalConfig(prior_correction=1.0, prior_by="stage").default_name() == "prior1-by-stage"
+    assert r["config"]["prior_by"] == "stage"
+    del d["action_prior"]["by_stage"]
+    (run / "config.json").write_text(json.dumps(d))
+    assert np.shape(Policy.load(run).action_prior["by_stage"]["raw"]) == np.shape(raw)   # from the training set
+    d["trainset"] = str(tmp_path / "gone")
+    (run / "config.json").write_text(json.dumps(d))
+    with pytest.raises(UserError, match="by_stage"):
+        evaluate(run, EvalConfig(episodes=1, max_seconds=2.0, name="gone", prior_correction=1.0, prior_by="stage"),
+                 quiet=True)
