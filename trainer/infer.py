@@ -66,7 +66,7 @@ def run_priors(d: dict, cfg) -> dict | None:
     root = Path(d.get("trainset", ""))
     if p is None or "by_stage" in p or not (root / "manifest.json").is_file():
         return p
-    from .train import action_priors
+    from .priors import action_priors
     from .trainset import TrainSet
     ts = TrainSet(root)
     return {**p, "by_stage": action_priors(ts, ts.indices("train"), cfg)["by_stage"]}

@@ -91,7 +91,12 @@ def cmd_collect(args):
 
 def _handle_unfinished(ds: Dataset, auto: bool):
     from ..format.episode import recover
-    files = ds.unfinished()
+    files = []
+    for f in ds.unfinished():
+        if f.stat().st_size == 0:   # a name reserved by a recorder that died before writing: nothing to keep
+            f.unlink()
+        else:
+            files.append(f)
     if not files:
         return
     if not auto and sys.stdin.isatty():

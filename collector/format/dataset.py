@@ -60,17 +60,27 @@ class Dataset:
 
     # -- episodes
     def new_episode_path(self, task: str) -> tuple[str, Path]:
+        """A free episode name, reserved: its partial file is created exclusively, so two recorders writing to one
+        dataset in the same second never get the same name (the writer then opens the empty file it reserved)."""
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        self.episodes_dir.mkdir(parents=True, exist_ok=True)
         for n in range(1, 10_000):
             eid = f"{task}-{stamp}-{n:03d}"
             path = self.episodes_dir / f"{eid}.mcap"
-            if not path.exists() and not path.with_name(path.name + PARTIAL).exists():
-                return eid, path
+            if path.exists():
+                continue
+            try:
+                open(path.with_name(path.name + PARTIAL), "xb").close()
+            except FileExistsError:
+                continue
+            return eid, path
         raise CatalogError(f"{self.episodes_dir}: cannot find a free episode name")
 
     def unfinished(self) -> list[Path]:
-        """Episode files whose writer never finished (crash, kill -9, power loss)."""
-        return sorted(self.episodes_dir.glob(f"*.mcap{PARTIAL}"))
+        """Episode files whose writer never finished (crash, kill -9, power loss); not those a live recorder, in
+        this process or another, is writing."""
+        from .episode import being_written
+        return sorted(p for p in self.episodes_dir.glob(f"*.mcap{PARTIAL}") if not being_written(p))
 
     def path_of(self, row: EpisodeRow) -> Path:
         return self.root / row.path

@@ -28,6 +28,11 @@ import struct
 import threading
 import time
 import zlib
+
+try:
+    import fcntl
+except ImportError:   # Windows: no advisory locks; a second collector must not share a dataset there
+    fcntl = None
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -182,6 +187,7 @@ class EpisodeWriter:
         self.partial = self.path.with_name(self.path.name + PARTIAL)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.partial, "wb")
+        hold_lock(self._file)   # while this writer lives, Dataset.unfinished() leaves the file alone
         self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._mcap.start(profile="", library=f"msbot {__version__}")
         self._schemas: dict[str, int] = {}
@@ -257,8 +263,10 @@ class EpisodeWriter:
         self._mcap.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
+        if fcntl is None:   # Windows renames no open file (nor has the lock)
+            self._file.close()
+        os.replace(self.partial, self.path)   # renamed under the lock: never seen unlocked as unfinished
         self._file.close()
-        os.replace(self.partial, self.path)
         _fsync_dir(self.path.parent)
         return self.path
 
@@ -268,6 +276,27 @@ class EpisodeWriter:
             self._file.close()
         finally:
             self.partial.unlink(missing_ok=True)
+
+
+def hold_lock(f):
+    """An exclusive advisory lock on an open episode file, released when it is closed (or its process dies)."""
+    if fcntl is not None:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def being_written(path: Path) -> bool:
+    """Whether a live writer (this process or another) holds the file: a partial file of a recording under way,
+    not one a dead writer left."""
+    if fcntl is None:
+        return False
+    try:
+        with open(path, "rb") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:   # gone meanwhile: finished or discarded
+        return False
+    return False
 
 
 def _strings(d: dict) -> dict[str, str]:

@@ -149,3 +149,41 @@ def test_stalling_and_dying_sensors_are_reported_and_the_episode_kept(tmp_path):
             t = ep.times("tactile")
             assert ep.streams["tactile"].count > 15 and (t[-1] - t[0]) / 1e9 > 2.5   # kept before and after
     assert any("stalled" in n for n in notices) and any("died" in n for n in notices)
+
+
+RESERVE = """
+import sys, time
+sys.path.insert(0, {root!r})
+from collector import Dataset
+ds = Dataset({ds!r})
+while time.time() < {at}:
+    pass
+print(",".join(ds.new_episode_path("pouring")[0] for _ in range(5)))
+"""
+
+
+def test_racing_recorders_never_share_an_episode_name_and_a_live_file_is_not_unfinished(tmp_path):
+    """Two processes take names in one dataset at the same instant (the names carry only the second): every name
+    is distinct, since each is reserved by creating its partial file exclusively. A file a live writer holds is not
+    offered for recovery; once its writer dies without finishing it, it is."""
+    import sys
+    from pathlib import Path
+
+    from collector.format.episode import EpisodeWriter
+    root = str(Path(__file__).resolve().parents[2])
+    with Dataset(tmp_path / "ds", create=True):
+        pass
+    at = time.time() + 1.5
+    code = RESERVE.format(root=root, ds=str(tmp_path / "ds"), at=at)
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in range(3)]
+    names = [n for p in procs for n in p.communicate(timeout=60)[0].strip().split(",")]
+    assert len(names) == 15 and len(set(names)) == 15
+    with Dataset(tmp_path / "ds") as ds:
+        empty = ds.unfinished()   # the reservations nobody wrote: dead, empty
+        assert len(empty) == 15 and all(f.stat().st_size == 0 for f in empty)
+        eid, path = ds.new_episode_path("pouring")
+        w = EpisodeWriter(path, {"episode_id": eid})
+        live = path.with_name(path.name + ".partial")
+        assert live.stat().st_size > 0 and live not in ds.unfinished()
+        w._file.close()   # the writer dies without finishing: its lock goes with it
+        assert live in ds.unfinished()

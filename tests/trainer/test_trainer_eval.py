@@ -252,7 +252,7 @@ def test_action_priors_record_what_training_weighed(pouring_trainset):
     """config.json keeps the demonstrated action frequencies and those the loss weights made of them: equal
     without weights; with an onset weight the stage-ending actions weigh more."""
     from trainer.config import make_config
-    from trainer.train import action_priors
+    from trainer.priors import action_priors
     from trainer.trainset import TrainSet
     ts = TrainSet(pouring_trainset / "ts")
     idx = ts.indices("train")
