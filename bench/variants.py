@@ -11,7 +11,8 @@ which shows whether a pour tilts back too early or never, or whether a peg cycle
 A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
 fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the
 evaluation draws each action from softmax(logits / T); a variant already trained is only evaluated again; the
-plan's: pouring 1, peg 0), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by),
+plan's: pouring 1, peg 0), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the
+plan's for the method),
 eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any config field as section.field
 (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after
 every epoch). Unset keys take the paper table's plan for the task. Default variants: pouring, the table's setting,
@@ -69,8 +70,9 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     batches, balance = int(o.pop("batches", plan.batches)), float(o.pop("balance", plan.balance))
     onset = float(o.pop("onset", plan.onset_weight))
     temperature = float(o.pop("temperature", plan.temperature[task]))   # evaluation only: draw from softmax(logits / T)
-    prior = float(o.pop("prior", plan.prior_correction[task]))   # evaluation only: EvalConfig.prior_correction
-    prior_by = o.pop("prior_by", plan.prior_by[task])               # ... and its prior_by (all | stage)
+    tau, by = plan.prior_for(task, method)
+    prior = float(o.pop("prior", tau))            # evaluation only: EvalConfig.prior_correction, the plan's method's
+    prior_by = o.pop("prior_by", by)              # ... and its prior_by (all | stage)
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
     eval_seed = int(o.pop("eval_seed", pt.eval_seed(seed)))
     options = dict(train__epochs=min(epochs, 2) if quick else epochs, train__max_batches=batches, train__seed=seed,
