@@ -195,14 +195,14 @@ def seed_jobs(plan: Plan, best: dict) -> list[Job]:
 def estimate(plan: Plan) -> dict:
     """Seconds per phase, from COST."""
     est = {"collect": 0.0, "label": 0.0, "build": 0.0, "first": 0.0, "seeds": 0.0}
-    per_job, per_setting, per_build = {}, [], []
+    per_job = {}
     for task in plan.tasks:
         n_set = len(settings(load_task(task)))
         demos = n_set * plan.demos(task)
         steps = COST["steps"][task]
-        per_setting += [plan.demos(task) * COST["record"][task]] * n_set
+        est["collect"] += demos * COST["record"][task]
         est["label"] += demos * 0.05
-        per_build.append(demos * steps * COST["build"])
+        est["build"] += demos * steps * COST["build"]
         val = min(plan.val_episodes, n_set * plan.split[task][1]) * steps
         eval_steps = steps * 1.2 if plan.eval_max_seconds is None else plan.eval_max_seconds * 5
         for m in METHODS:
@@ -211,7 +211,6 @@ def estimate(plan: Plan) -> dict:
                 train_s += n_set * plan.split[task][0] * steps * COST["val"]   # stage tokens: a training-set pass
             eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task] / 2
             per_job[(task, m)] = (train_s, eval_s)
-    est["collect"], est["build"] = two_workers(per_setting), two_workers(per_build)
     for j in first_jobs(plan):
         tr, ev = per_job[(j.task, j.method)]
         est["first"] += tr + ev * len(distributions(j.task, j))
@@ -221,14 +220,6 @@ def estimate(plan: Plan) -> dict:
     return est
 
 
-def two_workers(costs: list) -> float:
-    """When the last of two workers, each taking the longest job left, finishes."""
-    done = [0.0, 0.0]
-    for c in sorted(costs, reverse=True):
-        done[done.index(min(done))] += c
-    return max(done)
-
-
 def fmt_s(s: float) -> str:
     return f"{s / 60:5.1f} min" if s >= 60 else f"{s:5.0f} s  "
 
@@ -236,10 +227,7 @@ def fmt_s(s: float) -> str:
 # ---------------------------------------------------------------- phases
 
 def collect(out: Path, plan: Plan):
-    """The demonstrations, one setting per worker process, two at a time (the recorder is mostly one core's work;
-    a setting's demonstrations are recorded in seed order, so their names, and the split, are as one process
-    makes them)."""
-    todo = []   # (estimated seconds, task, params, seeds)
+    from collector.record.scripted import record_scripted
     for task in plan.tasks:
         spec = load_task(task)
         with Dataset(out / "data" / task, create=True) as ds:
@@ -247,47 +235,17 @@ def collect(out: Path, plan: Plan):
             for r in rows:   # a take cut short by an earlier interruption: kept, but not trained on
                 if r.recording_status != "complete" and r.status != "rejected":
                     ds.catalog.review(r.id, "rejected", "paper_table", "recording interrupted; re-recorded")
+            todo = []
             for s_idx, params in enumerate(settings(spec)):
                 have = sum(1 for r in rows if r.parameters == params and r.recording_status == "complete")
-                seeds = [1000 * s_idx + k for k in range(have, plan.demos(task))]
-                if seeds:
-                    todo.append((len(seeds) * COST["record"][task], task, params, seeds))
-    todo.sort(key=lambda x: -x[0])   # longest first: the two workers finish close together
-    in_parallel(f"demonstrations {', '.join(plan.tasks)}", sum(len(x[3]) for x in todo),
-                [(record_setting, (str(out), task, params, seeds)) for _, task, params, seeds in todo])
-
-
-def record_setting(out: str, task: str, params: dict, seeds: list, report) -> None:
-    from collector.record.scripted import record_scripted
-    spec = load_task(task)
-    with Dataset(Path(out) / "data" / task) as ds:
-        for seed in seeds:
-            row = record_scripted(ds, spec, params, seed, sim_params={"sensors": SENSORS})
-            report.put(f"{row.id} {row.n_steps} steps")
-
-
-def in_parallel(title: str, total: int, calls: list):
-    """Run calls [(fn, args)] in two worker processes; each fn(*args, report) puts one line on `report` per unit
-    of work done, which advances one progress bar of `total` units here."""
-    import multiprocessing
-    import queue as queues
-    from concurrent.futures import ProcessPoolExecutor, wait
-    if not calls:
-        return
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Manager() as manager, progress() as bar, ProcessPoolExecutor(2, mp_context=ctx) as pool:
-        report = manager.Queue()
-        t = bar.add_task(title, total=total, status="")
-        pending = {pool.submit(fn, *args, report) for fn, args in calls}
-        while pending:
-            done, pending = wait(pending, timeout=0.5)
-            for f in done:
-                f.result()   # a worker's error ends the phase here, with its own message
-            try:
-                while True:
-                    bar.update(t, advance=1, status=report.get_nowait())
-            except queues.Empty:
-                pass
+                todo += [(params, 1000 * s_idx + k) for k in range(have, plan.demos(task))]
+            if not todo:
+                continue
+            with progress() as bar:
+                t = bar.add_task(f"demonstrations {task}", total=len(todo), status="")
+                for params, seed in todo:
+                    row = record_scripted(ds, spec, params, seed, sim_params={"sensors": SENSORS})
+                    bar.update(t, advance=1, status=f"{row.id} {row.n_steps} steps")
 
 
 def label(out: Path, plan: Plan):
@@ -299,17 +257,13 @@ def label(out: Path, plan: Plan):
 
 
 def build(out: Path, plan: Plan):
-    """One training set per task, the tasks side by side."""
-    todo = [t for t in plan.tasks if not (out / "trainsets" / t / "manifest.json").exists()]
-    in_parallel("training sets", len(todo), [(build_task, (str(out), t, tuple(plan.split[t]))) for t in todo])
-
-
-def build_task(out: str, task: str, split: tuple, report) -> None:
     from trainer.trainset import BuildOptions
     from trainer.trainset import build as build_trainset
-    out = Path(out)
-    m = build_trainset(out / "data" / task, out / "trainsets" / task, BuildOptions(split=split, seed=0), quiet=True)
-    report.put(f"{task}: {m['samples']} samples (train {m['counts']['train']}, val {m['counts']['val']})")
+    for task in plan.tasks:
+        ts = out / "trainsets" / task
+        if not (ts / "manifest.json").exists():
+            m = build_trainset(out / "data" / task, ts, BuildOptions(split=tuple(plan.split[task]), seed=0))
+            print(f"  {task}: {m['samples']} samples (train {m['counts']['train']}, val {m['counts']['val']})")
 
 
 def run_dir(out: Path, job: Job) -> Path:

@@ -94,7 +94,7 @@ class Policy:
         # 0: the most likely action (argmax, as the paper acts); T > 0: an action drawn from softmax(logits / T),
         # from a generator seeded per episode (reset's seed), so an evaluation repeats
         self.temperature = 0.0
-        # tau > 0: act on logits - tau * log(trained / raw action frequency) (train.py action_priors), taking the
+        # tau > 0: act on logits - tau * log(trained / raw action frequency) (priors.py action_priors), taking the
         # loss weights' share back out (not the balanced drawing's); action_prior: the run's config.json "action_prior"
         self.prior_correction = 0.0
         # "all": one shift from the frequencies over every sample; "stage": per stage the decision is taken in, the

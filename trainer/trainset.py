@@ -304,7 +304,7 @@ class BuildOptions:
     frames: int | None = None            # T; None: the task spec's `frames`, else pre.frames (the paper's 6)
 
 
-def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None, quiet: bool = False) -> dict:
+def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None) -> dict:
     """Preprocess the curated episodes of a dataset into a training set directory; returns the manifest."""
     opts = opts or BuildOptions()
     pre = opts.pre
@@ -338,7 +338,7 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
             shutil.rmtree(tmp)   # a previous build that died; it never became a training set
         tmp.mkdir(parents=True)
         try:
-            manifest = _write(ds, chosen, spec, info, pre, tmp, opts, quiet)
+            manifest = _write(ds, chosen, spec, info, pre, tmp, opts)
             os.replace(tmp, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -348,8 +348,7 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
         ds.close()
 
 
-def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: BuildOptions,
-           quiet: bool = False) -> dict:
+def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: BuildOptions) -> dict:
     n_total = sum(s.episode.n_steps for s in chosen)
     W, H = pre.image_size
     T, P = pre.frames, len(info.conditioned)
@@ -378,7 +377,7 @@ def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: B
         alloc(name, dtype, (n_total, *shape))
 
     episodes, at, depth_hi = [], 0, []
-    with progress(enabled=not quiet) as bar:
+    with progress() as bar:
         task = bar.add_task("building training set", total=n_total, status="")
         for e_idx, sel in enumerate(chosen):
             row = sel.episode
