@@ -11,7 +11,7 @@ Phases, each skipping what exists (run the same command again to continue an int
   first     seed 0 of every method (and, on pouring, of each ablation): train, then evaluate 10 episodes per setting
             in distribution and (where the spec has a test distribution: pouring, target 0-6 cm off) on the test range
   seeds     seeds 1.. of MS-Bot and of the best baseline of each task (by seed 0's in-distribution score)
-Output: DIR/table.md, DIR/results.json, DIR/phases.json (wall time per phase) beside data/, trainsets/, runs/.
+Output: DIR/table.md, DIR/results.json, DIR/phases.json (wall time per phase, written every minute: a run killed with -9 keeps its time) beside data/, trainsets/, runs/.
 The small configuration must finish on this 2-core CPU within 90 minutes; the plan below is sized for that and
 printed, with a per-phase time estimate, before anything runs.
 """
@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -581,16 +582,29 @@ def main(argv=None) -> int:
             print(f"[{name}] estimated {fmt_s(est[name]).strip()}"
                   + (f", {fmt_s(before['wall_s']).strip()} spent in earlier runs" if before else ""), flush=True)
             t0, done = time.perf_counter(), False
+
+            def record(done: bool):   # an interrupted phase keeps the time it has spent; the next run adds to it
+                spent = time.perf_counter() - t0
+                # "resumed": the phase's work was split over several runs (a finished phase only checked again is not)
+                resumed = before.get("resumed", False) or (bool(before) and not before.get("done") and spent > 1.0)
+                phases[name] = {"wall_s": spent + before.get("wall_s", 0.0), "estimate_s": est[name], "done": done,
+                                "resumed": resumed}
+                write_text(phases_path, json.dumps(phases, indent=1))
+                return phases[name]["wall_s"]
+            stop = threading.Event()
+
+            def heartbeat():   # kill -9 skips `finally`: the time spent so far is written every minute
+                while not stop.wait(60):
+                    record(False)
+            beat = threading.Thread(target=heartbeat, daemon=True)
+            beat.start()
             try:
                 fn(out, plan)
                 done = True
-            finally:   # an interrupted phase keeps the time it has spent; the next run adds to it
-                spent = time.perf_counter() - t0
-                wall = spent + before.get("wall_s", 0.0)
-                # "resumed": the phase's work was split over several runs (a finished phase only checked again is not)
-                resumed = before.get("resumed", False) or (bool(before) and not before.get("done") and spent > 1.0)
-                phases[name] = {"wall_s": wall, "estimate_s": est[name], "done": done, "resumed": resumed}
-                write_text(phases_path, json.dumps(phases, indent=1))
+            finally:
+                stop.set()
+                beat.join()
+                wall = record(done)
             print(f"[{name}] {fmt_s(wall).strip()}", flush=True)
     except UserError as e:
         print(f"paper_table: error: {e}", file=sys.stderr)
