@@ -11,7 +11,8 @@ Phases, each skipping what exists (run the same command again to continue an int
   first     seed 0 of every method (and, on pouring, of each ablation): train, then evaluate 10 episodes per setting
             in distribution and (where the spec has a test distribution: pouring, target 0-6 cm off) on the test range
   seeds     seeds 1.. of MS-Bot and of the best baseline of each task (by seed 0's in-distribution score)
-Output: DIR/table.md, DIR/results.json, DIR/phases.json (wall time per phase, written every minute: a run killed with -9 keeps its time) beside data/, trainsets/, runs/.
+Output: DIR/table.md, DIR/results.json, DIR/phases.json (wall time per phase, written every minute: a run killed
+with -9 keeps its time) beside data/, trainsets/, runs/.
 The small configuration must finish on this 2-core CPU within 90 minutes; the plan below is sized for that and
 printed, with a per-phase time estimate, before anything runs.
 """
