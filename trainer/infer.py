@@ -116,8 +116,6 @@ class Policy:
         one row per stage the decision is taken in."""
         if not self.prior_correction:
             return None
-        if self.prior_by not in ("all", "stage"):
-            raise UserError(f"--prior-by {self.prior_by!r}: choose all or stage")
         p = self.action_prior
         if p is None:
             raise UserError("--prior-correction: this run records no action frequencies (config.json "

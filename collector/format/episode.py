@@ -28,11 +28,6 @@ import struct
 import threading
 import time
 import zlib
-
-try:
-    import fcntl
-except ImportError:   # Windows: no advisory locks; a second collector must not share a dataset there
-    fcntl = None
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -55,6 +50,11 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from ..errors import EpisodeError, UserError
 from ..version import __version__
 from .codecs import CODEC_OF_SCHEMA, CODECS, LEGACY, Encoding, StoredLook, StreamEncoder, delta_value, is_keyframe
+
+try:
+    import fcntl
+except ImportError:   # Windows: no advisory locks; a second collector must not share a dataset there
+    fcntl = None
 
 
 class _Zstd1:

@@ -280,18 +280,22 @@ def test_action_priors_record_what_training_weighed(pouring_trainset):
     assert set(json.loads((run / "config.json").read_text())["action_prior"]) == {"raw", "trained", "by_stage"}
 
 
-def test_prior_correction_moves_the_logits_by_the_recorded_frequencies(pouring_trainset, tmp_path):
-    """--prior-correction TAU acts on logits - TAU * (trained - raw): a run whose record says training weighed
-    every action but one far more acts only by that one; a run without the record is one line of error."""
+def copied_run(pouring_trainset, tmp_path):
+    """A copy of the shared tiny MS-Bot run (without its evaluations) and its config.json, to edit."""
     import shutil
-
-    from trainer.evaluate import EvalConfig, evaluate
     src = pouring_trainset / "msbot"
     if not (src / "config.json").exists():
         tiny_run(pouring_trainset / "ts", src, "msbot")
     run = tmp_path / "run"
     shutil.copytree(src, run, ignore=shutil.ignore_patterns("eval"))
-    d = json.loads((run / "config.json").read_text())
+    return run, json.loads((run / "config.json").read_text())
+
+
+def test_prior_correction_moves_the_logits_by_the_recorded_frequencies(pouring_trainset, tmp_path):
+    """--prior-correction TAU acts on logits - TAU * (trained - raw): a run whose record says training weighed
+    every action but one far more acts only by that one; a run without the record is one line of error."""
+    from trainer.evaluate import EvalConfig, evaluate
+    run, d = copied_run(pouring_trainset, tmp_path)
     keep = 1   # x+: rare in the demonstrations, so never the argmax of the run as trained
     A = len(d["action_prior"]["raw"])
     d["action_prior"]["trained"] = [r + (0.0 if a == keep else 50.0) for a, r in enumerate(d["action_prior"]["raw"])]
@@ -319,16 +323,9 @@ def test_prior_by_stage_follows_the_stage_the_rules_give_the_policys_own_actions
     taken so far: a record that leaves one action unweighted per stage (aligning phi-, start_pouring hold,
     holding_still phi+, end_pouring x+) walks the pour through the paper's rules, one step a stage. A run trained
     before the per-stage record gets it from its training set; without that set, one line of error."""
-    import shutil
-
     from trainer.evaluate import EvalConfig, evaluate
     from trainer.infer import Policy
-    src = pouring_trainset / "msbot"
-    if not (src / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", src, "msbot")
-    run = tmp_path / "run"
-    shutil.copytree(src, run, ignore=shutil.ignore_patterns("eval"))
-    d = json.loads((run / "config.json").read_text())
+    run, d = copied_run(pouring_trainset, tmp_path)
     spec = Policy.load(run).spec
     keep = [spec.action(n).id for n in ("phi-", "hold", "phi+", "x+")]
     raw = d["action_prior"]["by_stage"]["raw"]
