@@ -34,6 +34,7 @@ from collector.format.atomic import write_text  # noqa: E402
 from collector.progress import progress  # noqa: E402
 
 TASKS = ("pouring", "peg_insertion")
+WORKERS = 2                                          # trainings and evaluations side by side (run_jobs)
 METHODS = ("concat", "du", "mulsa", "msbot")          # the paper's row order
 BASELINES = ("concat", "du", "mulsa")
 LABELS = {"concat": "Concat", "du": "Du et al.", "mulsa": "MULSA", "msbot": "MS-Bot",
@@ -52,12 +53,15 @@ COLUMNS = (("initial_mass_g", 90), ("initial_mass_g", 120), ("target_mass_g", 40
 SENSORS = {"rgb_size": [160, 120], "depth_size": [160, 120], "tactile_size": [160, 120],
            "rgb_hz": 10, "depth_hz": 10, "tactile_hz": 10}
 
-# Costs measured on this 2-core machine (seconds); they size the plan.
+# Costs measured on this 2-core machine (seconds); they size the plan. Trainings and evaluations run WORKERS side
+# by side, so their costs are those of one of two one-thread processes sharing the two cores.
 COST = {"record": {"pouring": 6.1, "peg_insertion": 1.3},     # per scripted episode (pouring: 120 in 12.2 min)
         "steps": {"pouring": 145, "peg_insertion": 150},       # control steps per demonstration
         "build": 0.008,                                        # per sample (decode, resize, log-mel)
-        "batch": {"msbot": 0.19, "concat": 0.15, "du": 0.16, "mulsa": 0.16},   # per training batch of 32
-        "val": 0.006,                                          # per validation sample (forward only)
+        # per training batch of 32 (bench/train_speed.py's step, two processes at once, 2026-12-21: MS-Bot 74
+        # samples a second each, Concat 134, MULSA 128)
+        "batch": {"msbot": 0.43, "concat": 0.24, "du": 0.25, "mulsa": 0.25},
+        "val": 0.008,                                          # per validation sample (forward only)
         # per closed-loop step (sim, policy, recording) of one of the two evaluations that run side by side
         # (runs/t23, 2026-12-21: pouring 50 ms, 40 episodes of ~153 steps in ~310 s; peg 23 ms)
         "eval_step": {"pouring": 0.050, "peg_insertion": 0.023}}
@@ -207,18 +211,17 @@ def estimate(plan: Plan) -> dict:
         est["build"] += demos * steps * COST["build"]
         val = min(plan.val_episodes, n_set * plan.split[task][1]) * steps
         eval_steps = steps * 1.2 if plan.eval_max_seconds is None else plan.eval_max_seconds * 5
+        stage_tokens = min(n_set * plan.split[task][0] * steps, 512 * len(load_task(task).stages))
         for m in METHODS:
             train_s = plan.epochs[task] * (plan.batches * COST["batch"][m] + val * COST["val"])
             if m == "msbot":
-                train_s += n_set * plan.split[task][0] * steps * COST["val"]   # stage tokens: a training-set pass
-            eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task] / 2
+                train_s += stage_tokens * COST["val"]   # the stage tokens: TrainConfig.stage_samples a stage
+            eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task]
             per_job[(task, m)] = (train_s, eval_s)
-    for j in first_jobs(plan):
-        tr, ev = per_job[(j.task, j.method)]
-        est["first"] += tr + ev * len(distributions(j.task, j))
-    for j in seed_jobs(plan, {t: "mulsa" for t in plan.tasks}):
-        tr, ev = per_job[(j.task, j.method)]
-        est["seeds"] += tr + ev * len(distributions(j.task, j))
+    for phase, jobs in (("first", first_jobs(plan)), ("seeds", seed_jobs(plan, {t: "mulsa" for t in plan.tasks}))):
+        for j in jobs:   # WORKERS at a time
+            tr, ev = per_job[(j.task, j.method)]
+            est[phase] += (tr + ev * len(distributions(j.task, j))) / WORKERS
     return est
 
 
@@ -283,31 +286,38 @@ def results(out: Path, job: Job, dist: str) -> dict | None:
     return json.loads(f.read_text()) if f.exists() else None
 
 
-def train_job(out: Path, plan: Plan, job: Job):
+def train_job(out: Path, plan: Plan, job: Job, threads: int) -> str:
+    """One training (resumed from its last epoch where one was cut short); returns its summary line."""
+    import torch
+    torch.set_num_threads(threads)
     from trainer.config import make_config
     from trainer.train import train as train_run
     run = run_dir(out, job)
-    if trained(run, plan, job.task):
-        return
-    print(f"  training {job.name}", flush=True)
     cfg = make_config(job.method, job.ablate, plan.config, train__epochs=plan.epochs[job.task],
                       train__max_batches=plan.batches, train__seed=job.seed, train__lr=plan.lr,
-                      train__balance=plan.balance,
+                      train__balance=plan.balance, train__threads=threads,
                       train__val_episodes=plan.val_episodes, train__select=plan.select[job.task],
                       loss__onset_weight=plan.onset_weight, **plan.options(job.task, job.method, job.ablate))
-    m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists())
-    print(f"    epoch {m['epoch']}: train acc {m['train_acc']:.2f}"
-          + (f", val acc {m['val_acc']:.2f}, onset error {m['val_onset_err']:.1f} steps" if "val_acc" in m else ""),
-          flush=True)
+    t0 = time.perf_counter()
+    m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists(), quiet=True)
+    return (f"  trained {job.name} in {fmt_s(time.perf_counter() - t0).strip()}: epoch {m['epoch']}, train acc "
+            f"{m['train_acc']:.2f}" + (f", val acc {m['val_acc']:.2f}, onset error {m['val_onset_err']:.1f} steps"
+                                       if "val_acc" in m else ""))
 
 
-def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
-    """One evaluation, in a worker process of its own (one torch thread: two run side by side on two cores)."""
+def train_one(out: str, plan_d: dict, job: Job, threads: int) -> str:
+    """train_job in a worker process of its own."""
+    return train_job(Path(out), Plan.from_dict(plan_d), job, threads)
+
+
+def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
+    """One evaluation, in a worker process of its own."""
     import torch
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     from trainer.evaluate import EvalConfig
     from trainer.evaluate import evaluate as eval_run
     plan = Plan.from_dict(plan_d)
+    t0 = time.perf_counter()
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
                                                      max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
                                                      temperature=plan.temperature[job.task],
@@ -316,25 +326,45 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str) -> str:
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())
-    return f"  {job.name} ({dist}): {scores}"
+    return f"  evaluated {job.name} ({dist}) in {fmt_s(time.perf_counter() - t0).strip()}: {scores}"
 
 
 def run_jobs(out: Path, plan: Plan, jobs: list[Job]):
-    """Train the jobs one after another (each on every core), then evaluate them two at a time."""
+    """Train and evaluate the jobs on WORKERS processes side by side, each with its share of the cores' torch
+    threads: these small models scale poorly across threads, so two one-thread trainings on two cores do 1.31x the
+    work of one two-thread training (MS-Bot; Concat 1.55x, MULSA 1.17x). Every training is queued first and a job's
+    evaluations when its training ends, so the last tasks are evaluations, which share out evenly."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    for job in jobs:
-        train_job(out, plan, job)
-    todo = [(j, d) for j in jobs for d in distributions(j.task, j) if results(out, j, d) is None]
-    if not todo:
+    import os
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    threads = max(1, len(os.sched_getaffinity(0)) // WORKERS)
+    to_train = [j for j in jobs if not trained(run_dir(out, j), plan, j.task)]
+    to_eval = [(j, d) for j in jobs for d in distributions(j.task, j) if results(out, j, d) is None]
+    if not to_train and not to_eval:
         return
-    with progress() as bar, ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        t = bar.add_task("closed-loop evaluations", total=len(todo), status="")
-        futures = [pool.submit(eval_one, str(out), asdict(plan), j, d) for j, d in todo]
-        for f in as_completed(futures):
-            line = f.result()
-            print(line, flush=True)
-            bar.update(t, advance=1, status=line.split(":")[0].strip())
+    plan_d = asdict(plan)
+    with progress() as bar, ProcessPoolExecutor(WORKERS, mp_context=multiprocessing.get_context("spawn")) as pool:
+        t = bar.add_task("trainings and closed-loop evaluations", total=len(to_train) + len(to_eval), status="")
+        pending = {pool.submit(train_one, str(out), plan_d, j, threads): j for j in to_train}
+
+        def evaluations(of):
+            for j, d in to_eval:
+                if j in of:
+                    pending[pool.submit(eval_one, str(out), plan_d, j, d, threads)] = None
+        evaluations(set(jobs) - set(to_train))
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    job = pending.pop(f)
+                    line = f.result()
+                    print(line, flush=True)
+                    bar.update(t, advance=1, status=line.split(" in ")[0].strip())
+                    if job is not None:
+                        evaluations({job})
+        except BaseException:   # a failed task: the queued ones are dropped, the running ones finish or fail
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 def first(out: Path, plan: Plan):

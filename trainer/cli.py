@@ -69,6 +69,9 @@ def register(sub):
                    help="after every epoch past the warm-up, run the policy for N episodes per task setting in the "
                         "simulator (the same episodes each epoch, kept in OUT/rollouts/) and log their scores "
                         "(default 0: none)")
+    p.add_argument("--stage-samples", type=int, metavar="N",
+                   help="MS-Bot's stage tokens: the mean state token over at most N training samples a stage "
+                        "(default 512)")
     p.add_argument("--precision", help="training arithmetic: auto (bf16 autocast where native, default) | fp32 | bf16")
     p.add_argument("--pretrained", help="torchvision ResNet-18 state-dict file to start the encoders from")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu); torchrun for several GPUs")
@@ -122,7 +125,8 @@ def cmd_train(args):
                       model__progress=None if args.progress is None else args.progress > 0,
                       loss__progress_weight=args.progress,
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision,
-                      train__rollouts=args.rollouts, train__balance_by=args.balance_by)
+                      train__rollouts=args.rollouts, train__balance_by=args.balance_by,
+                      train__stage_samples=args.stage_samples)
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
     m = train(args.trainset, args.out, cfg, resume=args.resume)

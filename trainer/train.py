@@ -169,6 +169,8 @@ def check_train_options(tc: TrainConfig):
         raise UserError(f"--select {tc.select!r}: choose onset, decisions, acc or rollout")
     if tc.balance_by not in ("action", "stage_action"):
         raise UserError(f"--balance-by {tc.balance_by!r}: choose action or stage_action")
+    if tc.stage_samples is not None and tc.stage_samples < 1:
+        raise UserError(f"--stage-samples {tc.stage_samples}: must be at least 1")
     if tc.rollouts < 0:
         raise UserError(f"--rollouts {tc.rollouts}: must not be negative")
     if tc.select == "rollout" and tc.rollouts < 1:
@@ -201,16 +203,34 @@ def selection_score(metrics: dict, select: str) -> float:
     return metrics.get("val_acc", metrics["train_acc"])
 
 
+def stage_sample(stages: np.ndarray, idx: np.ndarray, per_stage: int | None) -> np.ndarray:
+    """At most `per_stage` of `idx` from each stage, evenly spread over it (deterministic: a resumed run picks the
+    same ones, and no random draw is taken from training's generators)."""
+    if per_stage is None:
+        return idx
+    parts = []
+    for s in np.unique(stages[idx]):
+        of_s = idx[stages[idx] == s]
+        if len(of_s) > per_stage:
+            of_s = of_s[np.linspace(0, len(of_s) - 1, per_stage).round().astype(int)]
+        parts.append(of_s)
+    return np.sort(np.concatenate(parts))
+
+
 @torch.no_grad()
 def stage_means(model, ts: TrainSet, idx, cfg: RunConfig, device, dist: Dist):
-    """Per-stage mean of the state token over the training samples (no augmentation), summed over all ranks."""
+    """Per-stage mean of the state token over training samples (no augmentation; at most cfg.train.stage_samples
+    a stage, in training's arithmetic), summed over all ranks."""
     model.eval()
     S, D = model.S, model.D
     sums = torch.zeros(S, D, dtype=torch.float64, device=device)
     counts = torch.zeros(S, dtype=torch.float64, device=device)
+    idx = stage_sample(np.asarray(ts.a["stage"]), np.asarray(idx), cfg.train.stage_samples)
+    dtype = resolve_precision(cfg.train.precision, torch.device(device))
     for b in batches(idx, cfg.train.eval_batch_size):
         batch = prepare(to_device(ts.batch(b), device), ts.info, ts.pre, False)
-        z = model(batch)["state"].double()
+        with torch.autocast(torch.device(device).type, dtype=dtype, enabled=dtype != torch.float32):
+            z = model(batch)["state"].double()
         sums.index_add_(0, batch["stage"], z)
         counts.index_add_(0, batch["stage"], torch.ones_like(batch["stage"], dtype=torch.float64))
     sums, counts = dist.sum(sums), dist.sum(counts)

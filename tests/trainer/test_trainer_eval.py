@@ -234,12 +234,13 @@ def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_tra
 def test_select_rollout_needs_rollouts(pouring_trainset, tmp_path, monkeypatch, capsys):
     from trainer.train import selection_score
     ts = str(pouring_trainset / "ts")
-    for argv in (["--select", "rollout"], ["--rollouts", "-1"], ["--select", "rollouts", "--rollouts", "2"]):
+    for argv, word in ((["--select", "rollout"], "rollout"), (["--rollouts", "-1"], "rollout"),
+                       (["--select", "rollouts", "--rollouts", "2"], "rollout"), (["--stage-samples", "0"], "stage")):
         # checked before anything is written: each try may use the same directory
         assert msbot(["train", ts, str(tmp_path / "r"), "--max-batches", "1", "--epochs", "1", *argv],
                      monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("msbot: error: --") and "rollout" in err[0], err
+        assert len(err) == 1 and err[0].startswith("msbot: error: --") and word in err[0], err
     assert not (tmp_path / "r").exists()
     # the simulator's error where it has one (lower is better), else its success rate; no rollouts never wins
     assert selection_score({"rollout_error_g": 3.0, "rollout_success": 0.0}, "rollout") > \

@@ -12,18 +12,34 @@ from collector.cli import main as msbot
 from trainer.infer import Policy, replay
 from trainer.model import prepare
 from trainer.config import load_run
-from trainer.train import train
+from trainer.train import stage_sample, train
 from trainer.trainset import TrainSet
 
 
-def test_stage_tokens_equal_the_per_stage_mean_after_warmup(pouring_ts, tmp_path):
-    train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=1), quiet=True)
+@pytest.mark.parametrize("per_stage", [None, 5])
+def test_stage_tokens_equal_the_per_stage_mean_after_warmup(pouring_ts, tmp_path, per_stage):
+    """After warm-up each stage token is the mean state token of that stage's training samples: all of them, or at
+    most `per_stage`, evenly spread over the stage (fp32 here, so the mean is exact)."""
+    train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=1, train__precision="fp32",
+                                                    train__stage_samples=per_stage), quiet=True)
     model, _, _, info, pre = load_run(tmp_path / "run", "last")
     assert bool(model.stage_ready) and pre.downsample == 2   # the small configuration's input size, kept by the run
     ts = TrainSet(pouring_ts / "ts")
     idx = ts.indices("train")
+    stages = np.asarray(ts.a["stage"])
+    chosen = stage_sample(stages, idx, per_stage)
+    counts = np.bincount(stages[chosen], minlength=model.S)
+    if per_stage is None:
+        assert np.array_equal(chosen, idx)
+    else:
+        full = np.bincount(stages[idx], minlength=model.S)
+        assert np.array_equal(counts, np.minimum(full, per_stage)) and full.max() > per_stage
+        for s in range(model.S):   # spread from the stage's first sample to its last
+            of_s = idx[stages[idx] == s]
+            if len(of_s) > per_stage:
+                assert chosen[stages[chosen] == s][[0, -1]].tolist() == [of_s[0], of_s[-1]]
     with torch.no_grad():
-        batch = prepare(ts.batch(idx), info, pre, False)
+        batch = prepare(ts.batch(chosen), info, pre, False)
         z = model(batch)["state"]
     for s in range(model.S):
         assert torch.allclose(model.stage_tokens[s], z[batch["stage"] == s].mean(0), atol=1e-5)
