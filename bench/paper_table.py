@@ -329,6 +329,18 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
     return f"  evaluated {job.name} ({dist}) in {fmt_s(time.perf_counter() - t0).strip()}: {scores}"
 
 
+def die_with_parent():
+    """A worker's initializer: the kernel kills it when the table's process dies, even by kill -9, so a run started
+    again never shares a training or an evaluation directory with an orphan still writing there (Linux; elsewhere
+    an orphan ends with its task)."""
+    import ctypes
+    import signal
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def run_jobs(out: Path, plan: Plan, jobs: list[Job]):
     """Train and evaluate the jobs on WORKERS processes side by side, each with its share of the cores' torch
     threads: these small models scale poorly across threads, so two one-thread trainings on two cores do 1.31x the
@@ -343,7 +355,8 @@ def run_jobs(out: Path, plan: Plan, jobs: list[Job]):
     if not to_train and not to_eval:
         return
     plan_d = asdict(plan)
-    with progress() as bar, ProcessPoolExecutor(WORKERS, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with progress() as bar, ProcessPoolExecutor(WORKERS, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=die_with_parent) as pool:
         t = bar.add_task("trainings and closed-loop evaluations", total=len(to_train) + len(to_eval), status="")
         pending = {pool.submit(train_one, str(out), plan_d, j, threads): j for j in to_train}
 
