@@ -3,11 +3,15 @@ set, augmentation, forward, loss, backward, Adam step) on this machine, small co
 
     .venv/bin/python bench/train_speed.py [--batches 20] [--repeats 3] [--methods msbot,concat,du,mulsa]
     .venv/bin/python bench/train_speed.py --baseline-src DIR    # the same measurement of an older checkout, same run
+    .venv/bin/python bench/train_speed.py --side-by-side        # one run on every core against one per core at once
 
 The training set is built once from simulated demonstrations (2 per task) at the default preprocessing (images
 140x105, six 64x48 log-mel pieces). Target (issue 16): >= 4x the baseline for MS-Bot small. Figures are medians of
 --repeats timed runs of --batches batches of 32, after two warm-up batches, each run in its own process;
 with --baseline-src the runs alternate with the baseline's and the ratio is the median of the paired ratios.
+--side-by-side times what bench/paper_table.py chooses between: one process on --threads threads, against --threads
+one-thread processes started together (their samples per second summed), alternating; the ratio is the median of
+the pairs' ratios.
 """
 from __future__ import annotations
 
@@ -91,13 +95,34 @@ def for_older_checkout(ts: Path) -> Path:
     return old
 
 
-def measure(src: Path, ts: Path, method: str, args) -> list[float]:
-    r = subprocess.run([sys.executable, "-c", TIMER, str(src), str(ts), method, str(args.batches),
-                        "1", str(args.threads)], capture_output=True, text=True,
-                       env={**os.environ, "PYTHONPATH": str(src)})
-    if r.returncode != 0:
-        raise SystemExit(f"{method} at {src}: {r.stderr.strip().splitlines()[-1]}")
-    return json.loads(r.stdout.strip().splitlines()[-1])["rates"]
+def measure(src: Path, ts: Path, method: str, args, threads: int | None = None, copies: int = 1) -> list[float]:
+    """Samples per second of `copies` processes started together (one value each)."""
+    procs = [subprocess.Popen([sys.executable, "-c", TIMER, str(src), str(ts), method, str(args.batches), "1",
+                               str(threads or args.threads)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env={**os.environ, "PYTHONPATH": str(src)}) for _ in range(copies)]
+    rates = []
+    for p in procs:
+        out, err = p.communicate()
+        if p.returncode != 0:
+            raise SystemExit(f"{method} at {src}: {err.strip().splitlines()[-1]}")
+        rates += json.loads(out.strip().splitlines()[-1])["rates"]
+    return rates
+
+
+def side_by_side(sets: dict, args):
+    n = args.threads
+    print(f"{args.batches} batches of 32, {args.repeats} pairs per method: one process on {n} threads against {n} "
+          "one-thread processes at once (summed)")
+    for task, ts in sets.items():
+        for method in args.methods.split(","):
+            one, many, ratios = [], [], []
+            for _ in range(args.repeats):
+                one += measure(ROOT, ts, method, args)
+                many.append(sum(measure(ROOT, ts, method, args, threads=1, copies=n)))
+                ratios.append(many[-1] / one[-1])
+            print(f"{task:14s} {method:7s} {n} threads {statistics.median(one):7.1f} samples/s, {n} x 1 thread "
+                  f"{statistics.median(many):7.1f}: {statistics.median(ratios):.2f}x "
+                  f"(pairs {', '.join(f'{x:.2f}' for x in ratios)})", flush=True)
 
 
 def main():
@@ -107,9 +132,13 @@ def main():
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--methods", default="msbot,concat,du,mulsa")
     ap.add_argument("--baseline-src", type=Path, help="an older checkout to time the same way, in the same run")
+    ap.add_argument("--side-by-side", action="store_true",
+                    help="one process on --threads threads against --threads one-thread processes at once")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         sets = build_trainset(Path(tmp))
+        if args.side_by_side:
+            return side_by_side(sets, args)
         print(f"{args.batches} batches of 32 x {args.repeats} runs per method, {args.threads} threads, small config")
         for task, ts in sets.items():
             for method in args.methods.split(","):
