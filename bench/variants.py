@@ -118,7 +118,8 @@ def main() -> int:
         phase(out, plan)
     import multiprocessing
     n = len(variants)
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=pt.die_with_parent) as pool:   # no orphan outlives a killed run
         results = list(pool.map(run, [str(out)] * n, [task] * n, variants, [args.episodes or EPISODES[task]] * n,
                                 [args.quick] * n))
     for r in results:
