@@ -211,11 +211,11 @@ def estimate(plan: Plan) -> dict:
         est["build"] += demos * steps * COST["build"]
         val = min(plan.val_episodes, n_set * plan.split[task][1]) * steps
         eval_steps = steps * 1.2 if plan.eval_max_seconds is None else plan.eval_max_seconds * 5
-        stage_tokens = min(n_set * plan.split[task][0] * steps, 512 * len(load_task(task).stages))
+        stage_tokens = n_set * plan.split[task][0] * steps   # every training sample (TrainConfig.stage_samples)
         for m in METHODS:
             train_s = plan.epochs[task] * (plan.batches * COST["batch"][m] + val * COST["val"])
             if m == "msbot":
-                train_s += stage_tokens * COST["val"]   # the stage tokens: TrainConfig.stage_samples a stage
+                train_s += stage_tokens * COST["val"]   # the stage tokens
             eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task]
             per_job[(task, m)] = (train_s, eval_s)
     for phase, jobs in (("first", first_jobs(plan)), ("seeds", seed_jobs(plan, {t: "mulsa" for t in plan.tasks}))):

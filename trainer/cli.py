@@ -71,7 +71,7 @@ def register(sub):
                         "(default 0: none)")
     p.add_argument("--stage-samples", type=int, metavar="N",
                    help="MS-Bot's stage tokens: the mean state token over at most N training samples a stage "
-                        "(default 512)")
+                        "(default: all)")
     p.add_argument("--precision", help="training arithmetic: auto (bf16 autocast where native, default) | fp32 | bf16")
     p.add_argument("--pretrained", help="torchvision ResNet-18 state-dict file to start the encoders from")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu); torchrun for several GPUs")

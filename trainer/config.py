@@ -21,9 +21,9 @@ class TrainConfig:
     lr_step: int = 2              # epochs between learning-rate decays (paper; the code used 3)
     lr_gamma: float = 0.9
     warmup_epochs: int = 1        # then the stage tokens are set to the per-stage mean state token
-    stage_samples: int | None = 512   # that mean over at most this many training samples per stage, evenly spread
-    #   (None: all); a mean of 512 is within ~1 % of the full one, and the pass over all of them cost as much as
-    #   an epoch's training
+    stage_samples: int | None = None  # that mean over at most this many training samples per stage, evenly spread
+    #   (None: all). 512 is within ~1 % of the full mean and 6x quicker, but pouring MS-Bot seed 1 erred 13.34 g
+    #   with it against 7.70 g with all (README, "stage tokens")
     seed: int = 0
     device: str = "cpu"
     threads: int = 0              # torch CPU threads; 0: all cores this process may use
