@@ -15,8 +15,8 @@ plan's: pouring 1, peg 0), prior and prior_by (evaluation only: EvalConfig.prior
 plan's for the method),
 eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any config field as section.field
 (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after
-every epoch). Unset keys take the paper table's plan for the task. Default variants: pouring, the table's setting,
-without its history dropout, without its progress head, and without its weighting (balance 0, onset weight 1);
+every epoch; null sets None; a field that does not exist stops the run before it trains). Unset keys take the
+paper table's plan for the task. Default variants: pouring, the table's setting, without its history dropout, without its progress head, and without its weighting (balance 0, onset weight 1);
 peg, the table's setting and no_state.
 """
 from __future__ import annotations
@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import paper_table as pt  # noqa: E402
+from collector import UserError  # noqa: E402
 
 DEFAULT = {
     "pouring": ["table", "no-dropout:model.history_dropout=0", "no-progress:model.progress=false",
@@ -53,38 +54,49 @@ def value(text: str):
         return text
 
 
-def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
-    import torch
-    torch.set_num_threads(1)
-    from collector.format.episode import Episode
-    from trainer.evaluate import EvalConfig, evaluate
-    from trainer.config import make_config
-    from trainer.train import train
+def configure(task: str, variant: str, quick: bool):
+    """(name, RunConfig, evaluation settings) of a variant: a bad key is a UserError before anything trains."""
+    from trainer.config import make_config, override
     name, o = parse(variant)
     plan = pt.Plan.quick() if quick else pt.Plan()
-    run_dir = Path(out) / "variants" / task / name
     epochs = int(o.pop("epochs", plan.epochs[task]))
     seed = int(o.pop("seed", 0))
     fixed = o.pop("fixed", None)
     method, ablate = o.pop("method", "msbot"), o.pop("ablate", None)
     batches, balance = int(o.pop("batches", plan.batches)), float(o.pop("balance", plan.balance))
     onset = float(o.pop("onset", plan.onset_weight))
-    temperature = float(o.pop("temperature", plan.temperature[task]))   # evaluation only: draw from softmax(logits / T)
+    ev = {"temperature": float(o.pop("temperature", plan.temperature[task]))}   # draw from softmax(logits / T)
     tau, by = plan.prior_for(task, method)
-    prior = float(o.pop("prior", tau))            # evaluation only: EvalConfig.prior_correction, the plan's method's
-    prior_by = o.pop("prior_by", by)              # ... and its prior_by (all | stage)
+    ev["prior"] = float(o.pop("prior", tau))      # evaluation only: EvalConfig.prior_correction, the plan's method's
+    ev["prior_by"] = o.pop("prior_by", by)        # ... and its prior_by (all | stage)
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
-    eval_seed = int(o.pop("eval_seed", pt.eval_seed(seed)))
+    ev["seed"] = int(o.pop("eval_seed", pt.eval_seed(seed)))
+    ev["default_seed"] = pt.eval_seed(seed)
     options = dict(train__epochs=min(epochs, 2) if quick else epochs, train__max_batches=batches, train__seed=seed,
                    train__lr=plan.lr, train__balance=balance, train__threads=1, train__val_episodes=plan.val_episodes,
                    train__select=plan.select[task], loss__onset_weight=onset, **plan.options(task, method, ablate))
-    options |= {k.replace(".", "__"): value(v) for k, v in o.items()}   # the variant's own settings win
     cfg = make_config(method, ablate, plan.config, **options)
+    for k, v in o.items():   # the variant's own settings win, null included (make_config skips None)
+        override(cfg, k, value(v))
+    cfg.model.check()
     if fixed:
         cfg.augment.fix(fixed.split("+"))
+    return name, cfg, ev
+
+
+def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
+    import torch
+    torch.set_num_threads(1)
+    from collector.format.episode import Episode
+    from trainer.evaluate import EvalConfig, evaluate
+    from trainer.train import train
+    plan = pt.Plan.quick() if quick else pt.Plan()
+    name, cfg, how = configure(task, variant, quick)
+    temperature, prior, prior_by, eval_seed = how["temperature"], how["prior"], how["prior_by"], how["seed"]
+    run_dir = Path(out) / "variants" / task / name
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
     ev = (f"in-t{temperature:g}" if temperature else "in") + (
-        f"-e{eval_seed}" if eval_seed != pt.eval_seed(seed) else "") + (f"-p{prior:g}" if prior else "") + (
+        f"-e{eval_seed}" if eval_seed != how["default_seed"] else "") + (f"-p{prior:g}" if prior else "") + (
         "-by-stage" if prior and prior_by == "stage" else "")
     done = run_dir / "eval" / ev / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
@@ -114,6 +126,12 @@ def main() -> int:
     out = Path(args.out or f"runs/variants-{task}")
     plan = pt.Plan.quick() if args.quick else pt.Plan()
     plan.tasks = (task,)
+    try:
+        for v in variants:
+            configure(task, v, args.quick)
+    except (UserError, ValueError) as e:
+        print(f"variants: error: variant {v!r}: {e}", file=sys.stderr)
+        return 2
     for _, phase in pt.PHASES[:3]:   # collect, label, build
         phase(out, plan)
     import multiprocessing

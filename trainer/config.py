@@ -86,11 +86,19 @@ def make_config(method="msbot", ablate=None, preset="small", **overrides) -> Run
         for k, v in values.items():
             setattr(getattr(cfg, section), k, v)
     for key, v in overrides.items():
-        section, name = key.split("__")
-        if v is not None:
-            setattr(getattr(cfg, section), name, v)
+        if v is not None:   # None: an option left unset (the CLI's defaults); to set a field to None use override()
+            override(cfg, key.replace("__", "."), v)
     cfg.model.check()
     return cfg
+
+
+def override(cfg: RunConfig, key: str, value):
+    """Set one field named section.field, None included; a name that is not a field is an error, not a no-op."""
+    section, _, name = key.partition(".")
+    part = getattr(cfg, section, None) if section in {f.name for f in fields(RunConfig)} else None
+    if part is None or name not in {f.name for f in fields(part)}:
+        raise UserError(f"config field {key!r} does not exist (sections: {', '.join(f.name for f in fields(cfg))})")
+    setattr(part, name, value)
 
 
 def check_device(device: str):

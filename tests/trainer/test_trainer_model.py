@@ -233,3 +233,20 @@ def test_progress_head_learns_the_steps_until_the_stage_ends(pouring_ts, method)
         if i >= 149 and (i + 1) % 10 == 0:
             late.append(err())
     assert "progress" in parts and np.median(late) < 0.5 * first, (first, late)
+
+
+def test_config_override_sets_none_and_refuses_unknown_fields():
+    """make_config skips None (the CLI's unset options); override() sets it, and a misspelt field is an error
+    naming it rather than a silent no-op (bench/variants.py's train.stage_samples=null once kept the default)."""
+    from trainer.config import make_config, override
+    cfg = make_config("msbot", None, "small", train__stage_samples=512)
+    assert make_config("msbot", None, "small", train__stage_samples=None).train.stage_samples is None
+    override(cfg, "train.stage_samples", None)
+    assert cfg.train.stage_samples is None
+    override(cfg, "model.blur_p", 0.25)
+    assert cfg.model.blur_p == 0.25
+    for bad in ("train.stage_smples", "bogus.epochs", "train", "to_dict.x"):
+        with pytest.raises(UserError, match=f"config field '{bad}' does not exist"):
+            override(cfg, bad, 1)
+    with pytest.raises(UserError, match="model.dimm"):
+        make_config("msbot", None, "small", model__dimm=8)
