@@ -9,15 +9,15 @@ scores and, per episode, the score and the action sequence run-length compressed
 which shows whether a pour tilts back too early or never, or whether a peg cycles over the hole.
 
 A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
-fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the
-evaluation draws each action from softmax(logits / T); a variant already trained is only evaluated again; the
-plan's: pouring 1, peg 0), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the
-plan's for the method),
-eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any config field as section.field
-(model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after
-every epoch; null sets None; a field that does not exist stops the run before it trains). Unset keys take the
-paper table's plan for the task. Default variants: pouring, the table's setting, without its history dropout, without its progress head, and without its weighting (balance 0, onset weight 1);
-peg, the table's setting and no_state.
+fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the evaluation
+draws each action from softmax(logits / T); a variant already trained is only evaluated again; the plan's: pouring
+1, peg 0), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the plan's for the
+method), eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any config field as
+section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop
+rollouts after every epoch; null sets None; a field that does not exist stops the run before it trains). Unset keys
+take the paper table's plan for the task. Default variants: pouring, the table's setting, without its history
+dropout, without its progress head, and without its weighting (balance 0, onset weight 1); peg, the table's setting
+and no_state.
 """
 from __future__ import annotations
 
