@@ -121,6 +121,7 @@ class Plan:
     prior: dict = field(default_factory=lambda: {
         "pouring": {"msbot": (1.0, "stage"), "concat": (2.4, "all"), "du": (1.0, "stage"), "mulsa": (2.4, "all")},
         "peg_insertion": {}})
+    stage_temperature: dict = field(default_factory=lambda: {"pouring": {}, "peg_insertion": {}})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
@@ -152,6 +153,10 @@ class Plan:
         """(EvalConfig.prior_correction, prior_by) of a method on a task; none where the plan names none."""
         tau, by = self.prior[task].get(method, (0.0, "all"))
         return float(tau), by
+
+    def stage_temperature_for(self, task: str, method: str) -> dict:
+        """EvalConfig.stage_temperature of a method on a task ({} where the plan names none)."""
+        return dict(self.stage_temperature.get(task, {}).get(method, {}))
 
     def demos(self, task: str) -> int:
         return sum(self.split[task])
@@ -322,7 +327,9 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
                                                      max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
                                                      temperature=plan.temperature[job.task],
                                                      prior_correction=plan.prior_for(job.task, job.method)[0],
-                                                     prior_by=plan.prior_for(job.task, job.method)[1]),
+                                                     prior_by=plan.prior_for(job.task, job.method)[1],
+                                                     stage_temperature=plan.stage_temperature_for(job.task,
+                                                                                                  job.method)),
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())

@@ -11,7 +11,8 @@ which shows whether a pour tilts back too early or never, or whether a peg cycle
 A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
 fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the evaluation
 draws each action from softmax(logits / T); a variant already trained is only evaluated again; the plan's: pouring
-1, peg 0), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the plan's for the
+1, peg 0), stage_temperature (evaluation only: per stage a temperature replacing T there, as
+aligning:0+holding_still:0.5; the plan's for the method), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the plan's for the
 method), eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any config field as
 section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop
 rollouts after every epoch; null sets None; a field that does not exist stops the run before it trains). Unset keys
@@ -57,6 +58,7 @@ def value(text: str):
 def configure(task: str, variant: str, quick: bool):
     """(name, RunConfig, evaluation settings) of a variant: a bad key is a UserError before anything trains."""
     from trainer.config import make_config, override
+    from trainer.evaluate import parse_stage_temperature
     name, o = parse(variant)
     plan = pt.Plan.quick() if quick else pt.Plan()
     epochs = int(o.pop("epochs", plan.epochs[task]))
@@ -69,6 +71,10 @@ def configure(task: str, variant: str, quick: bool):
     tau, by = plan.prior_for(task, method)
     ev["prior"] = float(o.pop("prior", tau))      # evaluation only: EvalConfig.prior_correction, the plan's method's
     ev["prior_by"] = o.pop("prior_by", by)        # ... and its prior_by (all | stage)
+    # evaluation only: per stage a temperature replacing T there, as "aligning:0+holding_still:0.5"; the plan's
+    staged = o.pop("stage_temperature", None)
+    ev["stage_temperature"] = ({k: float(v) for k, v in parse_stage_temperature(staged).items()}
+                               if staged is not None else plan.stage_temperature_for(task, method))
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
     ev["seed"] = int(o.pop("eval_seed", pt.eval_seed(seed)))
     ev["default_seed"] = pt.eval_seed(seed)
@@ -97,12 +103,14 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
     ev = (f"in-t{temperature:g}" if temperature else "in") + (
         f"-e{eval_seed}" if eval_seed != how["default_seed"] else "") + (f"-p{prior:g}" if prior else "") + (
-        "-by-stage" if prior and prior_by == "stage" else "")
+        "-by-stage" if prior and prior_by == "stage" else "") + "".join(
+        f"-{s}T{v:g}" for s, v in sorted(how["stage_temperature"].items()))
     done = run_dir / "eval" / ev / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
         run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name=ev, seed=eval_seed,
                             max_seconds=plan.eval_max_seconds, temperature=temperature,
-                            prior_correction=prior, prior_by=prior_by), quiet=True)
+                            prior_correction=prior, prior_by=prior_by,
+                            stage_temperature=how["stage_temperature"]), quiet=True)
     names = [a.name for a in pt.load_task(task).actions]
     rows = []
     for e in r["episodes"]:

@@ -51,6 +51,9 @@ class EvalConfig:
     temperature: float = 0.0           # 0: act by argmax (the paper); T > 0: draw from softmax(logits / T)
     prior_correction: float = 0.0      # tau: act on logits - tau * log(trained / raw action frequency) (infer.py)
     prior_by: str = "all"              # those frequencies over every sample, or per stage the decision is taken in
+    # per stage the decision is taken in (the stage the spec's rules give the actions so far), a temperature that
+    # replaces `temperature` there: {"aligning": 0} aims by argmax and still draws the pour's nudges
+    stage_temperature: dict = field(default_factory=dict)
 
     def default_name(self) -> str:
         parts = [self.distractor or "", "test-range" if self.test_range else "",
@@ -58,6 +61,7 @@ class EvalConfig:
                  f"temperature{self.temperature:g}" if self.temperature else "",
                  f"prior{self.prior_correction:g}" if self.prior_correction else "",
                  "by-stage" if self.prior_correction and self.prior_by == "stage" else "",
+                 "-".join(f"{s}T{v:g}" for s, v in sorted(self.stage_temperature.items())),
                  "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
         return "-".join(p for p in parts if p) or "default"
 
@@ -87,6 +91,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
         raise UserError(f"--prior-by {cfg.prior_by!r}: choose all or stage")
     policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
+    policy.stage_temperature = stage_temperatures(policy.spec, cfg.stage_temperature)
     policy.prior_correction, policy.prior_by = cfg.prior_correction, cfg.prior_by
     policy.logit_shift()   # a run without the frequencies fails here, in one line
     spec = policy.spec
@@ -182,6 +187,34 @@ def save_analysis(root, episode_id: str, policy, spec, model: str) -> str | None
 
 
 # ---------------------------------------------------------------- configuration
+
+def stage_temperatures(spec, by_name: dict) -> dict[int, float]:
+    """--stage-temperature by stage name -> by the stage's index in the spec, each checked."""
+    out = {}
+    for name, value in by_name.items():
+        if name not in spec.stages:
+            raise UserError(f"--stage-temperature {name}: task {spec.name} has no such stage "
+                            f"(stages: {', '.join(spec.stages)})")
+        try:
+            out[spec.stages.index(name)] = float(value)
+        except (TypeError, ValueError):
+            raise UserError(f"--stage-temperature {name}={value!r}: not a number") from None
+        if out[spec.stages.index(name)] < 0:
+            raise UserError(f"--stage-temperature {name}={value}: must not be negative")
+    return out
+
+
+def parse_stage_temperature(text: str) -> dict:
+    """'aligning=0,start_pouring=0.5' (or ':' for '=' and '+' for ',', as bench/variants.py's values
+    must be) -> {stage: T}."""
+    out = {}
+    for item in filter(None, text.replace("+", ",").split(",")):
+        name, sep, value = item.replace(":", "=").partition("=")
+        if not sep:
+            raise UserError(f"--stage-temperature {item!r}: expected STAGE=T")
+        out[name.strip()] = value.strip()
+    return out
+
 
 def demonstrations(run_cfg: dict) -> tuple[dict, float | None]:
     """(simulator configuration the run's demonstrations were recorded with, longest demonstration in s), read

@@ -94,6 +94,8 @@ class Policy:
         # 0: the most likely action (argmax, as the paper acts); T > 0: an action drawn from softmax(logits / T),
         # from a generator seeded per episode (reset's seed), so an evaluation repeats
         self.temperature = 0.0
+        # stage index -> a temperature replacing `temperature` in that stage (the stage as stage_now() reads it)
+        self.stage_temperature: dict[int, float] = {}
         # tau > 0: act on logits - tau * log(trained / raw action frequency) (priors.py action_priors), taking the
         # loss weights' share back out (not the balanced drawing's); action_prior: the run's config.json "action_prior"
         self.prior_correction = 0.0
@@ -237,8 +239,11 @@ class Policy:
         if self.shift is not None:   # what the policy acts on is what its analysis shows
             shift = self.shift[self.stage_now()] if self.shift.dim() == 2 else self.shift
             out["logits"] = logits = logits - shift
-        if self.temperature > 0:
-            p = torch.softmax(logits / self.temperature, 1)
+        temperature = self.temperature
+        if self.stage_temperature:
+            temperature = self.stage_temperature.get(self.stage_now(), temperature)
+        if temperature > 0:
+            p = torch.softmax(logits / temperature, 1)
             action = int(torch.multinomial(p, 1, generator=self.draws))
         else:
             action = int(logits.argmax(1))

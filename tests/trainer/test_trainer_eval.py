@@ -124,6 +124,30 @@ def test_temperature_draws_actions_from_the_softmax_seeded_per_episode(pouring_t
     assert len(set(a)) > len(set(g)) or a != g
 
 
+def test_stage_temperature_replaces_the_temperature_in_its_stage(pouring_trainset):
+    """--stage-temperature: every stage at 0 acts exactly as the argmax does, whatever --temperature says; one
+    stage at 0 keeps the draws elsewhere."""
+    from trainer.evaluate import EvalConfig, evaluate, parse_stage_temperature
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    one = {"initial_mass_g": "90", "target_mass_g": "40"}
+    stages = load_task("pouring").stages
+
+    def actions(name, temperature, by_stage):
+        r = evaluate(run, EvalConfig(episodes=1, params=one, max_seconds=3.0, name=name, seed=5,
+                                     temperature=temperature, stage_temperature=by_stage), quiet=True)
+        with Dataset(r["dataset"]) as ds, ds.open(r["episodes"][0]["episode_id"]) as ep:
+            return [int(x) for x in ep.actions()], r
+    argmax, _ = actions("st-argmax", 0.0, {})
+    cold, r = actions("st-cold", 1.0, {s: 0 for s in stages})
+    drawn, _ = actions("st-drawn", 1.0, {})
+    assert cold == argmax and drawn != argmax
+    assert r["config"]["stage_temperature"] == {s: 0 for s in stages}
+    assert parse_stage_temperature("aligning=0,holding_still:0.5") == {"aligning": "0", "holding_still": "0.5"}
+    assert parse_stage_temperature("aligning:0+holding_still:1") == {"aligning": "0", "holding_still": "1"}
+
+
 def test_method_without_attention_or_gate_writes_no_analysis(pouring_trainset):
     from trainer.evaluate import EvalConfig, evaluate
     run = tiny_run(pouring_trainset / "ts", pouring_trainset / "concat", "concat")
@@ -163,7 +187,9 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
         tiny_run(pouring_trainset / "ts", run, "msbot")
     for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
                  ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"],
-                 ["--prior-correction", "-1"], ["--prior-by", "episode"]):
+                 ["--prior-correction", "-1"], ["--prior-by", "episode"], ["--stage-temperature", "pouring=0"],
+                 ["--stage-temperature", "aligning=cold"], ["--stage-temperature", "aligning=-1"],
+                 ["--stage-temperature", "aligning"]):
         assert msbot(["eval", str(run), *argv], monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
