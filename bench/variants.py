@@ -58,7 +58,7 @@ def value(text: str):
 def configure(task: str, variant: str, quick: bool):
     """(name, RunConfig, evaluation settings) of a variant: a bad key is a UserError before anything trains."""
     from trainer.config import make_config, override
-    from trainer.evaluate import parse_stage_temperature
+    from trainer.evaluate import parse_stage_temperature, stage_temperatures
     name, o = parse(variant)
     plan = pt.Plan.quick() if quick else pt.Plan()
     epochs = int(o.pop("epochs", plan.epochs[task]))
@@ -73,8 +73,9 @@ def configure(task: str, variant: str, quick: bool):
     ev["prior_by"] = o.pop("prior_by", by)        # ... and its prior_by (all | stage)
     # evaluation only: per stage a temperature replacing T there, as "aligning:0+holding_still:0.5"; the plan's
     staged = o.pop("stage_temperature", None)
-    ev["stage_temperature"] = ({k: float(v) for k, v in parse_stage_temperature(staged).items()}
-                               if staged is not None else plan.stage_temperature_for(task, method))
+    staged = parse_stage_temperature(staged) if staged is not None else plan.stage_temperature_for(task, method)
+    stage_temperatures(pt.load_task(task), staged)   # a stage the task lacks, or no number: here, not after training
+    ev["stage_temperature"] = {k: float(v) for k, v in staged.items()}
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
     ev["seed"] = int(o.pop("eval_seed", pt.eval_seed(seed)))
     ev["default_seed"] = pt.eval_seed(seed)
