@@ -121,6 +121,11 @@ class Plan:
     prior: dict = field(default_factory=lambda: {
         "pouring": {"msbot": (1.0, "stage"), "concat": (2.4, "all"), "du": (1.0, "stage"), "mulsa": (2.4, "all")},
         "peg_insertion": {}})
+    # per method, stages acted in at another temperature (EvalConfig.stage_temperature); none. Aiming by argmax
+    # (aligning 0; MS-Bot without correction, with its per-stage one the argmax never stops), chosen per method on
+    # held-out episodes from runs/t28's models (MS-Bot 5.45 / 3.33 / 3.75 g against 6.15 / 4.55 / 3.93), gave on
+    # the table's episodes 7.00 / 4.15 / 4.40 against 4.71 / 5.90 / 4.08 (runs/t29); over both sets of episodes
+    # 4.85 against 4.89 g, no difference (README, "Paper table, 2026-12-24")
     stage_temperature: dict = field(default_factory=lambda: {"pouring": {}, "peg_insertion": {}})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
@@ -491,6 +496,11 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
                        + ", ".join(f"{LABELS[m]} {tau:g}" + (" per stage" if by == "stage" else "")
                                    for m, (tau, by) in plan.prior[t].items() if tau) + ")"
                        for t in plan.tasks if any(tau for tau, _ in plan.prior[t].values()))
+             + "".join(f", {t}: " + "; ".join(
+                 f"{LABELS[m]} acts by " + ", ".join(f"softmax(logits / {v:g})" if v else "argmax"
+                                                      for v in st.values()) + " while " + ", ".join(st)
+                 for m, st in plan.stage_temperature.get(t, {}).items() if st)
+                       for t in plan.tasks if any(plan.stage_temperature.get(t, {}).values()))
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "
