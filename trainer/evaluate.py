@@ -17,6 +17,8 @@ unless overridden; --test-range widens the initial conditions to the paper's tes
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import itertools
 import json
 import time
@@ -70,9 +72,6 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     """Evaluate a run in closed loop; returns (and writes) the results document. policy: a Policy to drive instead
     of the run's checkpoint (training's rollouts: the weights of the epoch that just ended); out: where the results
     and the episodes go instead of RUN/eval/<name>."""
-    from collector.record.devices.sim import SimRobot
-    from collector.record.recorder import Session
-
     from .infer import Policy
     run = Path(run)
     if cfg.episodes < 1:
@@ -103,6 +102,27 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
 
     name = cfg.name or cfg.default_name()
     out = out or run / "eval" / name
+    with writing(out):
+        return _evaluate(run, cfg, quiet, policy, out, spec, run_cfg, limit, sim_params, settings, name)
+
+
+@contextlib.contextmanager
+def writing(out: Path):
+    """Hold OUT for one evaluator: a second one on the same name stops with a line instead of taking the live
+    one's directory for an interrupted one (the lock goes with the process, so kill -9 frees it)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f".{out.name}.lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UserError(f"{out}: another evaluation is writing it now; wait for it or choose another "
+                            "--name") from None
+        yield
+
+
+def _evaluate(run, cfg, quiet, policy, out, spec, run_cfg, limit, sim_params, settings, name) -> dict:
+    from collector.record.devices.sim import SimRobot
+    from collector.record.recorder import Session
     if (out / "results.json").exists():
         raise UserError(f"{out}: evaluated already (results.json); choose another --name")
     if out.exists():   # an evaluation that was interrupted: kept aside, never deleted

@@ -148,6 +148,27 @@ def test_stage_temperature_replaces_the_temperature_in_its_stage(pouring_trainse
     assert parse_stage_temperature("aligning:0+holding_still:1") == {"aligning": "0", "holding_still": "1"}
 
 
+def test_a_second_evaluator_of_the_same_name_stops_and_leaves_the_first_alone(pouring_trainset):
+    """Two evaluations into one RUN/eval/NAME: the second names the directory in one error instead of renaming
+    the live one's directory aside as an interrupted evaluation; once the first is done the name is free."""
+    from trainer.evaluate import EvalConfig, evaluate, writing
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    live = run / "eval" / "busy"
+    cfg = EvalConfig(episodes=1, params={"initial_mass_g": "90", "target_mass_g": "40"}, max_seconds=1.0,
+                     name="busy")
+    with writing(live):   # the first evaluator, mid-episode
+        live.mkdir()
+        (live / "marker").write_text("mine")
+        with pytest.raises(UserError, match=r"eval/busy: another evaluation is writing it now"):
+            evaluate(run, cfg, quiet=True)
+        assert (live / "marker").read_text() == "mine"
+        assert not list(live.parent.glob("busy.unfinished-*"))
+    r = evaluate(run, cfg, quiet=True)   # free again: the first one's leftovers are kept aside, as after a crash
+    assert r["name"] == "busy" and len(list(live.parent.glob("busy.unfinished-*"))) == 1
+
+
 def test_method_without_attention_or_gate_writes_no_analysis(pouring_trainset):
     from trainer.evaluate import EvalConfig, evaluate
     run = tiny_run(pouring_trainset / "ts", pouring_trainset / "concat", "concat")
