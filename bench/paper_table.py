@@ -496,11 +496,9 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
                        + ", ".join(f"{LABELS[m]} {tau:g}" + (" per stage" if by == "stage" else "")
                                    for m, (tau, by) in plan.prior[t].items() if tau) + ")"
                        for t in plan.tasks if any(tau for tau, _ in plan.prior[t].values()))
-             + "".join(f", {t}: " + "; ".join(
-                 f"{LABELS[m]} acts by " + ", ".join(f"softmax(logits / {v:g})" if v else "argmax"
-                                                      for v in st.values()) + " while " + ", ".join(st)
-                 for m, st in plan.stage_temperature.get(t, {}).items() if st)
-                       for t in plan.tasks if any(plan.stage_temperature.get(t, {}).values()))
+             + "".join(f", {t}: {LABELS[m]} acts " + ", ".join(
+                 f"by {f'softmax(logits / {v:g})' if v else 'argmax'} while {s}" for s, v in st.items())
+                       for t in plan.tasks for m, st in plan.stage_temperature.get(t, {}).items() if st)
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "

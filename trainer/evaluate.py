@@ -72,6 +72,9 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     """Evaluate a run in closed loop; returns (and writes) the results document. policy: a Policy to drive instead
     of the run's checkpoint (training's rollouts: the weights of the epoch that just ended); out: where the results
     and the episodes go instead of RUN/eval/<name>."""
+    from collector.record.devices.sim import SimRobot
+    from collector.record.recorder import Session
+
     from .infer import Policy
     run = Path(run)
     if cfg.episodes < 1:
@@ -103,7 +106,40 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     name = cfg.name or cfg.default_name()
     out = out or run / "eval" / name
     with writing(out):
-        return _evaluate(run, cfg, quiet, policy, out, spec, run_cfg, limit, sim_params, settings, name)
+        if (out / "results.json").exists():
+            raise UserError(f"{out}: evaluated already (results.json); choose another --name")
+        if out.exists():   # an evaluation that was interrupted: kept aside, never deleted
+            out.rename(out.with_name(f"{out.name}.unfinished-{time.strftime('%Y%m%d-%H%M%S')}"))
+        out.mkdir(parents=True)
+
+        method = "-".join(x for x in (run_cfg["model"]["method"], run_cfg["model"].get("ablate")) if x)
+        model_name = f"{run.name} ({method})"
+        episodes = []
+        started = time.perf_counter()
+        with Dataset(out / "dataset", create=True) as ds, progress(enabled=not quiet) as bar:
+            task = bar.add_task(f"evaluating {run.name}", total=len(settings) * cfg.episodes, status="")
+            for params in settings:
+                robot = SimRobot(spec, params, sim_params, realtime=False)
+                rate = next((int(s.rate_hz) for s in robot.sensors() if s.kind == "audio"), 44100)
+                with Session(ds, spec, params, robot, f"policy:{run.name}", "policy", max_seconds=limit,
+                             meta={"sim_params": sim_params, "policy": {"run": str(run.resolve()),
+                                                                         "checkpoint": cfg.checkpoint}},
+                             check_space=False) as session:
+                    for k in range(cfg.episodes):
+                        ep = run_episode(session, robot, policy, spec, params, cfg.seed + k, rate, limit)
+                        ep["analysis"] = save_analysis(ds.root, ep["episode_id"], policy, spec, model_name)
+                        episodes.append(ep)
+                        bar.update(task, advance=1, status=_status(ep))
+        results = {"format": FORMAT, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                   "run": str(run.resolve()), "name": name, "task": spec.name, "method": run_cfg["model"]["method"],
+                   "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "precision": policy.precision,
+                   "sim_params": sim_params,
+                   "time_limit_s": limit, "dataset": str((out / "dataset").resolve()),
+                   "wall_s": time.perf_counter() - started,
+                   "settings": summarise_settings(settings, episodes), "overall": summarise(episodes),
+                   "episodes": episodes}
+        write_text(out / "results.json", json.dumps(results, indent=1, default=_json))
+        return results
 
 
 @contextlib.contextmanager
@@ -118,45 +154,6 @@ def writing(out: Path):
             raise UserError(f"{out}: another evaluation is writing it now; wait for it or choose another "
                             "--name") from None
         yield
-
-
-def _evaluate(run, cfg, quiet, policy, out, spec, run_cfg, limit, sim_params, settings, name) -> dict:
-    from collector.record.devices.sim import SimRobot
-    from collector.record.recorder import Session
-    if (out / "results.json").exists():
-        raise UserError(f"{out}: evaluated already (results.json); choose another --name")
-    if out.exists():   # an evaluation that was interrupted: kept aside, never deleted
-        out.rename(out.with_name(f"{out.name}.unfinished-{time.strftime('%Y%m%d-%H%M%S')}"))
-    out.mkdir(parents=True)
-
-    method = "-".join(x for x in (run_cfg["model"]["method"], run_cfg["model"].get("ablate")) if x)
-    model_name = f"{run.name} ({method})"
-    episodes = []
-    started = time.perf_counter()
-    with Dataset(out / "dataset", create=True) as ds, progress(enabled=not quiet) as bar:
-        task = bar.add_task(f"evaluating {run.name}", total=len(settings) * cfg.episodes, status="")
-        for params in settings:
-            robot = SimRobot(spec, params, sim_params, realtime=False)
-            rate = next((int(s.rate_hz) for s in robot.sensors() if s.kind == "audio"), 44100)
-            with Session(ds, spec, params, robot, f"policy:{run.name}", "policy", max_seconds=limit,
-                         meta={"sim_params": sim_params, "policy": {"run": str(run.resolve()),
-                                                                     "checkpoint": cfg.checkpoint}},
-                         check_space=False) as session:
-                for k in range(cfg.episodes):
-                    ep = run_episode(session, robot, policy, spec, params, cfg.seed + k, rate, limit)
-                    ep["analysis"] = save_analysis(ds.root, ep["episode_id"], policy, spec, model_name)
-                    episodes.append(ep)
-                    bar.update(task, advance=1, status=_status(ep))
-    results = {"format": FORMAT, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               "run": str(run.resolve()), "name": name, "task": spec.name, "method": run_cfg["model"]["method"],
-               "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "precision": policy.precision,
-               "sim_params": sim_params,
-               "time_limit_s": limit, "dataset": str((out / "dataset").resolve()),
-               "wall_s": time.perf_counter() - started,
-               "settings": summarise_settings(settings, episodes), "overall": summarise(episodes),
-               "episodes": episodes}
-    write_text(out / "results.json", json.dumps(results, indent=1, default=_json))
-    return results
 
 
 # ---------------------------------------------------------------- one episode
@@ -216,11 +213,12 @@ def stage_temperatures(spec, by_name: dict) -> dict[int, float]:
             raise UserError(f"--stage-temperature {name}: task {spec.name} has no such stage "
                             f"(stages: {', '.join(spec.stages)})")
         try:
-            out[spec.stages.index(name)] = float(value)
+            temperature = float(value)
         except (TypeError, ValueError):
             raise UserError(f"--stage-temperature {name}={value!r}: not a number") from None
-        if out[spec.stages.index(name)] < 0:
+        if temperature < 0:
             raise UserError(f"--stage-temperature {name}={value}: must not be negative")
+        out[spec.stages.index(name)] = temperature
     return out
 
 

@@ -236,12 +236,11 @@ class Policy:
                                                     [: self.info.pose_dim] for j in anchors]))[None].to(self.device)}
         out = self.model.fuse(tok, batch)
         logits = out["logits"].float().cpu()
+        per_stage = (self.shift is not None and self.shift.dim() == 2) or self.stage_temperature
+        stage = self.stage_now() if per_stage else None   # the rules' search over the history: once a step
         if self.shift is not None:   # what the policy acts on is what its analysis shows
-            shift = self.shift[self.stage_now()] if self.shift.dim() == 2 else self.shift
-            out["logits"] = logits = logits - shift
-        temperature = self.temperature
-        if self.stage_temperature:
-            temperature = self.stage_temperature.get(self.stage_now(), temperature)
+            out["logits"] = logits = logits - (self.shift[stage] if self.shift.dim() == 2 else self.shift)
+        temperature = self.stage_temperature.get(stage, self.temperature)
         if temperature > 0:
             p = torch.softmax(logits / temperature, 1)
             action = int(torch.multinomial(p, 1, generator=self.draws))
