@@ -127,6 +127,8 @@ class Plan:
     # the table's episodes 7.00 / 4.15 / 4.40 against 4.71 / 5.90 / 4.08 (runs/t29); over both sets of episodes
     # 4.85 against 4.89 g, no difference (README, "Paper table, 2026-12-24")
     stage_temperature: dict = field(default_factory=lambda: {"pouring": {}, "peg_insertion": {}})
+    # per method, stages acted in with another prior correction (EvalConfig.stage_prior); none
+    stage_prior: dict = field(default_factory=lambda: {"pouring": {}, "peg_insertion": {}})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
@@ -162,6 +164,10 @@ class Plan:
     def stage_temperature_for(self, task: str, method: str) -> dict:
         """EvalConfig.stage_temperature of a method on a task ({} where the plan names none)."""
         return dict(self.stage_temperature.get(task, {}).get(method, {}))
+
+    def stage_prior_for(self, task: str, method: str) -> dict:
+        """EvalConfig.stage_prior of a method on a task ({} where the plan names none)."""
+        return dict(self.stage_prior.get(task, {}).get(method, {}))
 
     def demos(self, task: str) -> int:
         return sum(self.split[task])
@@ -334,7 +340,8 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
                                                      prior_correction=plan.prior_for(job.task, job.method)[0],
                                                      prior_by=plan.prior_for(job.task, job.method)[1],
                                                      stage_temperature=plan.stage_temperature_for(job.task,
-                                                                                                  job.method)),
+                                                                                                  job.method),
+                                                     stage_prior=plan.stage_prior_for(job.task, job.method)),
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())

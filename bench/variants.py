@@ -12,7 +12,8 @@ A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs
 fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the evaluation
 draws each action from softmax(logits / T); a variant already trained is only evaluated again; the plan's: pouring
 1, peg 0), stage_temperature (evaluation only: per stage a temperature replacing T there, as
-aligning:0+holding_still:0.5; the plan's for the method), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the plan's for the
+aligning:0+holding_still:0.5; the plan's for the method), stage_prior (evaluation only: per stage a prior
+correction replacing the method's there, as aligning:0; the plan's), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the plan's for the
 method), eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any config field as
 section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop
 rollouts after every epoch; null sets None; a field that does not exist stops the run before it trains). Unset keys
@@ -58,7 +59,7 @@ def value(text: str):
 def configure(task: str, variant: str, quick: bool):
     """(name, RunConfig, evaluation settings) of a variant: a bad key is a UserError before anything trains."""
     from trainer.config import make_config, override
-    from trainer.evaluate import parse_stage_temperature, stage_temperatures
+    from trainer.evaluate import parse_per_stage, per_stage
     name, o = parse(variant)
     plan = pt.Plan.quick() if quick else pt.Plan()
     epochs = int(o.pop("epochs", plan.epochs[task]))
@@ -73,9 +74,14 @@ def configure(task: str, variant: str, quick: bool):
     ev["prior_by"] = o.pop("prior_by", by)        # ... and its prior_by (all | stage)
     # evaluation only: per stage a temperature replacing T there, as "aligning:0+holding_still:0.5"; the plan's
     staged = o.pop("stage_temperature", None)
-    staged = parse_stage_temperature(staged) if staged is not None else plan.stage_temperature_for(task, method)
-    stage_temperatures(pt.load_task(task), staged)   # a stage the task lacks, or no number: here, not after training
+    staged = parse_per_stage(staged) if staged is not None else plan.stage_temperature_for(task, method)
+    per_stage(pt.load_task(task), staged)   # a stage the task lacks, or no number: here, not after training
     ev["stage_temperature"] = {k: float(v) for k, v in staged.items()}
+    # evaluation only: per stage a prior correction replacing the method's there, as "aligning:0"; the plan's
+    staged = o.pop("stage_prior", None)
+    staged = parse_per_stage(staged, "stage_prior") if staged is not None else plan.stage_prior_for(task, method)
+    per_stage(pt.load_task(task), staged, "stage_prior")
+    ev["stage_prior"] = {k: float(v) for k, v in staged.items()}
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
     ev["seed"] = int(o.pop("eval_seed", pt.eval_seed(seed)))
     ev["default_seed"] = pt.eval_seed(seed)
@@ -105,13 +111,15 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     ev = (f"in-t{temperature:g}" if temperature else "in") + (
         f"-e{eval_seed}" if eval_seed != how["default_seed"] else "") + (f"-p{prior:g}" if prior else "") + (
         "-by-stage" if prior and prior_by == "stage" else "") + "".join(
-        f"-{s}T{v:g}" for s, v in sorted(how["stage_temperature"].items()))
+        f"-{s}T{v:g}" for s, v in sorted(how["stage_temperature"].items())) + "".join(
+        f"-{s}P{v:g}" for s, v in sorted(how["stage_prior"].items()))
     done = run_dir / "eval" / ev / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
         run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name=ev, seed=eval_seed,
                             max_seconds=plan.eval_max_seconds, temperature=temperature,
                             prior_correction=prior, prior_by=prior_by,
-                            stage_temperature=how["stage_temperature"]), quiet=True)
+                            stage_temperature=how["stage_temperature"], stage_prior=how["stage_prior"]),
+        quiet=True)
     names = [a.name for a in pt.load_task(task).actions]
     rows = []
     for e in r["episodes"]:

@@ -31,6 +31,9 @@ def register(sub):
     p.add_argument("--stage-temperature", default="", metavar="STAGE=T,...",
                    help="per stage the decision is taken in (the spec's rules on the actions so far), a temperature "
                         "replacing --temperature there, e.g. aligning=0: aim by argmax, draw the rest")
+    p.add_argument("--stage-prior", default="", metavar="STAGE=TAU,...",
+                   help="per stage the decision is taken in, a prior correction replacing --prior-correction "
+                        "there, e.g. aligning=0: aim on the logits as trained, correct the rest")
     p.add_argument("--prior-correction", type=float, default=0.0, metavar="TAU",
                    help="act on logits - TAU * log(loss-weighted / demonstrated action frequency): takes the onset "
                         "and stop weights' share back out (default 0: the logits as trained)")
@@ -46,7 +49,7 @@ def cmd_eval(args):
     from collector import UserError
     from collector.cli.parsing import parse_params
 
-    from .evaluate import EvalConfig, evaluate, parse_stage_temperature
+    from .evaluate import EvalConfig, evaluate, parse_per_stage
     if args.max_seconds is not None and args.max_seconds <= 0:
         raise UserError("--max-seconds must be positive")
     sim = {}
@@ -60,7 +63,8 @@ def cmd_eval(args):
                      max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device,
                      precision=args.precision, history_keep=args.history_keep,
                      temperature=args.temperature, prior_correction=args.prior_correction,
-                     prior_by=args.prior_by, stage_temperature=parse_stage_temperature(args.stage_temperature))
+                     prior_by=args.prior_by, stage_temperature=parse_per_stage(args.stage_temperature),
+                     stage_prior=parse_per_stage(args.stage_prior, "--stage-prior"))
     r = evaluate(args.run, cfg)
     for s in r["settings"]:
         setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"

@@ -56,6 +56,9 @@ class EvalConfig:
     # per stage the decision is taken in (the stage the spec's rules give the actions so far), a temperature that
     # replaces `temperature` there: {"aligning": 0} aims by argmax and still draws the pour's nudges
     stage_temperature: dict = field(default_factory=dict)
+    # ... and a prior correction that replaces `prior_correction` there: {"aligning": 0} aims on the logits as
+    # trained (the onset weight's bias toward stopping left in) and corrects the rest
+    stage_prior: dict = field(default_factory=dict)
 
     def default_name(self) -> str:
         parts = [self.distractor or "", "test-range" if self.test_range else "",
@@ -64,6 +67,7 @@ class EvalConfig:
                  f"prior{self.prior_correction:g}" if self.prior_correction else "",
                  "by-stage" if self.prior_correction and self.prior_by == "stage" else "",
                  "-".join(f"{s}T{v:g}" for s, v in sorted(self.stage_temperature.items())),
+                 "-".join(f"{s}P{v:g}" for s, v in sorted(self.stage_prior.items())),
                  "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
         return "-".join(p for p in parts if p) or "default"
 
@@ -93,7 +97,8 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
         raise UserError(f"--prior-by {cfg.prior_by!r}: choose all or stage")
     policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
-    policy.stage_temperature = stage_temperatures(policy.spec, cfg.stage_temperature)
+    policy.stage_temperature = per_stage(policy.spec, cfg.stage_temperature)
+    policy.stage_prior = per_stage(policy.spec, cfg.stage_prior, "--stage-prior")
     policy.prior_correction, policy.prior_by = cfg.prior_correction, cfg.prior_by
     policy.logit_shift()   # a run without the frequencies fails here, in one line
     spec = policy.spec
@@ -205,31 +210,31 @@ def save_analysis(root, episode_id: str, policy, spec, model: str) -> str | None
 
 # ---------------------------------------------------------------- configuration
 
-def stage_temperatures(spec, by_name: dict) -> dict[int, float]:
-    """--stage-temperature by stage name -> by the stage's index in the spec, each checked."""
+def per_stage(spec, by_name: dict, option: str = "--stage-temperature") -> dict[int, float]:
+    """--stage-temperature or --stage-prior by stage name -> by the stage's index in the spec, each checked."""
     out = {}
     for name, value in by_name.items():
         if name not in spec.stages:
-            raise UserError(f"--stage-temperature {name}: task {spec.name} has no such stage "
+            raise UserError(f"{option} {name}: task {spec.name} has no such stage "
                             f"(stages: {', '.join(spec.stages)})")
         try:
-            temperature = float(value)
+            number = float(value)
         except (TypeError, ValueError):
-            raise UserError(f"--stage-temperature {name}={value!r}: not a number") from None
-        if temperature < 0:
-            raise UserError(f"--stage-temperature {name}={value}: must not be negative")
-        out[spec.stages.index(name)] = temperature
+            raise UserError(f"{option} {name}={value!r}: not a number") from None
+        if number < 0:
+            raise UserError(f"{option} {name}={value}: must not be negative")
+        out[spec.stages.index(name)] = number
     return out
 
 
-def parse_stage_temperature(text: str) -> dict:
+def parse_per_stage(text: str, option: str = "--stage-temperature") -> dict:
     """'aligning=0,start_pouring=0.5' (or ':' for '=' and '+' for ',', as bench/variants.py's values
-    must be) -> {stage: T}."""
+    must be) -> {stage: value}."""
     out = {}
     for item in filter(None, text.replace("+", ",").split(",")):
         name, sep, value = item.replace(":", "=").partition("=")
         if not sep:
-            raise UserError(f"--stage-temperature {item!r}: expected STAGE=T")
+            raise UserError(f"{option} {item!r}: expected STAGE=VALUE")
         out[name.strip()] = value.strip()
     return out
 

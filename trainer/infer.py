@@ -102,6 +102,8 @@ class Policy:
         # "all": one shift from the frequencies over every sample; "stage": per stage the decision is taken in, the
         # stage being what the spec's rules make of the actions taken so far (as the training labels were made)
         self.prior_by = "all"
+        # stage index -> a tau replacing `prior_correction` in that stage (as stage_temperature does the temperature)
+        self.stage_prior: dict[int, float] = {}
         self.action_prior = action_prior
         self.reset()
 
@@ -114,9 +116,11 @@ class Policy:
                    run_priors(d, cfg))
 
     def logit_shift(self) -> torch.Tensor | None:
-        """What prior_correction subtracts from the logits (None: nothing): [A], or with prior_by "stage" [S, A],
-        one row per stage the decision is taken in."""
-        if not self.prior_correction:
+        """What prior_correction subtracts from the logits (None: nothing): [A], or with prior_by "stage" or a
+        stage_prior [S, A], one row per stage the decision is taken in."""
+        taus = [self.stage_prior.get(s, self.prior_correction) for s in range(len(self.spec.stages))] \
+            if self.stage_prior and self.spec is not None else [self.prior_correction]
+        if not any(taus):
             return None
         p = self.action_prior
         if p is None:
@@ -127,7 +131,10 @@ class Policy:
                 raise UserError("--prior-by stage: this run records no per-stage action frequencies (config.json "
                                 "action_prior.by_stage) and its training set is gone")
             p = p["by_stage"]
-        return self.prior_correction * (torch.tensor(p["trained"]) - torch.tensor(p["raw"]))
+        log_ratio = torch.tensor(p["trained"]) - torch.tensor(p["raw"])
+        if len(taus) == 1:
+            return taus[0] * log_ratio
+        return torch.tensor(taus)[:, None] * log_ratio.expand(len(taus), -1)   # a row per stage, its own tau
 
     def stage_now(self) -> int:
         """The stage the spec's rules give the actions taken so far (0 before the first): where the next decision

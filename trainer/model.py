@@ -59,6 +59,9 @@ class ModelConfig:
     # MS-Bot: the fused output adds its query (z*), as a transformer block's residual does (not in the paper's
     # code): the head then sees the state token (history, newest tokens) itself, not only what the query attends to
     residual: bool = False
+    # MS-Bot: how many of each modality's newest tokens the state tokenizer concatenates with the history (the
+    # paper's code: 1, the newest); up to the T frames of the stack (not in the paper)
+    state_window: int = 1
 
     def check(self):
         if self.method not in METHODS:
@@ -76,6 +79,10 @@ class ModelConfig:
         if self.history_dropout and (self.method != "msbot" or not self.state):
             raise UserError("--history-dropout applies to MS-Bot with its state tokenizer (no other model reads "
                             "the action history)")
+        if self.state_window < 1:
+            raise UserError(f"state_window {self.state_window}: must be at least 1")
+        if self.state_window != 1 and (self.method != "msbot" or not self.state):
+            raise UserError("state_window applies to MS-Bot with its state tokenizer")
         if self.residual and self.method != "msbot":
             raise UserError(f"residual applies to MS-Bot's cross-attention, not {self.method}")
 
@@ -395,7 +402,8 @@ class MSBot(FusionModel):
         self.token_embed = nn.Parameter(torch.zeros(M * T, D))
         if cfg.state:
             self.lstm = nn.LSTM(self.A, D, batch_first=True)
-            self.state_proj = nn.Linear(D + M * D + self.cond_dim, D)
+            self.window = min(cfg.state_window, T)
+            self.state_proj = nn.Linear(D + M * self.window * D + self.cond_dim, D)
         else:
             self.query = nn.Parameter(torch.randn(D) * 0.02)
         if cfg.stage:
@@ -415,7 +423,8 @@ class MSBot(FusionModel):
             hidden = torch.rand(B, device=h.device) < self.cfg.history_dropout
             onehot = onehot * ~hidden.view(B, 1, 1)            # all padding: what a fresh episode shows
         out, _ = self.lstm(onehot)
-        return self.state_proj(torch.cat([out[:, -1], tok[:, :, -1].reshape(B, -1), cond], 1))
+        newest = tok[:, :, -self.window:].reshape(B, -1)
+        return self.state_proj(torch.cat([out[:, -1], newest, cond], 1))
 
     def fuse(self, tok, batch):
         B, M, T, D = tok.shape

@@ -127,7 +127,7 @@ def test_temperature_draws_actions_from_the_softmax_seeded_per_episode(pouring_t
 def test_stage_temperature_replaces_the_temperature_in_its_stage(pouring_trainset):
     """--stage-temperature: every stage at 0 acts exactly as the argmax does, whatever --temperature says; one
     stage at 0 keeps the draws elsewhere."""
-    from trainer.evaluate import EvalConfig, evaluate, parse_stage_temperature
+    from trainer.evaluate import EvalConfig, evaluate, parse_per_stage
     run = pouring_trainset / "msbot"
     if not (run / "config.json").exists():
         tiny_run(pouring_trainset / "ts", run, "msbot")
@@ -144,8 +144,44 @@ def test_stage_temperature_replaces_the_temperature_in_its_stage(pouring_trainse
     drawn, _ = actions("st-drawn", 1.0, {})
     assert cold == argmax and drawn != argmax
     assert r["config"]["stage_temperature"] == {s: 0 for s in stages}
-    assert parse_stage_temperature("aligning=0,holding_still:0.5") == {"aligning": "0", "holding_still": "0.5"}
-    assert parse_stage_temperature("aligning:0+holding_still:1") == {"aligning": "0", "holding_still": "1"}
+    assert parse_per_stage("aligning=0,holding_still:0.5") == {"aligning": "0", "holding_still": "0.5"}
+    assert parse_per_stage("aligning:0+holding_still:1") == {"aligning": "0", "holding_still": "1"}
+
+
+def test_stage_prior_replaces_the_prior_correction_in_its_stage(pouring_trainset):
+    """--stage-prior: the correction's row for a named stage takes that stage's tau, the others keep
+    --prior-correction's; every stage at 0 acts exactly as no correction does."""
+    import torch
+
+    from trainer.evaluate import EvalConfig, evaluate
+    from trainer.infer import Policy
+    run = pouring_trainset / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(pouring_trainset / "ts", run, "msbot")
+    stages = load_task("pouring").stages
+    policy = Policy.load(run)
+    policy.prior_correction, policy.prior_by = 1.0, "stage"
+    full = policy.logit_shift()
+    policy.stage_prior = {0: 3.0, 1: 0.0}   # the tiny set's weights lie in aligning (stage 0)
+    staged = policy.logit_shift()
+    assert staged.shape == full.shape == (len(stages), policy.info.num_actions) and full[0].abs().sum() > 0
+    assert torch.allclose(staged[0], 3 * full[0]) and not staged[1].any() and torch.equal(staged[2:], full[2:])
+    policy.prior_correction, policy.prior_by, policy.stage_prior = 0.0, "all", {0: 2.0}
+    one = policy.logit_shift()   # over all samples, one stage corrected: that row only
+    policy.stage_prior, policy.prior_correction = {}, 2.0
+    assert torch.allclose(one[0], policy.logit_shift()) and not one[1:].any()
+    params = {"initial_mass_g": "90", "target_mass_g": "40"}
+
+    def actions(name, tau, by_stage):
+        r = evaluate(run, EvalConfig(episodes=1, params=params, max_seconds=3.0, name=name, seed=5, temperature=1.0,
+                                     prior_correction=tau, prior_by="stage", stage_prior=by_stage), quiet=True)
+        with Dataset(r["dataset"]) as ds, ds.open(r["episodes"][0]["episode_id"]) as ep:
+            return [int(x) for x in ep.actions()], r
+    plain, _ = actions("sp-none", 0.0, {})
+    off, r = actions("sp-off", 5.0, {s: 0 for s in stages})
+    corrected, _ = actions("sp-five", 5.0, {})
+    assert off == plain and corrected != plain
+    assert r["config"]["stage_prior"] == {s: 0 for s in stages} and r["name"] == "sp-off"
 
 
 def test_a_second_evaluator_of_the_same_name_stops_and_leaves_the_first_alone(pouring_trainset):
@@ -210,7 +246,8 @@ def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
                  ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"],
                  ["--prior-correction", "-1"], ["--prior-by", "episode"], ["--stage-temperature", "pouring=0"],
                  ["--stage-temperature", "aligning=cold"], ["--stage-temperature", "aligning=-1"],
-                 ["--stage-temperature", "aligning"]):
+                 ["--stage-temperature", "aligning"],
+                 ["--stage-prior", "pouring=0"], ["--stage-prior", "aligning=-2"]):
         assert msbot(["eval", str(run), *argv], monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err

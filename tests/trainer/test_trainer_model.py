@@ -142,6 +142,36 @@ def test_residual_gives_the_head_the_state_token_itself(pouring_ts):
         bad.check()
 
 
+def test_state_window_gives_the_state_token_the_newest_k_frames_only(pouring_ts):
+    """state_window K: the state token reads each modality's newest K tokens; an older frame moves it only when
+    it is within the window (the paper's 1: the newest alone)."""
+    ts = TrainSet(pouring_ts / "ts")
+    B = 4
+    batch = {"params": torch.zeros(B, len(ts.info.conditioned), dtype=torch.long),
+             "history": torch.randint(0, ts.info.num_actions, (B, ts.pre.history))}
+    moved = {}
+    for window in (1, 2):
+        torch.manual_seed(4)
+        cfg = tiny().model
+        cfg.state_window = window
+        model = build_model(ts.info, cfg, ts.pre.frames).eval()
+        assert model.T >= 2
+        tok = torch.randn(B, model.M, model.T, model.D)
+        older = tok.clone()
+        older[:, :, -2] += 1.0   # the frame before the newest
+        with torch.no_grad():
+            cond = model.cond(batch, B, "cpu")
+            moved[window] = float((model.state_token(tok, batch, cond) - model.state_token(older, batch, cond))
+                                  .abs().max())
+    assert moved[1] == 0 < 1e-3 < moved[2]
+    for bad in ({"state_window": 0}, {"state_window": 2, "method": "concat"}, {"state_window": 2, "ablate": "no_state"}):
+        c = tiny().model
+        for k, v in bad.items():
+            setattr(c, k, v)
+        with pytest.raises(UserError, match="state_window"):
+            c.check()
+
+
 def test_penalty_weights_soft_window():
     S = 3
     # steps 0..39: stage 0 until 20, then stage 1; sample at 10 steps before and 3 after the boundary, and far away
