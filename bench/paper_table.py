@@ -10,7 +10,8 @@ Phases, each skipping what exists (run the same command again to continue an int
   build     one training set per task, split per setting: pouring 20 train / 10 validation, peg 110 / 20
   first     seed 0 of every method (and, on pouring, of each ablation): train, then evaluate 10 episodes per setting
             in distribution and (where the spec has a test distribution: pouring, target 0-6 cm off) on the test range
-  seeds     seeds 1.. of MS-Bot and of the best baseline of each task (by seed 0's in-distribution score)
+  seeds     seeds 1.. of MS-Bot and of the best baseline of each task (by seed 0's in-distribution score), and
+            of each ablation on pouring (in distribution)
 Output: DIR/table.md, DIR/results.json, DIR/phases.json (wall time per phase, written every minute: a run killed
 with -9 keeps its time) beside data/, trainsets/, runs/.
 The small configuration must finish on this 2-core CPU within 90 minutes; the plan below is sized for that and
@@ -99,15 +100,17 @@ class Plan:
     # softmax(logits) (EvalConfig.temperature 1) with the gel uncropped (the spec's fixed_cameras): with the argmax
     # the policy with the best-timed stop never takes the demonstrator's nudge (p ~0.1 a step) and holds; seeds 1-3,
     # 20 episodes: 8.57, 5.17, 8.75 g against the plan before's 10.82, 11.88, 11.40 (both with a pour ending two
-    # tilt-back steps in; README, "The argmax never nudges"). The peg keeps the argmax and no residual (8-10 of 10
-    # inserted with them; drawing is untested there)
+    # tilt-back steps in; README, "The argmax never nudges"). The peg keeps no residual and draws too: by argmax a
+    # policy can cycle x+/x- over the hole for good. Held-out episodes (msbot eval --seed 70000 + 100 x seed, 10
+    # each; runs/t28-peg's models), argmax / drawn: MS-Bot 10 / 10, 10 / 10, 5 / 9 (seeds 0-2), Du et al. 7 / 10,
+    # MULSA 7 / 10, Concat 9 / 10 (seed 0; README, "Aiming by argmax, 2026-12-24")
     residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
     # pouring: every method adds the progress head (model.progress: the steps until the stage ends, regressed from the
     # action head's last hidden layer), a target at every step for where the cup must stop and how much is still to
     # pour. MS-Bot, held-out episodes (bench/variants.py eval_seed), seeds 0-2: 7.92, 12.68, 8.28 g against the
     # plan before's 15.62, 17.35, 7.95 (README, "Where the pours go wrong")
     progress: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
-    temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 0.0})
+    temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 1.0})
     # pouring: every method draws from logits - TAU * log(loss-weighted / demonstrated action frequency)
     # (EvalConfig.prior_correction): the onset weight taught a tilt back ~10 times likelier than the demonstrator's
     # while holding, so a drawn pour stopped early. MS-Bot, held-out episodes, seeds 0-2: TAU 2.4 3.40, 6.65, 4.50 g
@@ -121,19 +124,28 @@ class Plan:
     prior: dict = field(default_factory=lambda: {
         "pouring": {"msbot": (1.0, "stage"), "concat": (2.4, "all"), "du": (1.0, "stage"), "mulsa": (2.4, "all")},
         "peg_insertion": {}})
-    # per method, stages acted in at another temperature (EvalConfig.stage_temperature); none. Aiming by argmax
-    # (aligning 0; MS-Bot without correction, with its per-stage one the argmax never stops), chosen per method on
-    # held-out episodes from runs/t28's models (MS-Bot 5.45 / 3.33 / 3.75 g against 6.15 / 4.55 / 3.93), gave on
-    # the table's episodes 7.00 / 4.15 / 4.40 against 4.71 / 5.90 / 4.08 (runs/t29); over both sets of episodes
-    # 4.85 against 4.89 g, no difference (README, "Paper table, 2026-12-24")
-    stage_temperature: dict = field(default_factory=lambda: {"pouring": {}, "peg_insertion": {}})
-    # per method, stages acted in with another prior correction (EvalConfig.stage_prior); none
-    stage_prior: dict = field(default_factory=lambda: {"pouring": {}, "peg_insertion": {}})
+    # pouring, per method, the stages acted in at another temperature (EvalConfig.stage_temperature) and with another
+    # prior correction (EvalConfig.stage_prior), each method with what its seed 0 scores best with on held-out
+    # episodes (bench/variants.py eval_seed 70000; runs/t28's models; 20 episodes): drawn everywhere as above, aiming
+    # by argmax (aligning T 0), or aiming by argmax on the logits as trained (and aligning TAU 0: the onset weight's
+    # bias toward the stop is what makes the argmax stop where the demonstrator does; with MS-Bot's per-stage
+    # correction in aligning its argmax never stops). MS-Bot 6.15 / 3.67 g drawn / argmax as trained (seeds 1, 2:
+    # 4.55 / 4.08, 3.92 / 3.33; the aim's spread 0.90-1.42 cm drawn, 0.49-0.70 by argmax), Concat 6.50 / 4.85 (argmax
+    # with its correction) / 5.55, MULSA 5.45 / 4.90 / 4.45, Du et al. 7.28 / 32.50 / 9.00 (README, "Aiming by
+    # argmax, 2026-12-24"). The ablations take MS-Bot's. The peg draws throughout (temperature)
+    stage_temperature: dict = field(default_factory=lambda: {
+        "pouring": {"msbot": {"aligning": 0.0}, "concat": {"aligning": 0.0}, "mulsa": {"aligning": 0.0}},
+        "peg_insertion": {}})
+    stage_prior: dict = field(default_factory=lambda: {
+        "pouring": {"msbot": {"aligning": 0.0}, "mulsa": {"aligning": 0.0}}, "peg_insertion": {}})
     val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
     #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
     seeds: int = 3                        # MS-Bot and the best baseline of each task; the others get seed 0
-    ablations: tuple = ("no_blur", "no_stage", "no_state")   # on pouring, seed 0, in distribution
+    ablations: tuple = ("no_blur", "no_stage", "no_state")   # on pouring, in distribution
+    # training seeds per ablation: with one, an ablation is compared with the full model's mean over its seeds
+    # across one seed's spread (runs/t30: MS-Bot's seeds 5.20, 3.16, 4.08 g; w/o stage comprehension, seed 0, 3.60)
+    ablation_seeds: int = 3
     eval_max_seconds: float | None = None  # None: 1.5 x the longest demonstration
     config: str = "small"
     tasks: tuple = TASKS                  # --tasks: one task alone (its columns; the other's are "-")
@@ -141,7 +153,7 @@ class Plan:
     @classmethod
     def quick(cls) -> "Plan":
         return cls(split={t: (2, 1) for t in TASKS}, epochs={t: 1 for t in TASKS}, batches=3, eval_episodes=1, seeds=2,
-                   ablations=("no_state",), eval_max_seconds=10.0)
+                   ablations=("no_state",), ablation_seeds=1, eval_max_seconds=10.0)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Plan":
@@ -211,7 +223,9 @@ def first_jobs(plan: Plan) -> list[Job]:
 
 
 def seed_jobs(plan: Plan, best: dict) -> list[Job]:
-    return [Job(t, m, None, s) for t in plan.tasks for m in ("msbot", best[t]) for s in range(1, plan.seeds)]
+    return ([Job(t, m, None, s) for t in plan.tasks for m in ("msbot", best[t]) for s in range(1, plan.seeds)]
+            + [Job("pouring", "msbot", a, s) for a in plan.ablations if "pouring" in plan.tasks
+               for s in range(1, plan.ablation_seeds)])
 
 
 def estimate(plan: Plan) -> dict:
@@ -506,6 +520,9 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
              + "".join(f", {t}: {LABELS[m]} acts " + ", ".join(
                  f"by {f'softmax(logits / {v:g})' if v else 'argmax'} while {s}" for s, v in st.items())
                        for t in plan.tasks for m, st in plan.stage_temperature.get(t, {}).items() if st)
+             + "".join(f", {t}: {LABELS[m]} takes no prior correction while " + ", ".join(
+                 s for s, v in st.items() if not v) for t in plan.tasks
+                       for m, st in plan.stage_prior.get(t, {}).items() if any(not v for v in st.values()))
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "
