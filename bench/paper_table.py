@@ -100,11 +100,12 @@ class Plan:
     # softmax(logits) (EvalConfig.temperature 1) with the gel uncropped (the spec's fixed_cameras): with the argmax
     # the policy with the best-timed stop never takes the demonstrator's nudge (p ~0.1 a step) and holds; seeds 1-3,
     # 20 episodes: 8.57, 5.17, 8.75 g against the plan before's 10.82, 11.88, 11.40 (both with a pour ending two
-    # tilt-back steps in; README, "The argmax never nudges"). The peg keeps no residual and draws too: by argmax a
+    # tilt-back steps in; README, "The argmax never nudges"). The peg draws too: by argmax a
     # policy can cycle x+/x- over the hole for good. Held-out episodes (msbot eval --seed 70000 + 100 x seed, 10
     # each; runs/t28-peg's models), argmax / drawn: MS-Bot 10 / 10, 10 / 10, 5 / 9 (seeds 0-2), Du et al. 7 / 10,
-    # MULSA 7 / 10, Concat 9 / 10 (seed 0; README, "Aiming by argmax, 2026-12-24")
-    residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
+    # MULSA 7 / 10, Concat 9 / 10 (seed 0; README, "Aiming by argmax, 2026-12-24"); and MS-Bot's fused output adds
+    # its query there too: held-out, 20 episodes a seed, drawn, 20 / 20 / 20 inserted against 20 / 20 / 18 without
+    residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": True})
     # pouring: every method adds the progress head (model.progress: the steps until the stage ends, regressed from the
     # action head's last hidden layer), a target at every step for where the cup must stop and how much is still to
     # pour. MS-Bot, held-out episodes (bench/variants.py eval_seed), seeds 0-2: 7.92, 12.68, 8.28 g against the
