@@ -169,18 +169,13 @@ class Plan:
                 "model__residual": self.residual[task] and method == "msbot", "model__progress": self.progress[task],
                 "train__ema": self.ema[task]}
 
-    def prior_for(self, task: str, method: str) -> tuple[float, str]:
-        """(EvalConfig.prior_correction, prior_by) of a method on a task; none where the plan names none."""
+    def decoding(self, task: str, method: str) -> dict:
+        """How a method acts on a task, as EvalConfig fields: the temperature, the prior correction and its
+        counting, and the per-stage replacements of both (none where the plan names none)."""
         tau, by = self.prior[task].get(method, (0.0, "all"))
-        return float(tau), by
-
-    def stage_temperature_for(self, task: str, method: str) -> dict:
-        """EvalConfig.stage_temperature of a method on a task ({} where the plan names none)."""
-        return dict(self.stage_temperature.get(task, {}).get(method, {}))
-
-    def stage_prior_for(self, task: str, method: str) -> dict:
-        """EvalConfig.stage_prior of a method on a task ({} where the plan names none)."""
-        return dict(self.stage_prior.get(task, {}).get(method, {}))
+        return {"temperature": self.temperature[task], "prior_correction": float(tau), "prior_by": by,
+                "stage_temperature": dict(self.stage_temperature.get(task, {}).get(method, {})),
+                "stage_prior": dict(self.stage_prior.get(task, {}).get(method, {}))}
 
     def demos(self, task: str) -> int:
         return sum(self.split[task])
@@ -351,12 +346,7 @@ def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
     t0 = time.perf_counter()
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
                                                      max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
-                                                     temperature=plan.temperature[job.task],
-                                                     prior_correction=plan.prior_for(job.task, job.method)[0],
-                                                     prior_by=plan.prior_for(job.task, job.method)[1],
-                                                     stage_temperature=plan.stage_temperature_for(job.task,
-                                                                                                  job.method),
-                                                     stage_prior=plan.stage_prior_for(job.task, job.method)),
+                                                     **plan.decoding(job.task, job.method)),
                  quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())

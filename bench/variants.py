@@ -10,16 +10,16 @@ which shows whether a pour tilts back too early or never, or whether a peg cycle
 
 A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
 fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the evaluation
-draws each action from softmax(logits / T); a variant already trained is only evaluated again; the plan's: pouring
-1, peg 0), stage_temperature (evaluation only: per stage a temperature replacing T there, as
-aligning:0+holding_still:0.5; the plan's for the method), stage_prior (evaluation only: per stage a prior
-correction replacing the method's there, as aligning:0; the plan's), prior and prior_by (evaluation only: EvalConfig.prior_correction and prior_by; the plan's for the
-method), eval_seed (evaluate on other episodes than the table's, e.g. to choose T), and any config field as
-section.field (model.downsample=1, model.blur_p=0.5; train.rollouts=2,train.select=rollout: best.pt by closed-loop
-rollouts after every epoch; null sets None; a field that does not exist stops the run before it trains). Unset keys
-take the paper table's plan for the task. Default variants: pouring, the table's setting, without its history
-dropout, without its progress head, and without its weighting (balance 0, onset weight 1); peg, the table's setting
-and no_state.
+draws each action from softmax(logits / T); a variant already trained is only evaluated again; the plan's: 1
+on both tasks), stage_temperature (evaluation only: per stage a temperature replacing T there, as
+aligning:0+holding_still:0.5; the plan's for the method), stage_prior (evaluation only: per stage a prior correction
+replacing the method's there, as aligning:0; the plan's), prior and prior_by (evaluation only:
+EvalConfig.prior_correction and prior_by; the plan's for the method), eval_seed (evaluate on other episodes than the
+table's, e.g. to choose T), and any config field as section.field (model.downsample=1, model.blur_p=0.5;
+train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after every epoch; null sets None; a field
+that does not exist stops the run before it trains). Unset keys take the paper table's plan for the task. Default
+variants: pouring, the table's setting, without its history dropout, without its progress head, and without its
+weighting (balance 0, onset weight 1); peg, the table's setting and no_state.
 """
 from __future__ import annotations
 
@@ -68,23 +68,18 @@ def configure(task: str, variant: str, quick: bool):
     method, ablate = o.pop("method", "msbot"), o.pop("ablate", None)
     batches, balance = int(o.pop("batches", plan.batches)), float(o.pop("balance", plan.balance))
     onset = float(o.pop("onset", plan.onset_weight))
-    ev = {"temperature": float(o.pop("temperature", plan.temperature[task]))}   # draw from softmax(logits / T)
-    tau, by = plan.prior_for(task, method)
-    ev["prior"] = float(o.pop("prior", tau))      # evaluation only: EvalConfig.prior_correction, the plan's method's
-    ev["prior_by"] = o.pop("prior_by", by)        # ... and its prior_by (all | stage)
-    # evaluation only: per stage a temperature replacing T there, as "aligning:0+holding_still:0.5"; the plan's
-    staged = o.pop("stage_temperature", None)
-    staged = parse_per_stage(staged) if staged is not None else plan.stage_temperature_for(task, method)
-    per_stage(pt.load_task(task), staged)   # a stage the task lacks, or no number: here, not after training
-    ev["stage_temperature"] = {k: float(v) for k, v in staged.items()}
-    # evaluation only: per stage a prior correction replacing the method's there, as "aligning:0"; the plan's
-    staged = o.pop("stage_prior", None)
-    staged = parse_per_stage(staged, "stage_prior") if staged is not None else plan.stage_prior_for(task, method)
-    per_stage(pt.load_task(task), staged, "stage_prior")
-    ev["stage_prior"] = {k: float(v) for k, v in staged.items()}
+    # evaluation only: how the policy acts, the plan's for the method unless the variant says otherwise
+    decode = plan.decoding(task, method)
+    decode["temperature"] = float(o.pop("temperature", decode["temperature"]))   # draw from softmax(logits / T)
+    decode["prior_correction"] = float(o.pop("prior", decode["prior_correction"]))
+    decode["prior_by"] = o.pop("prior_by", decode["prior_by"])                   # all | stage
+    for key in ("stage_temperature", "stage_prior"):   # per stage, as "aligning:0+holding_still:0.5"
+        if key in o:
+            decode[key] = parse_per_stage(o.pop(key), key)
+        per_stage(pt.load_task(task), decode[key], key)   # a stage the task lacks, or no number: not after training
+        decode[key] = {k: float(v) for k, v in decode[key].items()}
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
-    ev["seed"] = int(o.pop("eval_seed", pt.eval_seed(seed)))
-    ev["default_seed"] = pt.eval_seed(seed)
+    ev = {"decoding": decode, "seed": int(o.pop("eval_seed", pt.eval_seed(seed))), "default_seed": pt.eval_seed(seed)}
     options = dict(train__epochs=min(epochs, 2) if quick else epochs, train__max_batches=batches, train__seed=seed,
                    train__lr=plan.lr, train__balance=balance, train__threads=1, train__val_episodes=plan.val_episodes,
                    train__select=plan.select[task], loss__onset_weight=onset, **plan.options(task, method, ablate))
@@ -105,21 +100,19 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     from trainer.train import train
     plan = pt.Plan.quick() if quick else pt.Plan()
     name, cfg, how = configure(task, variant, quick)
-    temperature, prior, prior_by, eval_seed = how["temperature"], how["prior"], how["prior_by"], how["seed"]
+    d, eval_seed = how["decoding"], how["seed"]
     run_dir = Path(out) / "variants" / task / name
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
-    ev = (f"in-t{temperature:g}" if temperature else "in") + (
+    prior = d["prior_correction"]
+    ev = (f"in-t{d['temperature']:g}" if d["temperature"] else "in") + (
         f"-e{eval_seed}" if eval_seed != how["default_seed"] else "") + (f"-p{prior:g}" if prior else "") + (
-        "-by-stage" if prior and prior_by == "stage" else "") + "".join(
-        f"-{s}T{v:g}" for s, v in sorted(how["stage_temperature"].items())) + "".join(
-        f"-{s}P{v:g}" for s, v in sorted(how["stage_prior"].items()))
+        "-by-stage" if prior and d["prior_by"] == "stage" else "") + "".join(
+        f"-{s}{letter}{v:g}" for key, letter in (("stage_temperature", "T"), ("stage_prior", "P"))
+        for s, v in sorted(d[key].items()))
     done = run_dir / "eval" / ev / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
         run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name=ev, seed=eval_seed,
-                            max_seconds=plan.eval_max_seconds, temperature=temperature,
-                            prior_correction=prior, prior_by=prior_by,
-                            stage_temperature=how["stage_temperature"], stage_prior=how["stage_prior"]),
-        quiet=True)
+                            max_seconds=plan.eval_max_seconds, **d), quiet=True)
     names = [a.name for a in pt.load_task(task).actions]
     rows = []
     for e in r["episodes"]:

@@ -118,9 +118,11 @@ class Policy:
     def logit_shift(self) -> torch.Tensor | None:
         """What prior_correction subtracts from the logits (None: nothing): [A], or with prior_by "stage" or a
         stage_prior [S, A], one row per stage the decision is taken in."""
-        taus = [self.stage_prior.get(s, self.prior_correction) for s in range(len(self.spec.stages))] \
-            if self.stage_prior and self.spec is not None else [self.prior_correction]
-        if not any(taus):
+        tau = torch.tensor(self.prior_correction)
+        if self.stage_prior and self.spec is not None:   # a column of taus, one per stage: broadcast to [S, A]
+            stages = range(len(self.spec.stages))
+            tau = torch.tensor([[self.stage_prior.get(s, self.prior_correction)] for s in stages])
+        if not tau.any():
             return None
         p = self.action_prior
         if p is None:
@@ -131,10 +133,7 @@ class Policy:
                 raise UserError("--prior-by stage: this run records no per-stage action frequencies (config.json "
                                 "action_prior.by_stage) and its training set is gone")
             p = p["by_stage"]
-        log_ratio = torch.tensor(p["trained"]) - torch.tensor(p["raw"])
-        if len(taus) == 1:
-            return taus[0] * log_ratio
-        return torch.tensor(taus)[:, None] * log_ratio.expand(len(taus), -1)   # a row per stage, its own tau
+        return tau * (torch.tensor(p["trained"]) - torch.tensor(p["raw"]))
 
     def stage_now(self) -> int:
         """The stage the spec's rules give the actions taken so far (0 before the first): where the next decision

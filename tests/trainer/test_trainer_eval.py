@@ -25,6 +25,26 @@ def tiny_run(ts, out, method):
     return out
 
 
+def msbot_run(trainset_root):
+    """The tiny MS-Bot run the evaluation tests share, trained on first use."""
+    run = trainset_root / "msbot"
+    if not (run / "config.json").exists():
+        tiny_run(trainset_root / "ts", run, "msbot")
+    return run
+
+
+POUR_90_40 = {"initial_mass_g": "90", "target_mass_g": "40"}
+
+
+def one_episode(run, name, **options):
+    """(the actions, the results) of one 3 s evaluation episode at 90 -> 40 g with these EvalConfig options."""
+    from trainer.evaluate import EvalConfig, evaluate
+    r = evaluate(run, EvalConfig(episodes=1, params=POUR_90_40, max_seconds=3.0, name=name, **options), quiet=True)
+    (e,) = r["episodes"]
+    with Dataset(r["dataset"]) as ds, ds.open(e["episode_id"]) as ep:
+        return [int(x) for x in ep.actions()], r
+
+
 @pytest.fixture(scope="module")
 def pouring_trainset(tmp_path_factory):
     """Two scripted pouring demonstrations in the simulator (small sensors), built into a training set with the
@@ -85,9 +105,7 @@ def test_history_keep_shows_the_model_only_the_last_k_actions(pouring_trainset, 
     and padding before them; the results are named after it."""
     from trainer.evaluate import EvalConfig, evaluate
     from trainer.model import MSBot
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
+    run = msbot_run(pouring_trainset)
     seen, fuse = [], MSBot.fuse
     monkeypatch.setattr(MSBot, "fuse",
                         lambda self, tok, batch: seen.append(batch["history"][0].tolist()) or fuse(self, tok, batch))
@@ -103,22 +121,11 @@ def test_temperature_draws_actions_from_the_softmax_seeded_per_episode(pouring_t
     """`--temperature T`: each action is drawn from softmax(logits / T) with the episode's seed: the same seed
     repeats the episode, another draws other actions, and the draws are not the argmax (a tiny model's
     probabilities are spread); T = 0 acts by argmax."""
-    from trainer.evaluate import EvalConfig, evaluate
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
-    one = {"initial_mass_g": "90", "target_mass_g": "40"}
-
-    def actions(name, seed, temperature):
-        r = evaluate(run, EvalConfig(episodes=1, params=one, max_seconds=3.0, name=name, seed=seed,
-                                     temperature=temperature), quiet=True)
-        (e,) = r["episodes"]
-        with Dataset(r["dataset"]) as ds, ds.open(e["episode_id"]) as ep:
-            return [int(x) for x in ep.actions()], r
-    a, r = actions("t1-a", 5, 1.0)
-    b, _ = actions("t1-b", 5, 1.0)
-    c, _ = actions("t1-c", 6, 1.0)
-    g, _ = actions("argmax", 5, 0.0)
+    run = msbot_run(pouring_trainset)
+    a, r = one_episode(run, "t1-a", seed=5, temperature=1.0)
+    b, _ = one_episode(run, "t1-b", seed=5, temperature=1.0)
+    c, _ = one_episode(run, "t1-c", seed=6, temperature=1.0)
+    g, _ = one_episode(run, "argmax", seed=5, temperature=0.0)
     assert r["config"]["temperature"] == 1.0 and len(a) > 10
     assert a == b and a != c
     assert len(set(a)) > len(set(g)) or a != g
@@ -127,21 +134,12 @@ def test_temperature_draws_actions_from_the_softmax_seeded_per_episode(pouring_t
 def test_stage_temperature_replaces_the_temperature_in_its_stage(pouring_trainset):
     """--stage-temperature: every stage at 0 acts exactly as the argmax does, whatever --temperature says; one
     stage at 0 keeps the draws elsewhere."""
-    from trainer.evaluate import EvalConfig, evaluate, parse_per_stage
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
-    one = {"initial_mass_g": "90", "target_mass_g": "40"}
+    from trainer.evaluate import parse_per_stage
+    run = msbot_run(pouring_trainset)
     stages = load_task("pouring").stages
-
-    def actions(name, temperature, by_stage):
-        r = evaluate(run, EvalConfig(episodes=1, params=one, max_seconds=3.0, name=name, seed=5,
-                                     temperature=temperature, stage_temperature=by_stage), quiet=True)
-        with Dataset(r["dataset"]) as ds, ds.open(r["episodes"][0]["episode_id"]) as ep:
-            return [int(x) for x in ep.actions()], r
-    argmax, _ = actions("st-argmax", 0.0, {})
-    cold, r = actions("st-cold", 1.0, {s: 0 for s in stages})
-    drawn, _ = actions("st-drawn", 1.0, {})
+    argmax, _ = one_episode(run, "st-argmax", seed=5, temperature=0.0)
+    cold, r = one_episode(run, "st-cold", seed=5, temperature=1.0, stage_temperature={s: 0 for s in stages})
+    drawn, _ = one_episode(run, "st-drawn", seed=5, temperature=1.0)
     assert cold == argmax and drawn != argmax
     assert r["config"]["stage_temperature"] == {s: 0 for s in stages}
     assert parse_per_stage("aligning=0,holding_still:0.5") == {"aligning": "0", "holding_still": "0.5"}
@@ -151,13 +149,8 @@ def test_stage_temperature_replaces_the_temperature_in_its_stage(pouring_trainse
 def test_stage_prior_replaces_the_prior_correction_in_its_stage(pouring_trainset):
     """--stage-prior: the correction's row for a named stage takes that stage's tau, the others keep
     --prior-correction's; every stage at 0 acts exactly as no correction does."""
-    import torch
-
-    from trainer.evaluate import EvalConfig, evaluate
     from trainer.infer import Policy
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
+    run = msbot_run(pouring_trainset)
     stages = load_task("pouring").stages
     policy = Policy.load(run)
     policy.prior_correction, policy.prior_by = 1.0, "stage"
@@ -170,16 +163,10 @@ def test_stage_prior_replaces_the_prior_correction_in_its_stage(pouring_trainset
     one = policy.logit_shift()   # over all samples, one stage corrected: that row only
     policy.stage_prior, policy.prior_correction = {}, 2.0
     assert torch.allclose(one[0], policy.logit_shift()) and not one[1:].any()
-    params = {"initial_mass_g": "90", "target_mass_g": "40"}
-
-    def actions(name, tau, by_stage):
-        r = evaluate(run, EvalConfig(episodes=1, params=params, max_seconds=3.0, name=name, seed=5, temperature=1.0,
-                                     prior_correction=tau, prior_by="stage", stage_prior=by_stage), quiet=True)
-        with Dataset(r["dataset"]) as ds, ds.open(r["episodes"][0]["episode_id"]) as ep:
-            return [int(x) for x in ep.actions()], r
-    plain, _ = actions("sp-none", 0.0, {})
-    off, r = actions("sp-off", 5.0, {s: 0 for s in stages})
-    corrected, _ = actions("sp-five", 5.0, {})
+    drawn = {"seed": 5, "temperature": 1.0, "prior_by": "stage"}
+    plain, _ = one_episode(run, "sp-none", **drawn)
+    off, r = one_episode(run, "sp-off", prior_correction=5.0, stage_prior={s: 0 for s in stages}, **drawn)
+    corrected, _ = one_episode(run, "sp-five", prior_correction=5.0, **drawn)
     assert off == plain and corrected != plain
     assert r["config"]["stage_prior"] == {s: 0 for s in stages} and r["name"] == "sp-off"
 
@@ -188,9 +175,7 @@ def test_a_second_evaluator_of_the_same_name_stops_and_leaves_the_first_alone(po
     """Two evaluations into one RUN/eval/NAME: the second names the directory in one error instead of renaming
     the live one's directory aside as an interrupted evaluation; once the first is done the name is free."""
     from trainer.evaluate import EvalConfig, evaluate, writing
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
+    run = msbot_run(pouring_trainset)
     live = run / "eval" / "busy"
     cfg = EvalConfig(episodes=1, params={"initial_mass_g": "90", "target_mass_g": "40"}, max_seconds=1.0,
                      name="busy")
@@ -239,9 +224,7 @@ def test_bad_run_path_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
 
 
 def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
+    run = msbot_run(pouring_trainset)
     for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
                  ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"],
                  ["--prior-correction", "-1"], ["--prior-by", "episode"], ["--stage-temperature", "pouring=0"],
@@ -257,9 +240,7 @@ def test_checkpoint_of_another_model_shape_is_one_line_exit_2(pouring_trainset, 
     """A run whose checkpoint no longer fits the model its config.json describes (written by another version, or
     config.json edited) names the checkpoint instead of dumping torch's state-dict report."""
     import shutil
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
+    run = msbot_run(pouring_trainset)
     moved = shutil.copytree(run, tmp_path / "other", ignore=shutil.ignore_patterns("eval"))
     cfg = json.loads((moved / "config.json").read_text())
     cfg["model"]["param_dim"] *= 2
@@ -359,9 +340,7 @@ def test_action_priors_record_what_training_weighed(pouring_trainset):
         if enter:
             shift = np.subtract(by["trained"][s], by["raw"][s])
             assert min(shift[a] for a in enter) > max(shift[a] for a in set(range(len(shift))) - enter)
-    run = pouring_trainset / "msbot"
-    if not (run / "config.json").exists():
-        tiny_run(pouring_trainset / "ts", run, "msbot")
+    run = msbot_run(pouring_trainset)
     assert set(json.loads((run / "config.json").read_text())["action_prior"]) == {"raw", "trained", "by_stage"}
 
 
