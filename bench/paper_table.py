@@ -1,5 +1,6 @@
-"""The paper's Tables 1 and 2 on the simulator: collect, label, build, train the four methods (and MS-Bot's three
-ablations) on both tasks with several seeds, evaluate them in closed loop, in distribution and on the test range.
+"""The paper's Tables 1-3 on the simulator: collect, label, build, train the four methods (and MS-Bot's three
+ablations) on both tasks with several seeds, evaluate them in closed loop, in distribution, on the test range and with
+visual distractors.
 
     python bench/paper_table.py [--out DIR] [--quick] [--plan]
 
@@ -12,10 +13,12 @@ Phases, each skipping what exists (run the same command again to continue an int
             in distribution and (where the spec has a test distribution: pouring, target 0-6 cm off) on the test range
   seeds     seeds 1.. of MS-Bot and of the best baseline of each task (by seed 0's in-distribution score), and
             of each ablation on pouring (in distribution)
+  distractors  every method's trained seeds again in distribution, with a visual distractor no demonstration shows
+            (paper Table 3: pouring's cups red; the peg's base green, or clutter by it)
 Output: DIR/table.md, DIR/results.json, DIR/phases.json (wall time per phase, written every minute: a run killed
 with -9 keeps its time) beside data/, trainsets/, runs/.
 The small configuration must finish on this 2-core CPU within 90 minutes; the plan below is sized for that and
-printed, with a per-phase time estimate, before anything runs.
+printed, with a per-phase time estimate scaled to the machine it runs on (calibration_s), before anything runs.
 """
 from __future__ import annotations
 
@@ -50,6 +53,12 @@ PAPER = {"concat": ((4.80, 1.14), (8.72, 2.39), (8.40, 2.21), (6.54, 2.14), 5),
          "no_blur": ((2.13, 1.04), (5.99, 1.85), (6.73, 1.66), (2.85, 1.24), None),
          "no_stage": ((2.79, 1.06), (6.32, 1.97), (7.01, 1.70), (3.57, 1.22), None),
          "no_state": ((3.22, 1.27), (6.82, 2.08), (7.35, 1.81), (4.32, 1.40), None)}
+# Table 3 (real robot, visual distractors only at test): pouring error over every setting, g (red cylinder), and
+# insertion successes of 10 with the base green ("Color") and with clutter by it ("Mess")
+PAPER_DISTRACTORS = {"concat": {"pouring/color": 8.75, "peg_insertion/color": 2, "peg_insertion/clutter": 3},
+                     "du": {"pouring/color": 8.04, "peg_insertion/color": 3, "peg_insertion/clutter": 3},
+                     "mulsa": {"pouring/color": 5.56, "peg_insertion/color": 4, "peg_insertion/clutter": 5},
+                     "msbot": {"pouring/color": 2.41, "peg_insertion/color": 6, "peg_insertion/clutter": 6}}
 COLUMNS = (("initial_mass_g", 90), ("initial_mass_g", 120), ("target_mass_g", 40), ("target_mass_g", 60))
 SENSORS = {"rgb_size": [160, 120], "depth_size": [160, 120], "tactile_size": [160, 120],
            "rgb_hz": 10, "depth_hz": 10, "tactile_hz": 10}
@@ -65,7 +74,10 @@ COST = {"record": {"pouring": 6.1, "peg_insertion": 1.3},     # per scripted epi
         "val": 0.008,                                          # per validation sample (forward only)
         # per closed-loop step (sim, policy, recording) of one of the two evaluations that run side by side
         # (runs/t23, 2026-12-21: pouring 50 ms, 40 episodes of ~153 steps in ~310 s; peg 23 ms)
-        "eval_step": {"pouring": 0.050, "peg_insertion": 0.023}}
+        "eval_step": {"pouring": 0.050, "peg_insertion": 0.023},
+        # what the machine the costs above were measured on would take for calibration_s()'s workload, derived: the
+        # machine of 2026-12-24 took 0.058 s and ran runs/t34 from nothing in 0.33 of their estimate (65.5 min)
+        "calibration_s": 0.058 / 0.33}
 
 
 @dataclass
@@ -86,13 +98,13 @@ class Plan:
     lr: float = 5e-4                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
     onset_weight: float = 10.0            # loss weight of the stage-ending decisions (trainer/model.py LossConfig)
     balance: float = 0.5                  # action-balanced sampling exponent (trainer/train.py TrainConfig)
-    # both tasks: MS-Bot hides its action history from half its training samples (model.history_dropout), and
-    # every method validates and acts with a moving average of its weights (train.ema). Peg, seeds 0-4 on the same
-    # data and episodes: MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and
-    # 8, 8, 8, 9, 10 with both (README, "The action history, and averaging the weights"); with the average MULSA
+    # both tasks: MS-Bot hides its action history from half its training samples (model.history_dropout), and every
+    # method validates and acts with a moving average of its weights (train.ema). Peg, seeds 0-4 on the same data and
+    # episodes: MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and 8, 8, 8, 9,
+    # 10 with both (docs/policy-log.md, "The action history, and averaging the weights"); with the average MULSA
     # inserted 8, 7, 9 (seeds 0-2; 10 and 10 without, seeds 0, 1), Du et al. 10 (10), Concat 10 (7 on the earlier
-    # table's data). Pouring, seed 0, 20 episodes: 25.9 g off with neither, 14.4 with the average, 7.5 with both
-    # (seed 1 with both: 17.2): without the dropout MS-Bot held 16-21 steps whatever the target (README, "Pouring on
+    # table's data). Pouring, seed 0, 20 episodes: 25.9 g off with neither, 14.4 with the average, 7.5 with both (seed 1
+    # with both: 17.2): without the dropout MS-Bot held 16-21 steps whatever the target (docs/policy-log.md, "Pouring on
     # the current code")
     history_dropout: dict = field(default_factory=lambda: {"pouring": 0.5, "peg_insertion": 0.5})
     ema: dict = field(default_factory=lambda: {"pouring": 0.995, "peg_insertion": 0.995})
@@ -100,40 +112,40 @@ class Plan:
     # softmax(logits) (EvalConfig.temperature 1) with the gel uncropped (the spec's fixed_cameras): with the argmax
     # the policy with the best-timed stop never takes the demonstrator's nudge (p ~0.1 a step) and holds; seeds 1-3,
     # 20 episodes: 8.57, 5.17, 8.75 g against the plan before's 10.82, 11.88, 11.40 (both with a pour ending two
-    # tilt-back steps in; README, "The argmax never nudges"). The peg draws too: by argmax a
+    # tilt-back steps in; docs/policy-log.md, "The argmax never nudges"). The peg draws too: by argmax a
     # policy can cycle x+/x- over the hole for good. Held-out episodes (msbot eval --seed 70000 + 100 x seed, 10
     # each; runs/t28-peg's models), argmax / drawn: MS-Bot 10 / 10, 10 / 10, 5 / 9 (seeds 0-2), Du et al. 7 / 10,
-    # MULSA 7 / 10, Concat 9 / 10 (seed 0; README, "Aiming by argmax, 2026-12-24"); and MS-Bot's fused output adds
+    # MULSA 7 / 10, Concat 9 / 10 (seed 0; docs/policy-log.md, "Aiming by argmax"); and MS-Bot's fused output adds
     # its query there too: held-out, 20 episodes a seed, drawn, 20 / 20 / 20 inserted against 20 / 20 / 18 without
     residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": True})
     # pouring: every method adds the progress head (model.progress: the steps until the stage ends, regressed from the
     # action head's last hidden layer), a target at every step for where the cup must stop and how much is still to
     # pour. MS-Bot, held-out episodes (bench/variants.py eval_seed), seeds 0-2: 7.92, 12.68, 8.28 g against the
-    # plan before's 15.62, 17.35, 7.95 (README, "Where the pours go wrong")
+    # plan before's 15.62, 17.35, 7.95 (docs/policy-log.md, "Where the pours go wrong")
     progress: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
     temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 1.0})
     # pouring: every method draws from logits - TAU * log(loss-weighted / demonstrated action frequency)
     # (EvalConfig.prior_correction): the onset weight taught a tilt back ~10 times likelier than the demonstrator's
     # while holding, so a drawn pour stopped early. MS-Bot, held-out episodes, seeds 0-2: TAU 2.4 3.40, 6.65, 4.50 g
-    # against 7.92, 12.68, 8.28 without (README, "Drawn too early"). Counted per stage the decision is taken in
-    # (prior_by "stage"), TAU 1 is the exact adjustment and also takes the weight off the aligning's first phi-,
-    # which over all samples weighs ~1x. Each method gets the one its seed 0 scores better with on held-out
-    # episodes (bench/variants.py eval_seed 70000): MS-Bot (seeds 0-2 of runs/t23) 6.00, 2.55, 3.85 g per stage
-    # against 6.58, 5.92, 4.25 over all samples; Du et al. 4.40 against 4.83; Concat 5.83 against 5.05 and MULSA
-    # 5.08 against 4.73, so those two keep TAU 2.4 over all samples (README, "Drawn too early, per stage"). The
-    # ablations take MS-Bot's.
+    # against 7.92, 12.68, 8.28 without (docs/policy-log.md, "Drawn too early"). Counted per stage the decision is taken
+    # in (prior_by "stage"), TAU 1 is the exact adjustment and also takes the weight off the aligning's first phi-,
+    # which over all samples weighs ~1x. Each method gets the one its seed 0 scores better with on held-out episodes
+    # (bench/variants.py eval_seed 70000): MS-Bot (seeds 0-2 of runs/t23) 6.00, 2.55, 3.85 g per stage against 6.58,
+    # 5.92, 4.25 over all samples; Du et al. 4.40 against 4.83; Concat 5.83 against 5.05 and MULSA 5.08 against 4.73, so
+    # those two keep TAU 2.4 over all samples (docs/policy-log.md, "Drawn too early, per stage"). The ablations take
+    # MS-Bot's.
     prior: dict = field(default_factory=lambda: {
         "pouring": {"msbot": (1.0, "stage"), "concat": (2.4, "all"), "du": (1.0, "stage"), "mulsa": (2.4, "all")},
         "peg_insertion": {}})
     # pouring, per method, the stages acted in at another temperature (EvalConfig.stage_temperature) and with another
-    # prior correction (EvalConfig.stage_prior), each method with what its seed 0 scores best with on held-out
-    # episodes (bench/variants.py eval_seed 70000; runs/t28's models; 20 episodes): drawn everywhere as above, aiming
-    # by argmax (aligning T 0), or aiming by argmax on the logits as trained (and aligning TAU 0: the onset weight's
-    # bias toward the stop is what makes the argmax stop where the demonstrator does; with MS-Bot's per-stage
-    # correction in aligning its argmax never stops). MS-Bot 6.15 / 3.67 g drawn / argmax as trained (seeds 1, 2:
-    # 4.55 / 4.08, 3.92 / 3.33; the aim's spread 0.90-1.42 cm drawn, 0.49-0.70 by argmax), Concat 6.50 / 4.85 (argmax
-    # with its correction) / 5.55, MULSA 5.45 / 4.90 / 4.45, Du et al. 7.28 / 32.50 / 9.00 (README, "Aiming by
-    # argmax, 2026-12-24"). The ablations take MS-Bot's. The peg draws throughout (temperature)
+    # prior correction (EvalConfig.stage_prior), each method with what its seed 0 scores best with on held-out episodes
+    # (bench/variants.py eval_seed 70000; runs/t28's models; 20 episodes): drawn everywhere as above, aiming by argmax
+    # (aligning T 0), or aiming by argmax on the logits as trained (and aligning TAU 0: the onset weight's bias toward
+    # the stop is what makes the argmax stop where the demonstrator does; with MS-Bot's per-stage correction in aligning
+    # its argmax never stops). MS-Bot 6.15 / 3.67 g drawn / argmax as trained (seeds 1, 2: 4.55 / 4.08, 3.92 / 3.33; the
+    # aim's spread 0.90-1.42 cm drawn, 0.49-0.70 by argmax), Concat 6.50 / 4.85 (argmax with its correction) / 5.55,
+    # MULSA 5.45 / 4.90 / 4.45, Du et al. 7.28 / 32.50 / 9.00 (docs/policy-log.md, "Aiming by argmax"). The
+    # ablations take MS-Bot's. The peg draws throughout (temperature)
     stage_temperature: dict = field(default_factory=lambda: {
         "pouring": {"msbot": {"aligning": 0.0}, "concat": {"aligning": 0.0}, "mulsa": {"aligning": 0.0}},
         "peg_insertion": {}})
@@ -148,6 +160,9 @@ class Plan:
     # across one seed's spread (runs/t30: MS-Bot's seeds 5.20, 3.16, 4.08 g; w/o stage comprehension, seed 0, 3.60)
     ablation_seeds: int = 3
     eval_max_seconds: float | None = None  # None: 1.5 x the longest demonstration
+    # paper Table 3: every method's trained seeds evaluated again in distribution with a visual distractor that no
+    # demonstration shows (the simulators' `distractor`: pouring's cups red; the peg's base green, or clutter by it)
+    distractors: dict = field(default_factory=lambda: {"pouring": ("color",), "peg_insertion": ("color", "clutter")})
     config: str = "small"
     tasks: tuple = TASKS                  # --tasks: one task alone (its columns; the other's are "-")
 
@@ -160,7 +175,8 @@ class Plan:
     def from_dict(cls, d: dict) -> "Plan":
         """The plan as plan.json (asdict through JSON) holds it: lists back to tuples."""
         d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-        return cls(**dict(d, split={t: tuple(v) for t, v in d["split"].items()}))
+        return cls(**dict(d, split={t: tuple(v) for t, v in d["split"].items()},
+                          distractors={t: tuple(v) for t, v in d["distractors"].items()}))
 
     def options(self, task: str, method: str, ablate: str | None) -> dict:
         """The task's per-method training options, as make_config overrides."""
@@ -213,6 +229,11 @@ def distributions(task: str, job: Job) -> list[str]:
     return ["in"] + (["test"] if load_task(task).test_sim and not job.ablate else [])
 
 
+def with_distractors(plan: Plan):
+    """The distractors phase's evaluations of a job: in distribution, one per distractor (none for ablations)."""
+    return lambda task, job: [] if job.ablate else list(plan.distractors.get(task, ()))
+
+
 def first_jobs(plan: Plan) -> list[Job]:
     return ([Job(t, m, None, 0) for t in plan.tasks for m in METHODS]
             + [Job("pouring", "msbot", a, 0) for a in plan.ablations if "pouring" in plan.tasks])
@@ -224,9 +245,37 @@ def seed_jobs(plan: Plan, best: dict) -> list[Job]:
                for s in range(1, plan.ablation_seeds)])
 
 
-def estimate(plan: Plan) -> dict:
-    """Seconds per phase, from COST."""
-    est = {"collect": 0.0, "label": 0.0, "build": 0.0, "first": 0.0, "seeds": 0.0}
+def calibration_s() -> float:
+    """Seconds this machine takes for a fixed one-thread workload like one worker's training (a small CNN's forward
+    and backward on a batch of 32 at 64x48, 10 times), the median of 5 repeats after a warm-up. The machines these
+    runs get differ 2-5x in speed (docs/policy-log.md, "2026-12-24: both tasks from nothing"); every phase's cost
+    scales alike (runs/t34: collect, build, trainings and evaluations all ran in 0.25-0.35 of their estimate), so
+    one factor corrects them all."""
+    import torch
+    from torch import nn
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        net = nn.Sequential(nn.Conv2d(3, 16, 3, 2, 1), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(),
+                            nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
+                            nn.Linear(64, 7))
+        x = torch.randn(32, 3, 48, 64)
+        times = []
+        for _ in range(6):
+            t0 = time.perf_counter()
+            for _ in range(10):
+                net.zero_grad()
+                net(x).square().mean().backward()
+            times.append(time.perf_counter() - t0)
+        return sorted(times[1:])[2]
+    finally:
+        torch.set_num_threads(threads)
+
+
+def estimate(plan: Plan, speed: float = 1.0) -> dict:
+    """Seconds per phase, from COST, times `speed`: this machine's calibration_s() over COST's."""
+    est = {"collect": 0.0, "label": 0.0, "build": 0.0, "first": 0.0, "seeds": 0.0, "distractors": 0.0}
     per_job = {}
     for task in plan.tasks:
         n_set = len(settings(load_task(task)))
@@ -248,7 +297,8 @@ def estimate(plan: Plan) -> dict:
         for j in jobs:   # WORKERS at a time
             tr, ev = per_job[(j.task, j.method)]
             est[phase] += (tr + ev * len(distributions(j.task, j))) / WORKERS
-    return est
+            est["distractors"] += ev * len(with_distractors(plan)(j.task, j)) / WORKERS
+    return {k: v * speed for k, v in est.items()}
 
 
 def fmt_s(s: float) -> str:
@@ -337,14 +387,16 @@ def train_one(out: str, plan_d: dict, job: Job, threads: int) -> str:
 
 
 def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
-    """One evaluation, in a worker process of its own."""
+    """One evaluation, in a worker process of its own: dist "in", "test" or a distractor (in distribution)."""
     import torch
     torch.set_num_threads(threads)
     from trainer.evaluate import EvalConfig
     from trainer.evaluate import evaluate as eval_run
     plan = Plan.from_dict(plan_d)
     t0 = time.perf_counter()
+    distractor = dist if dist not in ("in", "test") else None
     r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
+                                                     distractor=distractor,
                                                      max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
                                                      **plan.decoding(job.task, job.method)),
                  quiet=True)
@@ -365,17 +417,18 @@ def die_with_parent():
         pass
 
 
-def run_jobs(out: Path, plan: Plan, jobs: list[Job]):
+def run_jobs(out: Path, plan: Plan, jobs: list[Job], dists=distributions):
     """Train and evaluate the jobs on WORKERS processes side by side, each with its share of the cores' torch
     threads: these small models scale poorly across threads, so two one-thread trainings on two cores do 1.31x the
     work of one two-thread training (MS-Bot; Concat 1.55x, MULSA 1.17x). Every training is queued first and a job's
-    evaluations when its training ends, so the last tasks are evaluations, which share out evenly."""
+    evaluations (dists(task, job)) when its training ends, so the last tasks are evaluations, which share out
+    evenly."""
     import multiprocessing
     import os
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     threads = max(1, len(os.sched_getaffinity(0)) // WORKERS)
     to_train = [j for j in jobs if not trained(run_dir(out, j), plan, j.task)]
-    to_eval = [(j, d) for j in jobs for d in distributions(j.task, j) if results(out, j, d) is None]
+    to_eval = [(j, d) for j in jobs for d in dists(j.task, j) if results(out, j, d) is None]
     if not to_train and not to_eval:
         return
     plan_d = asdict(plan)
@@ -424,7 +477,17 @@ def seeds(out: Path, plan: Plan):
     run_jobs(out, plan, seed_jobs(plan, best))
 
 
-PHASES = (("collect", collect), ("label", label), ("build", build), ("first", first), ("seeds", seeds))
+def distractors(out: Path, plan: Plan):
+    run_jobs(out, plan, method_jobs(out, plan), with_distractors(plan))
+
+
+def method_jobs(out: Path, plan: Plan) -> list[Job]:
+    """Every trained seed of the four methods (the ablations left out)."""
+    return [j for j in first_jobs(plan) + seed_jobs(plan, best_baselines(out, plan)) if not j.ablate]
+
+
+PHASES = (("collect", collect), ("label", label), ("build", build), ("first", first), ("seeds", seeds),
+          ("distractors", distractors))
 
 
 # ---------------------------------------------------------------- the table
@@ -454,6 +517,10 @@ def cell_stats(out: Path, jobs: list[Job], dist: str) -> dict:
                          "std": float(np.concatenate(per).std()), "seed_means": means,
                          "episodes": int(sum(len(x) for x in per))})
         doc["pouring"] = cols
+        every = [np.array([e["scores"]["error_g"] for e in r["episodes"]]) for r in runs]   # all settings pooled
+        means = [float(x.mean()) for x in every]
+        doc["pouring_all"] = {"mean": float(np.mean(means)), "se": se(means) if len(runs) > 1 else se(every[0]),
+                              "seed_means": means}
     else:
         succ = [r["overall"]["successes"] for r in runs]
         eps = runs[0]["overall"]["episodes"]
@@ -475,8 +542,8 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
     for row in list(METHODS) + list(plan.ablations):
         for task in plan.tasks:
             jobs = [j for j in all_jobs if j.task == task and j.row == row]
-            for dist in ("in", "test"):
-                if jobs and dist in distributions(task, jobs[0]):
+            for dist in ("in", "test", *plan.distractors.get(task, ())):
+                if jobs and dist in distributions(task, jobs[0]) + with_distractors(plan)(task, jobs[0]):
                     stats[(row, task, dist)] = cell_stats(out, jobs, dist)
         doc["rows"][row] = {f"{t}/{d}": v for (r, t, d), v in stats.items() if r == row}
 
@@ -489,7 +556,7 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
 
     def seeds_of(row, task):
         return stats.get((row, task, "in"), {}).get("seeds", 0)
-    lines = ["# MS-Bot's Tables 1 and 2 on the simulator", "",
+    lines = ["# MS-Bot's Tables 1-3 on the simulator", "",
              "Small configuration: " + ", ".join(f"{t} {plan.epochs[t]}" for t in plan.tasks)
              + f" epochs x {plan.batches} batches of 32 (lr {plan.lr}, stage-ending "
              f"decisions weighted x{plan.onset_weight:g}), demonstrations per setting (train/validation) "
@@ -542,6 +609,7 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
             lines.append(f"| {LABELS[row]} | {seeds_of(row, 'pouring')} | " + " | ".join(pour_cells(row, "in"))
                          + f" | {m} |")
         lines.append("")
+    lines += distractor_lines(stats, plan)
     doc["targets"] = targets(stats, plan)
     lines += ["## Targets (issue 16, in distribution)", "", *[f"- {t}" for t in doc["targets"]], "",
               "| phase | wall time |", "|---|---|",
@@ -549,6 +617,32 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
                 for k, v in phases.items()],
               f"| total | {fmt_s(sum(v['wall_s'] for v in phases.values())).strip()} |", ""]
     return "\n".join(lines), doc
+
+
+def distractor_lines(stats: dict, plan: Plan) -> list[str]:
+    """Paper Table 3: each method in distribution with a distractor; the undisturbed figure beside it."""
+    cols = [(t, d) for t in plan.tasks for d in plan.distractors.get(t, ())]
+    if not any(stats.get((m, t, d), {}).get("seeds") for m in METHODS for t, d in cols):
+        return []
+    names = {"pouring": "Pouring", "peg_insertion": "Insertion"}
+
+    def cell(row, task, dist):
+        c = stats.get((row, task, dist), {})
+        c = c.get("pouring_all") if task == "pouring" else c.get("insertion")
+        return fmt(c) if c else "-"
+    lines = ["## Visual distractors, in distribution (paper Table 3)", "",
+             "Distractors no demonstration shows: pouring's cups red (`color`); the peg's base green (`color`) or "
+             "clutter by it (`clutter`). Pouring: error in grams over every setting; insertion: successes of "
+             f"{plan.eval_episodes}. Cells: mean ± standard error over training seeds; in brackets the same models "
+             "without the distractor; the paper's real-robot figures in parentheses.", "",
+             "| Method | seeds (pour/peg) | " + " | ".join(f"{names[t]}, {d}" for t, d in cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for row in METHODS:
+        seeds = "/".join(str(stats.get((row, t, "in"), {}).get("seeds", 0)) for t in plan.tasks)
+        lines.append(f"| {LABELS[row]} | {seeds} | " + " | ".join(
+            f"{cell(row, t, d)} [{cell(row, t, 'in')}] ({PAPER_DISTRACTORS[row][f'{t}/{d}']})" for t, d in cols)
+            + " |")
+    return lines + [""]
 
 
 def targets(stats: dict, plan: Plan) -> list[str]:
@@ -638,12 +732,14 @@ def main(argv=None) -> int:
         print(f"paper_table: error: {out} holds a run with another plan ({saved}); choose another --out",
               file=sys.stderr)
         return 2
-    est = estimate(plan)
+    here = calibration_s()
+    est = estimate(plan, here / COST["calibration_s"])
     print(f"plan: {json.dumps(asdict(plan))}")
-    print("estimated wall time per phase (this 2-core CPU, shared):")
+    print(f"estimated wall time per phase (this machine: the calibration workload in {here * 1000:.0f} ms, against "
+          f"{COST['calibration_s'] * 1000:.0f} ms where the costs were measured):")
     for k, v in est.items():
-        print(f"  {k:8s} {fmt_s(v)}")
-    print(f"  {'total':8s} {fmt_s(sum(est.values()))}")
+        print(f"  {k:12s} {fmt_s(v)}")
+    print(f"  {'total':12s} {fmt_s(sum(est.values()))}")
     if a.plan:
         return 0
     out.mkdir(parents=True, exist_ok=True)

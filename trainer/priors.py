@@ -21,7 +21,7 @@ def action_priors(ts: TrainSet, idx, cfg: RunConfig) -> dict:
     them ("trained": the onset and stop weights). A policy's probabilities learn the weighted frequencies, so a
     stage-ending action drawn from them comes early; EvalConfig.prior_correction moves them back (post-hoc logit
     adjustment, Menon et al. 2021). The balanced drawing (train.balance) is left in: undone as well, it made the
-    pouring's rare x+ corrections rarer and the aligning worse (README, "Drawn too early").
+    pouring's rare x+ corrections rarer and the aligning worse (docs/policy-log.md, "Drawn too early").
     "by_stage": the same per stage the decision is taken in (the previous step's stage), S rows of A: the weight
     falls on one action per stage (pouring's first phi- while aligning, first hold while tilting, first phi+ while
     holding), which the frequencies over all samples dilute (phi+ 2.6x) or miss (phi- ~1x)."""
