@@ -23,6 +23,7 @@ printed, with a per-phase time estimate scaled to the machine it runs on (calibr
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -229,9 +230,9 @@ def distributions(task: str, job: Job) -> list[str]:
     return ["in"] + (["test"] if load_task(task).test_sim and not job.ablate else [])
 
 
-def with_distractors(plan: Plan):
+def distractor_runs(plan: Plan, task: str, job: Job) -> list[str]:
     """The distractors phase's evaluations of a job: in distribution, one per distractor (none for ablations)."""
-    return lambda task, job: [] if job.ablate else list(plan.distractors.get(task, ()))
+    return [] if job.ablate else list(plan.distractors.get(task, ()))
 
 
 def first_jobs(plan: Plan) -> list[Job]:
@@ -297,7 +298,7 @@ def estimate(plan: Plan, speed: float = 1.0) -> dict:
         for j in jobs:   # WORKERS at a time
             tr, ev = per_job[(j.task, j.method)]
             est[phase] += (tr + ev * len(distributions(j.task, j))) / WORKERS
-            est["distractors"] += ev * len(with_distractors(plan)(j.task, j)) / WORKERS
+            est["distractors"] += ev * len(distractor_runs(plan, j.task, j)) / WORKERS
     return {k: v * speed for k, v in est.items()}
 
 
@@ -478,7 +479,7 @@ def seeds(out: Path, plan: Plan):
 
 
 def distractors(out: Path, plan: Plan):
-    run_jobs(out, plan, method_jobs(out, plan), with_distractors(plan))
+    run_jobs(out, plan, method_jobs(out, plan), functools.partial(distractor_runs, plan))
 
 
 def method_jobs(out: Path, plan: Plan) -> list[Job]:
@@ -508,19 +509,15 @@ def cell_stats(out: Path, jobs: list[Job], dist: str) -> dict:
     if not runs:
         return doc
     if runs[0]["task"] == "pouring":
-        cols = []
-        for key, value in COLUMNS:   # the paper's columns: episodes of every setting with this mass
-            per = [np.array([e["scores"]["error_g"] for e in r["episodes"] if e["setting"][key] == value])
-                   for r in runs]
+        def over_seeds(keep) -> dict:   # the errors of the episodes `keep` takes, per seed
+            per = [np.array([e["scores"]["error_g"] for e in r["episodes"] if keep(e["setting"])]) for r in runs]
             means = [float(x.mean()) for x in per]
-            cols.append({"mean": float(np.mean(means)), "se": se(means) if len(runs) > 1 else se(per[0]),
-                         "std": float(np.concatenate(per).std()), "seed_means": means,
-                         "episodes": int(sum(len(x) for x in per))})
-        doc["pouring"] = cols
-        every = [np.array([e["scores"]["error_g"] for e in r["episodes"]]) for r in runs]   # all settings pooled
-        means = [float(x.mean()) for x in every]
-        doc["pouring_all"] = {"mean": float(np.mean(means)), "se": se(means) if len(runs) > 1 else se(every[0]),
-                              "seed_means": means}
+            return {"mean": float(np.mean(means)), "se": se(means) if len(runs) > 1 else se(per[0]),
+                    "std": float(np.concatenate(per).std()), "seed_means": means,
+                    "episodes": int(sum(len(x) for x in per))}
+        # the paper's columns: episodes of every setting with this mass; and all settings pooled (Table 3)
+        doc["pouring"] = [over_seeds(lambda s, k=key, v=value: s[k] == v) for key, value in COLUMNS]
+        doc["pouring_all"] = over_seeds(lambda s: True)
     else:
         succ = [r["overall"]["successes"] for r in runs]
         eps = runs[0]["overall"]["episodes"]
@@ -542,9 +539,8 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
     for row in list(METHODS) + list(plan.ablations):
         for task in plan.tasks:
             jobs = [j for j in all_jobs if j.task == task and j.row == row]
-            for dist in ("in", "test", *plan.distractors.get(task, ())):
-                if jobs and dist in distributions(task, jobs[0]) + with_distractors(plan)(task, jobs[0]):
-                    stats[(row, task, dist)] = cell_stats(out, jobs, dist)
+            for dist in (distributions(task, jobs[0]) + distractor_runs(plan, task, jobs[0])) if jobs else ():
+                stats[(row, task, dist)] = cell_stats(out, jobs, dist)
         doc["rows"][row] = {f"{t}/{d}": v for (r, t, d), v in stats.items() if r == row}
 
     def pour_cells(row, dist, paper=True):
