@@ -16,7 +16,7 @@ from .core import PHYSICS_HZ, Env
 from .sensors import View, box
 
 PEG, KEY, BASE, SHOULDER, LID = 1, 2, 4, 8, 16     # collision types, also used as filter category bits
-PEG_W, PEG_L, HOLE_W, CHAMFER = 2.0, 8.0, 2.2, 0.5
+PEG_W, PEG_L, HOLE_W = 2.0, 8.0, 2.2
 CLEARANCE = (HOLE_W - PEG_W) / 2
 BASE_TOP, HOLE_BOTTOM, KEY_Z = 5.0, 1.0, 1.5        # the key's underside sits KEY_Z above the peg's tip
 MASS, K, MAX_COMP = 50.0, 4.0e5, 1.0                # g, dyn/cm (4 N/cm), cm of compliance before the arm stops
@@ -36,6 +36,7 @@ class PegConfig:
     distractor: str | None = None                 # None | "color" (green base) | "clutter" (objects by the base)
     step_scale: float = 5.0                       # official steps (0.75 mm, 0.3 deg) x5: episodes of ~20-50 s
     key_tol_deg: float = 3.0                      # key passes the shoulder within this angle of the keyway
+    chamfer_cm: float = 0.5                       # the bevel of the hole's mouth in x: how far off a peg still slides in
     y_tol_cm: float = 0.6                         # the hole admits the peg within this y offset: its clearance and
     #   chamfer, as in x (0.1 + 0.5 cm); the chamfer then centres it (y is kinematic, so the guide is written out)
     key_error_range_deg: tuple = (20.0, 200.0)    # initial hidden angle from the key to the keyway (+phi)
@@ -73,20 +74,20 @@ class PegEnv(Env):
         self.v, self.vy, self.dphi = np.zeros(2), 0.0, 0.0
         self.space = sp = pymunk.Space()
         sp.gravity, sp.iterations = (0.0, -981.0), 20
-        bx, hw = self.bx, HOLE_W / 2
+        bx, hw, ch = self.bx, HOLE_W / 2, c.chamfer_cm
 
         def static(pts, kind, mask):
             s = pymunk.Poly(sp.static_body, [tuple(p) for p in pts], radius=0.01)
             s.collision_type, s.friction, s.filter = kind, 0.3, pymunk.ShapeFilter(categories=kind, mask=mask)
             sp.add(s)
-        static([(bx - 6, 0), (bx - hw, 0), (bx - hw, BASE_TOP - CHAMFER), (bx - hw - CHAMFER, BASE_TOP),
+        static([(bx - 6, 0), (bx - hw, 0), (bx - hw, BASE_TOP - ch), (bx - hw - ch, BASE_TOP),
                 (bx - 6, BASE_TOP)], BASE, PEG)
-        static([(bx + hw, 0), (bx + 6, 0), (bx + 6, BASE_TOP), (bx + hw + CHAMFER, BASE_TOP),
-                (bx + hw, BASE_TOP - CHAMFER)], BASE, PEG)
+        static([(bx + hw, 0), (bx + 6, 0), (bx + 6, BASE_TOP), (bx + hw + ch, BASE_TOP),
+                (bx + hw, BASE_TOP - ch)], BASE, PEG)
         static([(bx - hw, 0), (bx + hw, 0), (bx + hw, HOLE_BOTTOM), (bx - hw, HOLE_BOTTOM)], BASE, PEG)
         static(box(bx, -1, 200, 2), BASE, PEG)                                               # table
         static(box(bx, BASE_TOP - 0.25, HOLE_W, 0.5), SHOULDER, KEY)       # where the keyway is not
-        static(box(bx, BASE_TOP - 0.1, HOLE_W + 2 * CHAMFER, 0.2), LID, PEG)   # mouth, closed when off in y
+        static(box(bx, BASE_TOP - 0.1, HOLE_W + 2 * ch, 0.2), LID, PEG)   # mouth, closed when off in y
         self.peg = peg = pymunk.Body(MASS, float("inf"))                  # held upright by the gripper
         peg.position = (self.g[0], self.g[1] - PEG_L)
         body = pymunk.Poly(peg, box(0, PEG_L / 2, PEG_W, PEG_L).tolist(), radius=0.03)
