@@ -263,6 +263,20 @@ def test_peg_hole_admits_its_chamfer_in_y_as_in_x(dy_cm, enters):
         assert abs(env.gy - env.by) <= 0.1 + 1e-9
 
 
+@pytest.mark.parametrize("chamfer_cm,enters", [(0.5, True), (0.25, False)])
+def test_peg_chamfer_sets_how_far_off_in_x_the_peg_slides_in(chamfer_cm, enters):
+    """0.45 cm off in x the default bevel (0.5 cm) guides the peg in; half of it leaves the peg on the base's top."""
+    env = sim.make("peg_insertion", sensors=NONE, chamfer_cm=chamfer_cm)
+    env.reset(0)
+    env.g[0], env.gy = env.bx + 0.45, env.by          # above the hole in y, off in x
+    env.peg.position = (env.g[0], env.g[1] - 8.0)
+    for _ in range(60):
+        _, _, term, _, info = env.step(env.move_for(np.array([0, 0, -1, 0])))
+        if term:
+            break
+    assert (info["truth"]["insertion_depth_m"] > 0.01) == enters, info["truth"]["insertion_depth_m"]
+
+
 def test_unknown_param_and_distractors():
     with pytest.raises(TypeError):
         sim.make("pouring", bogus=1)
