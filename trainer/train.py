@@ -405,7 +405,12 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                     score = selection_score(metrics, tc.select)
                     with open(out / "metrics.jsonl", "a") as f:
                         f.write(json.dumps(metrics) + "\n")
-                    if score >= best:
+                    # the warm-up's model is never best.pt when epochs follow it: MS-Bot's stage tokens are set
+                    # after its training, so it is validated with a query its head never learnt from, and any
+                    # method is still half-trained there (pouring, seeds 0-9: the two runs whose noisy validation
+                    # chose it failed nearly every pour, 33.0 and 31.1 g; their last epochs 3.4 and 4.4 g)
+                    eligible = epoch + 1 > tc.warmup_epochs or tc.epochs <= tc.warmup_epochs
+                    if eligible and score >= best:
                         best = score
                         save_torch(out / "best.pt", {"model": policy.state_dict(), "epoch": epoch + 1,
                                                      "metrics": metrics})

@@ -164,6 +164,18 @@ def test_balanced_sampling_draws_rare_actions_more_and_checkpoints_by_onset(pour
     assert cfg.train.select == "onset" and pre.downsample == 2 and model.encoders["rgb"].backbone.keypoints
 
 
+def test_best_checkpoint_is_never_the_warm_up_epoch_when_epochs_follow(pouring_ts, tmp_path, monkeypatch):
+    """A validation score that ranks the warm-up first (as a noisy onset error did for two pouring seeds, whose
+    warm-up models then failed nearly every pour) still leaves best.pt to a later epoch; a run of the warm-up alone
+    keeps it."""
+    import trainer.train as tt
+    monkeypatch.setattr(tt, "selection_score", lambda metrics, select: -float(metrics["epoch"]))   # epoch 1 first
+    train(pouring_ts / "ts", tmp_path / "run", tiny(train__epochs=3, train__max_batches=1), quiet=True)
+    assert torch.load(tmp_path / "run" / "best.pt", weights_only=False)["epoch"] == 2
+    train(pouring_ts / "ts", tmp_path / "alone", tiny(train__epochs=1, train__max_batches=1), quiet=True)
+    assert torch.load(tmp_path / "alone" / "best.pt", weights_only=False)["epoch"] == 1
+
+
 def test_checkpoint_choice_prefers_timely_decisions_over_frame_accuracy():
     from trainer.train import selection_score
     repeat = {"val_acc": 0.90, "val_onset_err": 40.0, "val_balanced_acc": 0.5, "train_acc": 0.9}
