@@ -69,7 +69,7 @@ def main(argv=None) -> int:
         args.demos, args.device, args.episodes, args.train_minutes = 2, "cpu", 1, 0.5
     import torch
 
-    from collector import UserError
+    from collector import Dataset, UserError
     from labeler.rules import label_dataset
     from trainer.config import check_device, make_config
     from trainer.evaluate import EvalConfig, evaluate
@@ -89,7 +89,6 @@ def main(argv=None) -> int:
             report["gpu"] = torch.cuda.get_device_name(0)
         report["demos"] = collect(out / "data", args.demos, args.workers)
         phase("collect")
-        from collector import Dataset
         with Dataset(out / "data") as ds:
             label_dataset(ds)
         phase("label")

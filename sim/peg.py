@@ -36,9 +36,8 @@ class PegConfig:
     distractor: str | None = None                 # None | "color" (green base) | "clutter" (objects by the base)
     step_scale: float = 5.0                       # official steps (0.75 mm, 0.3 deg) x5: episodes of ~20-50 s
     key_tol_deg: float = 3.0                      # key passes the shoulder within this angle of the keyway
-    chamfer_cm: float = 0.5                       # the bevel of the hole's mouth in x: how far off a peg still slides in
-    y_tol_cm: float = 0.6                         # the hole admits the peg within this y offset: its clearance and
-    #   chamfer, as in x (0.1 + 0.5 cm); the chamfer then centres it (y is kinematic, so the guide is written out)
+    chamfer_cm: float = 0.5                       # the bevel of the hole's mouth: the hole admits the peg within its
+    #   clearance plus this, in x by the bevel's shape and in y as written out (y is kinematic); the bevel then centres it
     key_error_range_deg: tuple = (20.0, 200.0)    # initial hidden angle from the key to the keyway (+phi)
     max_seconds: float = 120.0
     expert_noise: float = 1.0
@@ -112,7 +111,7 @@ class PegEnv(Env):
         arb.process_collision = not self._aligned()
 
     def _gate_mouth(self, arb, space, data):
-        arb.process_collision = abs(self.gy - self.by) > self.cfg.y_tol_cm
+        arb.process_collision = abs(self.gy - self.by) > CLEARANCE + self.cfg.chamfer_cm
 
     def _key_hit(self, arb, space, data):
         self.key_force = arb.total_impulse.length * PHYSICS_HZ / 1e5          # newtons

@@ -263,12 +263,14 @@ def test_peg_hole_admits_its_chamfer_in_y_as_in_x(dy_cm, enters):
         assert abs(env.gy - env.by) <= 0.1 + 1e-9
 
 
+@pytest.mark.parametrize("axis", ["x", "y"])
 @pytest.mark.parametrize("chamfer_cm,enters", [(0.5, True), (0.25, False)])
-def test_peg_chamfer_sets_how_far_off_in_x_the_peg_slides_in(chamfer_cm, enters):
-    """0.45 cm off in x the default bevel (0.5 cm) guides the peg in; half of it leaves the peg on the base's top."""
+def test_peg_chamfer_sets_how_far_off_the_peg_slides_in(chamfer_cm, enters, axis):
+    """0.45 cm off in x or in y the default bevel (0.5 cm) guides the peg in; half of it leaves the peg on the
+    base's top: the y tolerance follows the chamfer as x does."""
     env = sim.make("peg_insertion", sensors=NONE, chamfer_cm=chamfer_cm)
     env.reset(0)
-    env.g[0], env.gy = env.bx + 0.45, env.by          # above the hole in y, off in x
+    env.g[0], env.gy = env.bx + 0.45 * (axis == "x"), env.by + 0.45 * (axis == "y")
     env.peg.position = (env.g[0], env.g[1] - 8.0)
     for _ in range(60):
         _, _, term, _, info = env.step(env.move_for(np.array([0, 0, -1, 0])))
