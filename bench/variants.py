@@ -16,7 +16,8 @@ aligning:0+holding_still:0.5; the plan's for the method), stage_prior (evaluatio
 replacing the method's there, as aligning:0; the plan's), prior and prior_by (evaluation only:
 EvalConfig.prior_correction and prior_by; the plan's for the method), eval_seed (evaluate on other episodes than the
 table's, e.g. to choose T), and any config field as section.field (model.downsample=1, model.blur_p=0.5;
-train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after every epoch; null sets None; a field
+train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after every epoch, which act as the
+variant's evaluation does; null sets None; a field
 that does not exist stops the run before it trains). Unset keys take the paper table's plan for the task. Default
 variants: pouring, the table's setting, without its history dropout, without its progress head, and without its
 weighting (balance 0, onset weight 1); peg, the table's setting and no_state.
@@ -86,6 +87,8 @@ def configure(task: str, variant: str, quick: bool):
     cfg = make_config(method, ablate, plan.config, **options)
     for k, v in o.items():   # the variant's own settings win, null included (make_config skips None)
         override(cfg, k, value(v))
+    if cfg.train.rollouts and "train.rollout_decoding" not in o:   # rollouts act as the evaluation will
+        cfg.train.rollout_decoding = decode
     cfg.model.check()
     if fixed:
         cfg.augment.fix(fixed.split("+"))

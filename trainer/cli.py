@@ -7,6 +7,8 @@ import json
 def register(sub):
     """Add this package's subcommands to the msbot parser."""
     from collector.format.curation import add_curation_args
+
+    from .cli_eval import add_decoding_args
     p = sub.add_parser("trainset", help="build a preprocessed, memory-mapped training set from curated episodes")
     tsub = p.add_subparsers(dest="trainset_action", required=True, metavar="ACTION")
     q = tsub.add_parser("build", help="preprocess the selected episodes once (images, log-mel audio, history)")
@@ -69,6 +71,7 @@ def register(sub):
                    help="after every epoch past the warm-up, run the policy for N episodes per task setting in the "
                         "simulator (the same episodes each epoch, kept in OUT/rollouts/) and log their scores "
                         "(default 0: none)")
+    add_decoding_args(p, "rollout-", "the rollouts act")   # best.pt chosen by the decoding it is evaluated with
     p.add_argument("--stage-samples", type=int, metavar="N",
                    help="MS-Bot's stage tokens: the mean state token over at most N training samples a stage "
                         "(default: all)")
@@ -98,7 +101,9 @@ def cmd_trainset_build(args):
 def cmd_train(args):
     from collector import UserError
 
+    from .cli_eval import decoding_from_args
     from .config import make_config
+    from .evaluate import EvalConfig
     from .train import train
     for name in ("epochs", "batch_size", "threads", "max_batches"):
         v = getattr(args, name)
@@ -127,6 +132,9 @@ def cmd_train(args):
                       train__balance=args.balance, train__select=args.select, train__precision=args.precision,
                       train__rollouts=args.rollouts, train__balance_by=args.balance_by,
                       train__stage_samples=args.stage_samples)
+    decoding = decoding_from_args(args, "rollout-")
+    cfg.train.rollout_decoding = {k: v for k, v in decoding.items() if v != getattr(EvalConfig, k, None)
+                                  and v != {}}   # only what differs from argmax, so config.json says what is set
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
     m = train(args.trainset, args.out, cfg, resume=args.resume)

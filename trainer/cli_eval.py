@@ -25,22 +25,51 @@ def register(sub):
     p.add_argument("--history-keep", type=int, metavar="K",
                    help="MS-Bot reads only its last K actions, the older as padding (0: none): does the policy act "
                         "by repeating its own moves? (default: the whole history, as trained)")
-    p.add_argument("--temperature", type=float, default=0.0, metavar="T",
-                   help="act by drawing from softmax(logits / T), seeded per episode, instead of the most likely "
+    add_decoding_args(p)
+    p.set_defaults(func=cmd_eval)
+
+
+def add_decoding_args(p, prefix: str = "", what: str = "act"):
+    """How a policy picks its action from the logits (EvalConfig's decoding fields): `msbot eval`'s options, and
+    `msbot train --rollout-...` for the rollouts that choose best.pt."""
+    p.add_argument(f"--{prefix}temperature", type=float, default=0.0, metavar="T",
+                   help=f"{what} by drawing from softmax(logits / T), seeded per episode, instead of the most likely "
                         "action (default 0: argmax, as the paper)")
-    p.add_argument("--stage-temperature", default="", metavar="STAGE=T,...",
+    p.add_argument(f"--{prefix}stage-temperature", default="", metavar="STAGE=T,...",
                    help="per stage the decision is taken in (the spec's rules on the actions so far), a temperature "
-                        "replacing --temperature there, e.g. aligning=0: aim by argmax, draw the rest")
-    p.add_argument("--stage-prior", default="", metavar="STAGE=TAU,...",
-                   help="per stage the decision is taken in, a prior correction replacing --prior-correction "
+                        f"replacing --{prefix}temperature there, e.g. aligning=0: aim by argmax, draw the rest")
+    p.add_argument(f"--{prefix}stage-prior", default="", metavar="STAGE=TAU,...",
+                   help=f"per stage the decision is taken in, a prior correction replacing --{prefix}prior-correction "
                         "there, e.g. aligning=0: aim on the logits as trained, correct the rest")
-    p.add_argument("--prior-correction", type=float, default=0.0, metavar="TAU",
-                   help="act on logits - TAU * log(loss-weighted / demonstrated action frequency): takes the onset "
-                        "and stop weights' share back out (default 0: the logits as trained)")
-    p.add_argument("--prior-by", default="all", metavar="all|stage",
+    p.add_argument(f"--{prefix}prior-correction", type=float, default=0.0, metavar="TAU",
+                   help=f"{what} on logits - TAU * log(loss-weighted / demonstrated action frequency): takes the "
+                        "onset and stop weights' share back out (default 0: the logits as trained)")
+    p.add_argument(f"--{prefix}prior-by", default="all", metavar="all|stage",
                    help="those frequencies over every training sample (all, the default), or per stage the "
                         "decision is taken in (stage: the stage the spec's rules give the actions taken so far)")
-    p.set_defaults(func=cmd_eval)
+
+
+def decoding_from_args(args, prefix: str = "") -> dict:
+    """The options of add_decoding_args as EvalConfig fields."""
+    from collector import UserError
+
+    from .evaluate import parse_per_stage
+
+    def get(name):
+        return getattr(args, prefix.replace("-", "_") + name)
+
+    def numbers(name):
+        option = f"--{prefix}{name.replace('_', '-')}"
+        out = {}
+        for stage, value in parse_per_stage(get(name), option).items():
+            try:
+                out[stage] = float(value)
+            except ValueError:
+                raise UserError(f"{option} {stage}={value!r}: not a number") from None
+        return out
+    return {"temperature": get("temperature"), "prior_correction": get("prior_correction"),
+            "prior_by": get("prior_by"), "stage_temperature": numbers("stage_temperature"),
+            "stage_prior": numbers("stage_prior")}
 
 
 def cmd_eval(args):
@@ -49,7 +78,7 @@ def cmd_eval(args):
     from collector import UserError
     from collector.cli.parsing import parse_params
 
-    from .evaluate import EvalConfig, evaluate, parse_per_stage
+    from .evaluate import EvalConfig, evaluate
     if args.max_seconds is not None and args.max_seconds <= 0:
         raise UserError("--max-seconds must be positive")
     sim = {}
@@ -61,10 +90,7 @@ def cmd_eval(args):
     cfg = EvalConfig(episodes=args.episodes, seed=args.seed, params=parse_params(args.params),
                      distractor=args.distractor, test_range=args.test_range, sim_params=sim,
                      max_seconds=args.max_seconds, name=args.name, checkpoint=args.checkpoint, device=args.device,
-                     precision=args.precision, history_keep=args.history_keep,
-                     temperature=args.temperature, prior_correction=args.prior_correction,
-                     prior_by=args.prior_by, stage_temperature=parse_per_stage(args.stage_temperature),
-                     stage_prior=parse_per_stage(args.stage_prior, "--stage-prior"))
+                     precision=args.precision, history_keep=args.history_keep, **decoding_from_args(args))
     r = evaluate(args.run, cfg)
     for s in r["settings"]:
         setting = ", ".join(f"{k}={v}" for k, v in s["parameters"].items()) or "(one setting)"

@@ -37,6 +37,10 @@ class TrainConfig:
     #   warm-up (and after the last), with seeds of their own (ROLLOUT_SEED): the task done, not the next action
     #   guessed, as diffusion_policy scores its checkpoints; their scores go to metrics.jsonl as rollout_*
     rollout_seconds: float | None = None   # a rollout's time limit (None: msbot eval's, 1.5 x the longest demo)
+    # how the rollouts act, as EvalConfig's fields of that name (temperature, prior_correction, prior_by,
+    #   stage_temperature, stage_prior; empty: argmax, as the paper acts): a checkpoint is chosen by the decoding
+    #   it will be evaluated with, since one that never tilts back by argmax may pour to the gram when drawn
+    rollout_decoding: dict = field(default_factory=dict)
     balance: float = 0.0          # draw samples with probability ~ frequency(action)^-balance (0: uniform
     #   shuffling; 1: every action equally often); the rare stage-ending actions are otherwise a few per batch
     balance_by: str = "action"    # the classes balanced sampling evens out: action | stage_action

@@ -89,16 +89,9 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     check_device(cfg.device)
     if cfg.history_keep is not None and cfg.history_keep < 0:
         raise UserError(f"--history-keep {cfg.history_keep}: must not be negative")
-    if cfg.temperature < 0:
-        raise UserError(f"--temperature {cfg.temperature}: must not be negative")
-    if cfg.prior_correction < 0:
-        raise UserError(f"--prior-correction {cfg.prior_correction}: must not be negative")
-    if cfg.prior_by not in ("all", "stage"):
-        raise UserError(f"--prior-by {cfg.prior_by!r}: choose all or stage")
     policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
+    policy.stage_temperature, policy.stage_prior = check_decoding(cfg, policy.spec)
     policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
-    policy.stage_temperature = per_stage(policy.spec, cfg.stage_temperature)
-    policy.stage_prior = per_stage(policy.spec, cfg.stage_prior, "--stage-prior")
     policy.prior_correction, policy.prior_by = cfg.prior_correction, cfg.prior_by
     policy.logit_shift()   # a run without the frequencies fails here, in one line
     spec = policy.spec
@@ -209,6 +202,18 @@ def save_analysis(root, episode_id: str, policy, spec, model: str) -> str | None
 
 
 # ---------------------------------------------------------------- configuration
+
+def check_decoding(cfg: EvalConfig, spec) -> tuple[dict[int, float], dict[int, float]]:
+    """How the policy acts, checked: a UserError naming the option; returns the per-stage temperatures and prior
+    corrections by the stage's index."""
+    if cfg.temperature < 0:
+        raise UserError(f"--temperature {cfg.temperature}: must not be negative")
+    if cfg.prior_correction < 0:
+        raise UserError(f"--prior-correction {cfg.prior_correction}: must not be negative")
+    if cfg.prior_by not in ("all", "stage"):
+        raise UserError(f"--prior-by {cfg.prior_by!r}: choose all or stage")
+    return per_stage(spec, cfg.stage_temperature), per_stage(spec, cfg.stage_prior, "--stage-prior")
+
 
 def per_stage(spec, by_name: dict, option: str = "--stage-temperature") -> dict[int, float]:
     """--stage-temperature or --stage-prior by stage name -> by the stage's index in the spec, each checked."""

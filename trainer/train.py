@@ -175,6 +175,28 @@ def check_train_options(tc: TrainConfig):
         raise UserError(f"--rollouts {tc.rollouts}: must not be negative")
     if tc.select == "rollout" and tc.rollouts < 1:
         raise UserError("--select rollout: needs --rollouts, at least 1 episode per setting")
+    if tc.rollout_decoding and tc.rollouts < 1:
+        raise UserError(f"--rollout-{next(iter(tc.rollout_decoding)).replace('_', '-')}: how the rollouts act; "
+                        "needs --rollouts")
+    unknown = sorted(set(tc.rollout_decoding) - set(ROLLOUT_DECODING))
+    if unknown:
+        raise UserError(f"rollout_decoding: {unknown[0]!r} is not a decoding field; choose from "
+                        + ", ".join(ROLLOUT_DECODING))
+    for key in ("stage_temperature", "stage_prior"):
+        if not isinstance(tc.rollout_decoding.get(key, {}), dict):
+            raise UserError(f"rollout_decoding.{key}: expected a mapping stage -> number")
+
+
+ROLLOUT_DECODING = ("temperature", "prior_correction", "prior_by", "stage_temperature", "stage_prior")
+
+
+def rollout_config(tc: TrainConfig, spec, epoch: int = 0, device="cpu"):
+    """The EvalConfig of an epoch's rollouts, checked (a bad decoding stops the run before it trains)."""
+    from .evaluate import EvalConfig, check_decoding
+    cfg = EvalConfig(episodes=max(tc.rollouts, 1), seed=ROLLOUT_SEED + 100 * tc.seed, device=str(device),
+                     name=f"epoch-{epoch}", max_seconds=tc.rollout_seconds, **tc.rollout_decoding)
+    check_decoding(cfg, spec)
+    return cfg
 
 
 def rollout_scores(metrics: dict) -> dict:
@@ -302,6 +324,8 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     check_device(cfg.train.device)
     check_train_options(cfg.train)
     ts = TrainSet(trainset)
+    if cfg.train.rollouts:
+        rollout_config(cfg.train, ts.spec)   # a decoding the task cannot take stops the run before it trains
     views = {m for m, kind, _ in ts.info.modalities if kind in ("image", "depth")}   # what the crop moves
     if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none):
         cfg.augment.fix(ts.info.fixed_cameras)   # no crop and, as --fixed-view, no colour jitter
@@ -428,15 +452,13 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
 def rollouts(out: Path, model, ts: TrainSet, tc: TrainConfig, epoch: int, device) -> dict:
     """The epoch's policy in closed loop (trainer/evaluate.py): `tc.rollouts` episodes per setting, the same
     episodes every epoch, recorded in RUN/rollouts/epoch-N; returns the mean of every score."""
-    from .evaluate import EvalConfig
     from .evaluate import evaluate as closed_loop
     from .infer import Policy
     where = out / "rollouts" / f"epoch-{epoch}"
     if (where / "results.json").exists():   # an epoch redone after a crash: its first rollouts are kept aside
         where.rename(where.with_name(f"{where.name}.superseded-{time.strftime('%Y%m%d-%H%M%S')}"))
     policy = Policy(model, ts.info, ts.pre, ts.spec, str(device))
-    cfg = EvalConfig(episodes=tc.rollouts, seed=ROLLOUT_SEED + 100 * tc.seed, device=str(device),
-                     name=f"epoch-{epoch}", max_seconds=tc.rollout_seconds)
+    cfg = rollout_config(tc, ts.spec, epoch, device)
     r = closed_loop(out, cfg, quiet=True, policy=policy, out=where)
     return {k: v["mean"] for k, v in r["overall"]["scores"].items()}
 

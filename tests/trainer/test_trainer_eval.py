@@ -266,8 +266,9 @@ def test_test_range_comes_from_the_spec(tmp_path):
 def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_trainset):
     """--rollouts: after the warm-up epoch the epoch's policy pours in the simulator on episodes of its own; the
     scores land in metrics.jsonl, the episodes in RUN/rollouts/, and best.pt is the epoch whose pours were closest.
-    The rollouts drive the very policy that is saved: `msbot eval` of the last checkpoint on the same seeds repeats
-    them exactly."""
+    The rollouts drive the very policy that is saved, acting as their decoding says (drawn here, aimed by argmax):
+    `msbot eval` of the last checkpoint on the same seeds with that decoding repeats them exactly, and by plain
+    argmax it acts otherwise."""
     from trainer.evaluate import EvalConfig, evaluate
     from trainer.config import make_config
     from trainer.train import ROLLOUT_SEED, train
@@ -276,6 +277,8 @@ def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_tra
                       model__param_dim=8, train__batch_size=8, train__threads=1, train__max_batches=2,
                       train__epochs=3, train__ema=0.9, train__rollouts=1, train__rollout_seconds=2.0,
                       train__select="rollout")
+    decoding = {"temperature": 1.0, "stage_temperature": {"aligning": 0.0}}
+    cfg.train.rollout_decoding = decoding
     train(pouring_trainset / "ts", out, cfg, quiet=True)
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert "rollout_error_g" not in lines[0]                      # the warm-up epoch is not rolled out
@@ -284,23 +287,38 @@ def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_tra
     for epoch, err in errors.items():
         r = json.loads((out / "rollouts" / f"epoch-{epoch}" / "results.json").read_text())
         assert len(r["episodes"]) == 4                             # one per setting (initial x target mass)
+        assert r["config"]["temperature"] == 1.0 and r["config"]["stage_temperature"] == {"aligning": 0.0}
         assert {e["seed"] for e in r["episodes"]} == {ROLLOUT_SEED}
         assert err == pytest.approx(np.mean([e["scores"]["error_g"] for e in r["episodes"]]))
         with Dataset(out / "rollouts" / f"epoch-{epoch}" / "dataset") as ds:
             assert len(ds.catalog.episodes()) == 4
     best = torch.load(out / "best.pt", weights_only=False)
     assert best["epoch"] == min(errors, key=lambda e: (errors[e], -e))   # ties: the later epoch (score >= best)
-    again = evaluate(out, EvalConfig(episodes=1, seed=ROLLOUT_SEED, max_seconds=2.0, checkpoint="last", name="last"),
-                     quiet=True)
-    last = json.loads((out / "rollouts" / "epoch-3" / "results.json").read_text())
-    assert [e["scores"] for e in again["episodes"]] == [e["scores"] for e in last["episodes"]]
+    def actions(where):
+        with Dataset(where / "dataset") as ds:
+            out = []
+            for row in sorted(ds.catalog.episodes(), key=lambda r: sorted(r.parameters.items())):
+                with ds.open(row.id) as ep:
+                    out.append(ep.actions().tolist())
+            return out
+    for name, how in (("last", decoding), ("argmax", {})):
+        evaluate(out, EvalConfig(episodes=1, seed=ROLLOUT_SEED, max_seconds=2.0, checkpoint="last", name=name,
+                                 **how), quiet=True)
+    rolled = actions(out / "rollouts" / "epoch-3")
+    assert actions(out / "eval" / "last") == rolled
+    assert actions(out / "eval" / "argmax") != rolled
 
 
 def test_select_rollout_needs_rollouts(pouring_trainset, tmp_path, monkeypatch, capsys):
     from trainer.train import selection_score
     ts = str(pouring_trainset / "ts")
     for argv, word in ((["--select", "rollout"], "rollout"), (["--rollouts", "-1"], "rollout"),
-                       (["--select", "rollouts", "--rollouts", "2"], "rollout"), (["--stage-samples", "0"], "stage")):
+                       (["--select", "rollouts", "--rollouts", "2"], "rollout"), (["--stage-samples", "0"], "stage"),
+                       # how the rollouts act: checked against the task before training, and only with rollouts
+                       (["--rollouts", "1", "--rollout-stage-temperature", "tilting=0"], "no such stage"),
+                       (["--rollouts", "1", "--rollout-temperature", "-1"], "negative"),
+                       (["--rollouts", "1", "--rollout-prior-by", "episode"], "all or stage"),
+                       (["--rollout-temperature", "1"], "needs --rollouts")):
         # checked before anything is written: each try may use the same directory
         assert msbot(["train", ts, str(tmp_path / "r"), "--max-batches", "1", "--epochs", "1", *argv],
                      monkeypatch) == 2
