@@ -457,7 +457,8 @@ def rollouts(out: Path, model, ts: TrainSet, tc: TrainConfig, epoch: int, device
     where = out / "rollouts" / f"epoch-{epoch}"
     if (where / "results.json").exists():   # an epoch redone after a crash: its first rollouts are kept aside
         where.rename(where.with_name(f"{where.name}.superseded-{time.strftime('%Y%m%d-%H%M%S')}"))
-    policy = Policy(model, ts.info, ts.pre, ts.spec, str(device))
+    action_prior = json.loads((out / "config.json").read_text()).get("action_prior")   # for a prior correction
+    policy = Policy(model, ts.info, ts.pre, ts.spec, str(device), action_prior=action_prior)
     cfg = rollout_config(tc, ts.spec, epoch, device)
     r = closed_loop(out, cfg, quiet=True, policy=policy, out=where)
     return {k: v["mean"] for k, v in r["overall"]["scores"].items()}

@@ -266,7 +266,8 @@ def test_test_range_comes_from_the_spec(tmp_path):
 def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_trainset):
     """--rollouts: after the warm-up epoch the epoch's policy pours in the simulator on episodes of its own; the
     scores land in metrics.jsonl, the episodes in RUN/rollouts/, and best.pt is the epoch whose pours were closest.
-    The rollouts drive the very policy that is saved, acting as their decoding says (drawn here, aimed by argmax):
+    The rollouts drive the very policy that is saved, acting as their decoding says (drawn with the prior correction
+    by stage here, aimed by argmax):
     `msbot eval` of the last checkpoint on the same seeds with that decoding repeats them exactly, and by plain
     argmax it acts otherwise."""
     from trainer.evaluate import EvalConfig, evaluate
@@ -277,7 +278,8 @@ def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_tra
                       model__param_dim=8, train__batch_size=8, train__threads=1, train__max_batches=2,
                       train__epochs=3, train__ema=0.9, train__rollouts=1, train__rollout_seconds=2.0,
                       train__select="rollout")
-    decoding = {"temperature": 1.0, "stage_temperature": {"aligning": 0.0}}
+    decoding = {"temperature": 1.0, "stage_temperature": {"aligning": 0.0}, "prior_correction": 1.0,
+                "prior_by": "stage"}
     cfg.train.rollout_decoding = decoding
     train(pouring_trainset / "ts", out, cfg, quiet=True)
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -287,7 +289,7 @@ def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_tra
     for epoch, err in errors.items():
         r = json.loads((out / "rollouts" / f"epoch-{epoch}" / "results.json").read_text())
         assert len(r["episodes"]) == 4                             # one per setting (initial x target mass)
-        assert r["config"]["temperature"] == 1.0 and r["config"]["stage_temperature"] == {"aligning": 0.0}
+        assert {k: r["config"][k] for k in decoding} == decoding
         assert {e["seed"] for e in r["episodes"]} == {ROLLOUT_SEED}
         assert err == pytest.approx(np.mean([e["scores"]["error_g"] for e in r["episodes"]]))
         with Dataset(out / "rollouts" / f"epoch-{epoch}" / "dataset") as ds:
