@@ -92,6 +92,9 @@ class Plan:
     # align yet (x+ recall 0.09): over 5 epochs the onset error chose epoch 1's model, 0/10; accuracy chose epoch 3's,
     # 3/10 (over 15 epochs 8/10)
     select: dict = field(default_factory=lambda: {"pouring": "onset", "peg_insertion": "acc"})
+    # closed-loop rollouts per setting after every epoch past the warm-up (trainer TrainConfig.rollouts), acting with
+    # the method's decoding below; with select "rollout" they choose best.pt. 0: none (the table's runs)
+    rollouts: dict = field(default_factory=lambda: {"pouring": 0, "peg_insertion": 0})
     # per task: the warm-up epoch (stage tokens set after it) and the rest; the peg's 110 demonstrations need more
     # (MS-Bot inserted 3/10 after 5 epochs, 8/10 after 15; after 10, in the paper table, 6, 8 and 8 over three seeds)
     epochs: dict = field(default_factory=lambda: {"pouring": 5, "peg_insertion": 10})
@@ -293,6 +296,8 @@ def estimate(plan: Plan, speed: float = 1.0) -> dict:
             if m == "msbot":
                 train_s += stage_tokens * COST["val"]   # the stage tokens
             eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task]
+            epochs_rolled = max(plan.epochs[task] - 1, 1)   # every epoch past the warm-up
+            train_s += epochs_rolled * n_set * plan.rollouts[task] * eval_steps * COST["eval_step"][task]
             per_job[(task, m)] = (train_s, eval_s)
     for phase, jobs in (("first", first_jobs(plan)), ("seeds", seed_jobs(plan, {t: "mulsa" for t in plan.tasks}))):
         for j in jobs:   # WORKERS at a time
@@ -363,18 +368,27 @@ def results(out: Path, job: Job, dist: str) -> dict | None:
     return json.loads(f.read_text()) if f.exists() else None
 
 
-def train_job(out: Path, plan: Plan, job: Job, threads: int) -> str:
-    """One training (resumed from its last epoch where one was cut short); returns its summary line."""
-    import torch
-    torch.set_num_threads(threads)
+def run_config(plan: Plan, job: Job, threads: int):
+    """The RunConfig a job trains with: the plan's options for its task and method."""
     from trainer.config import make_config
-    from trainer.train import train as train_run
-    run = run_dir(out, job)
     cfg = make_config(job.method, job.ablate, plan.config, train__epochs=plan.epochs[job.task],
                       train__max_batches=plan.batches, train__seed=job.seed, train__lr=plan.lr,
                       train__balance=plan.balance, train__threads=threads,
                       train__val_episodes=plan.val_episodes, train__select=plan.select[job.task],
-                      loss__onset_weight=plan.onset_weight, **plan.options(job.task, job.method, job.ablate))
+                      loss__onset_weight=plan.onset_weight, train__rollouts=plan.rollouts[job.task],
+                      **plan.options(job.task, job.method, job.ablate))
+    if cfg.train.rollouts:   # the rollouts act as the table's evaluation will
+        cfg.train.rollout_decoding = plan.decoding(job.task, job.method)
+    return cfg
+
+
+def train_job(out: Path, plan: Plan, job: Job, threads: int) -> str:
+    """One training (resumed from its last epoch where one was cut short); returns its summary line."""
+    import torch
+    torch.set_num_threads(threads)
+    from trainer.train import train as train_run
+    run = run_dir(out, job)
+    cfg = run_config(plan, job, threads)
     t0 = time.perf_counter()
     m = train_run(out / "trainsets" / job.task, run, cfg, resume=(run / "checkpoint.pt").exists(), quiet=True)
     return (f"  trained {job.name} in {fmt_s(time.perf_counter() - t0).strip()}: epoch {m['epoch']}, train acc "
@@ -706,6 +720,9 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, help="closed-loop episodes per setting (default 10)")
     ap.add_argument("--seeds", type=int, help="training seeds of MS-Bot and the best baseline (default 3)")
     ap.add_argument("--epochs", type=int, help="training epochs of every task (default: pouring 5, peg 10)")
+    ap.add_argument("--rollouts", type=int, metavar="N",
+                    help="best.pt by N closed-loop rollouts per setting after every epoch past the warm-up, acting "
+                         "as the evaluation does (default: by the validation metrics, no rollouts)")
     ap.add_argument("--tasks", help=f"comma-separated subset of {','.join(TASKS)} (default both)")
     a = ap.parse_args(argv)
     plan = Plan.quick() if a.quick else Plan()
@@ -715,6 +732,12 @@ def main(argv=None) -> int:
                 print(f"paper_table: error: --{k.split('_')[-1]} must be at least 1", file=sys.stderr)
                 return 2
             setattr(plan, k, {t: v for t in TASKS} if k == "epochs" else v)
+    if a.rollouts is not None:
+        if a.rollouts < 1:
+            print("paper_table: error: --rollouts must be at least 1", file=sys.stderr)
+            return 2
+        plan.rollouts = {t: a.rollouts for t in TASKS}
+        plan.select = {t: "rollout" for t in TASKS}
     if a.tasks:
         tasks = tuple(t.strip() for t in a.tasks.split(",") if t.strip())
         bad = [t for t in tasks if t not in TASKS]
@@ -724,7 +747,9 @@ def main(argv=None) -> int:
         plan.tasks = tuple(t for t in TASKS if t in tasks)
     out = Path(a.out)
     saved = out / "plan.json"
-    if saved.exists() and json.loads(saved.read_text()) != json.loads(json.dumps(asdict(plan))):
+    # a plan.json from before a field existed holds that field's default
+    as_json = lambda p: json.loads(json.dumps(asdict(p)))   # noqa: E731  (tuples and lists alike)
+    if saved.exists() and as_json(Plan.from_dict(json.loads(saved.read_text()))) != as_json(plan):
         print(f"paper_table: error: {out} holds a run with another plan ({saved}); choose another --out",
               file=sys.stderr)
         return 2
