@@ -81,6 +81,10 @@ COST = {"record": {"pouring": 6.1, "peg_insertion": 1.3},     # per scripted epi
         "calibration_s": 0.058 / 0.33}
 
 
+# what a plan.json written before a field of Plan existed did in that field's place
+LEGACY = {"rollouts": {t: 0 for t in TASKS}, "checkpoint": {t: "best" for t in TASKS}}
+
+
 @dataclass
 class Plan:
     # demonstrations per setting, (train, validation): the paper's 20 / 10 for pouring, whose model pools its four
@@ -95,6 +99,12 @@ class Plan:
     # closed-loop rollouts per setting after every epoch past the warm-up (trainer TrainConfig.rollouts), acting with
     # the method's decoding below; with select "rollout" they choose best.pt. 0: none (the table's runs)
     rollouts: dict = field(default_factory=lambda: {"pouring": 0, "peg_insertion": 0})
+    # the weights each task's runs are evaluated with: best.pt (chosen by `select`) or the last epoch's. Pouring takes
+    # the last: over ten training seeds of MS-Bot and of the model without stage comprehension, every seed that failed
+    # a share of its pours (11.32, 13.38, 13.97 g) had a best.pt from epochs 2-4, chosen by the onset error of 12
+    # noisy validation episodes, and its last epoch (the weight average of the longest training) poured within 5 g
+    # (docs/policy-log.md, "2026-12-24: the last epoch, not the noisy validation's choice")
+    checkpoint: dict = field(default_factory=lambda: {"pouring": "last", "peg_insertion": "best"})
     # per task: the warm-up epoch (stage tokens set after it) and the rest; the peg's 110 demonstrations need more
     # (MS-Bot inserted 3/10 after 5 epochs, 8/10 after 15; after 10, in the paper table, 6, 8 and 8 over three seeds)
     epochs: dict = field(default_factory=lambda: {"pouring": 5, "peg_insertion": 10})
@@ -179,6 +189,7 @@ class Plan:
     def from_dict(cls, d: dict) -> "Plan":
         """The plan as plan.json (asdict through JSON) holds it: lists back to tuples."""
         d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        d = {**LEGACY, **d}   # a plan from before a field existed did what LEGACY says
         return cls(**dict(d, split={t: tuple(v) for t, v in d["split"].items()},
                           distractors={t: tuple(v) for t, v in d["distractors"].items()}))
 
@@ -401,20 +412,24 @@ def train_one(out: str, plan_d: dict, job: Job, threads: int) -> str:
     return train_job(Path(out), Plan.from_dict(plan_d), job, threads)
 
 
+def eval_config(plan: Plan, job: Job, dist: str):
+    """The EvalConfig of a job's evaluation: dist "in", "test" or a distractor (in distribution); the task's
+    checkpoint and the method's decoding, on the episodes of the job's seed."""
+    from trainer.evaluate import EvalConfig
+    return EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
+                      distractor=dist if dist not in ("in", "test") else None, max_seconds=plan.eval_max_seconds,
+                      seed=eval_seed(job.seed), checkpoint=plan.checkpoint[job.task],
+                      **plan.decoding(job.task, job.method))
+
+
 def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
     """One evaluation, in a worker process of its own: dist "in", "test" or a distractor (in distribution)."""
     import torch
     torch.set_num_threads(threads)
-    from trainer.evaluate import EvalConfig
     from trainer.evaluate import evaluate as eval_run
     plan = Plan.from_dict(plan_d)
     t0 = time.perf_counter()
-    distractor = dist if dist not in ("in", "test") else None
-    r = eval_run(run_dir(Path(out), job), EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
-                                                     distractor=distractor,
-                                                     max_seconds=plan.eval_max_seconds, seed=eval_seed(job.seed),
-                                                     **plan.decoding(job.task, job.method)),
-                 quiet=True)
+    r = eval_run(run_dir(Path(out), job), eval_config(plan, job, dist), quiet=True)
     o = r["overall"]
     scores = ", ".join(f"{k} {v['mean']:.2f} ± {v['std']:.2f}" for k, v in o["scores"].items())
     return f"  evaluated {job.name} ({dist}) in {fmt_s(time.perf_counter() - t0).strip()}: {scores}"
@@ -571,7 +586,8 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
              + f" epochs x {plan.batches} batches of 32 (lr {plan.lr}, stage-ending "
              f"decisions weighted x{plan.onset_weight:g}), demonstrations per setting (train/validation) "
              + ", ".join(f"{t} {plan.split[t][0]}/{plan.split[t][1]}" for t in plan.tasks)
-             + ", checkpoint chosen by " + ", ".join(f"{t} {plan.select[t]}" for t in plan.tasks)
+             + ", evaluated with " + ", ".join(f"{t} the last epoch's weights" if plan.checkpoint[t] == "last"
+                                               else f"{t} best.pt (by {plan.select[t]})" for t in plan.tasks)
              + "".join(f", {t}: MS-Bot's history hidden from {plan.history_dropout[t]:g} of its samples"
                        for t in plan.tasks if plan.history_dropout[t])
              + "".join(f", {t}: every method acts with its weights' moving average ({plan.ema[t]:g})"
