@@ -100,10 +100,12 @@ class Plan:
     # the method's decoding below; with select "rollout" they choose best.pt. 0: none (the table's runs)
     rollouts: dict = field(default_factory=lambda: {"pouring": 0, "peg_insertion": 0})
     # the weights each task's runs are evaluated with: best.pt (chosen by `select`) or the last epoch's. Pouring takes
-    # the last: over ten training seeds of MS-Bot and of the model without stage comprehension, every seed that failed
-    # a share of its pours (11.32, 13.38, 13.97 g) had a best.pt from epochs 2-4, chosen by the onset error of 12
-    # noisy validation episodes, and its last epoch (the weight average of the longest training) poured within 5 g
-    # (docs/policy-log.md, "2026-12-24: the last epoch, not the noisy validation's choice")
+    # the last: best.pt came from the onset error of 12 noisy validation episodes, and over ten training seeds on the
+    # table's episodes MS-Bot poured 5.33 +- 0.79 g with it against 3.92 +- 0.25 with the last epoch (the weight
+    # average of the longest training; seeds 4, 7, 9: 7.28, 6.60, 11.32 -> 2.64, 4.26, 4.74), the model without stage
+    # comprehension 5.99 +- 1.29 against 5.03 +- 0.99 (seed 7 13.38 -> 4.04; seed 9 fails at every epoch); best.pt
+    # by closed-loop rollouts (8 an epoch) scored MS-Bot 4.41 +- 0.37 in 1.6x the time (docs/policy-log.md,
+    # "2026-12-24: the last epoch, not the noisy validation's choice")
     checkpoint: dict = field(default_factory=lambda: {"pouring": "last", "peg_insertion": "best"})
     # per task: the warm-up epoch (stage tokens set after it) and the rest; the peg's 110 demonstrations need more
     # (MS-Bot inserted 3/10 after 5 epochs, 8/10 after 15; after 10, in the paper table, 6, 8 and 8 over three seeds)
