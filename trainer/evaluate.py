@@ -61,7 +61,8 @@ class EvalConfig:
     stage_prior: dict = field(default_factory=dict)
 
     def default_name(self) -> str:
-        parts = [self.distractor or "", "test-range" if self.test_range else "",
+        parts = ["last" if self.checkpoint == "last" else "", self.distractor or "",
+                 "test-range" if self.test_range else "",
                  f"history{self.history_keep}" if self.history_keep is not None else "",
                  f"temperature{self.temperature:g}" if self.temperature else "",
                  f"prior{self.prior_correction:g}" if self.prior_correction else "",

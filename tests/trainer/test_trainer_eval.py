@@ -423,6 +423,9 @@ def test_prior_by_stage_follows_the_stage_the_rules_give_the_policys_own_actions
         acts = [int(x) for x in ep.actions()]
     assert acts[:3] == keep[:3] and set(acts[3:]) == {keep[3]} and len(acts) > 5
     assert EvalConfig(prior_correction=1.0, prior_by="stage").default_name() == "prior1-by-stage"
+    # the last epoch's weights are evaluated into a directory of their own, beside best.pt's
+    assert EvalConfig(checkpoint="last", test_range=True).default_name() == "last-test-range"
+    assert EvalConfig(checkpoint="last").default_name() == "last" != EvalConfig().default_name()
     assert r["config"]["prior_by"] == "stage"
     del d["action_prior"]["by_stage"]
     (run / "config.json").write_text(json.dumps(d))
