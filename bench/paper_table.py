@@ -765,8 +765,8 @@ def main(argv=None) -> int:
         plan.tasks = tuple(t for t in TASKS if t in tasks)
     out = Path(a.out)
     saved = out / "plan.json"
-    # a plan.json from before a field existed holds that field's default
-    as_json = lambda p: json.loads(json.dumps(asdict(p)))   # noqa: E731  (tuples and lists alike)
+    # compared as JSON (tuples and lists alike); a plan.json from before a field existed reads as LEGACY says
+    as_json = lambda p: json.loads(json.dumps(asdict(p)))   # noqa: E731
     if saved.exists() and as_json(Plan.from_dict(json.loads(saved.read_text()))) != as_json(plan):
         print(f"paper_table: error: {out} holds a run with another plan ({saved}); choose another --out",
               file=sys.stderr)

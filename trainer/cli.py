@@ -133,8 +133,8 @@ def cmd_train(args):
                       train__rollouts=args.rollouts, train__balance_by=args.balance_by,
                       train__stage_samples=args.stage_samples)
     decoding = decoding_from_args(args, "rollout-")
-    cfg.train.rollout_decoding = {k: v for k, v in decoding.items() if v != getattr(EvalConfig, k, None)
-                                  and v != {}}   # only what differs from argmax, so config.json says what is set
+    argmax = EvalConfig()   # only what differs from it, so config.json says what was set
+    cfg.train.rollout_decoding = {k: v for k, v in decoding.items() if v != getattr(argmax, k)}
     if args.fixed_view:
         cfg.augment.fix(m.strip() for m in args.fixed_view.split(",") if m.strip() not in ("", "none"))
     m = train(args.trainset, args.out, cfg, resume=args.resume)

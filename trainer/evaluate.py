@@ -204,9 +204,16 @@ def save_analysis(root, episode_id: str, policy, spec, model: str) -> str | None
 
 # ---------------------------------------------------------------- configuration
 
+# EvalConfig's fields that say how the policy picks its action from the logits (TrainConfig.rollout_decoding's keys)
+DECODING = ("temperature", "prior_correction", "prior_by", "stage_temperature", "stage_prior")
+
+
 def check_decoding(cfg: EvalConfig, spec) -> tuple[dict[int, float], dict[int, float]]:
     """How the policy acts, checked: a UserError naming the option; returns the per-stage temperatures and prior
     corrections by the stage's index."""
+    for option, value in (("--stage-temperature", cfg.stage_temperature), ("--stage-prior", cfg.stage_prior)):
+        if not isinstance(value, dict):   # a config file's value, not the command line's
+            raise UserError(f"{option} {value!r}: expected a mapping stage -> number")
     if cfg.temperature < 0:
         raise UserError(f"--temperature {cfg.temperature}: must not be negative")
     if cfg.prior_correction < 0:

@@ -178,25 +178,17 @@ def check_train_options(tc: TrainConfig):
     if tc.rollout_decoding and tc.rollouts < 1:
         raise UserError(f"--rollout-{next(iter(tc.rollout_decoding)).replace('_', '-')}: how the rollouts act; "
                         "needs --rollouts")
-    unknown = sorted(set(tc.rollout_decoding) - set(ROLLOUT_DECODING))
+    from .evaluate import DECODING
+    unknown = sorted(set(tc.rollout_decoding) - set(DECODING))
     if unknown:
-        raise UserError(f"rollout_decoding: {unknown[0]!r} is not a decoding field; choose from "
-                        + ", ".join(ROLLOUT_DECODING))
-    for key in ("stage_temperature", "stage_prior"):
-        if not isinstance(tc.rollout_decoding.get(key, {}), dict):
-            raise UserError(f"rollout_decoding.{key}: expected a mapping stage -> number")
+        raise UserError(f"rollout_decoding: {unknown[0]!r} is not a decoding field; choose from " + ", ".join(DECODING))
 
 
-ROLLOUT_DECODING = ("temperature", "prior_correction", "prior_by", "stage_temperature", "stage_prior")
-
-
-def rollout_config(tc: TrainConfig, spec, epoch: int = 0, device="cpu"):
-    """The EvalConfig of an epoch's rollouts, checked (a bad decoding stops the run before it trains)."""
-    from .evaluate import EvalConfig, check_decoding
-    cfg = EvalConfig(episodes=max(tc.rollouts, 1), seed=ROLLOUT_SEED + 100 * tc.seed, device=str(device),
-                     name=f"epoch-{epoch}", max_seconds=tc.rollout_seconds, **tc.rollout_decoding)
-    check_decoding(cfg, spec)
-    return cfg
+def rollout_config(tc: TrainConfig, epoch: int = 0, device="cpu"):
+    """The EvalConfig of an epoch's rollouts (closed_loop checks it; train() before the first epoch)."""
+    from .evaluate import EvalConfig
+    return EvalConfig(episodes=max(tc.rollouts, 1), seed=ROLLOUT_SEED + 100 * tc.seed, device=str(device),
+                      name=f"epoch-{epoch}", max_seconds=tc.rollout_seconds, **tc.rollout_decoding)
 
 
 def rollout_scores(metrics: dict) -> dict:
@@ -324,8 +316,9 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     check_device(cfg.train.device)
     check_train_options(cfg.train)
     ts = TrainSet(trainset)
-    if cfg.train.rollouts:
-        rollout_config(cfg.train, ts.spec)   # a decoding the task cannot take stops the run before it trains
+    if cfg.train.rollouts:   # a decoding the task cannot take stops the run before it trains
+        from .evaluate import check_decoding
+        check_decoding(rollout_config(cfg.train), ts.spec)
     views = {m for m, kind, _ in ts.info.modalities if kind in ("image", "depth")}   # what the crop moves
     if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none):
         cfg.augment.fix(ts.info.fixed_cameras)   # no crop and, as --fixed-view, no colour jitter
@@ -377,7 +370,8 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                                           find_unused_parameters=True)   # stage tokens sit unused during warm-up
         if dist.main:
             out.mkdir(parents=True, exist_ok=True)
-            write_text(out / "config.json", json.dumps(run_config_json(cfg, ts), indent=1))
+            run_json = run_config_json(cfg, ts)
+            write_text(out / "config.json", json.dumps(run_json, indent=1))
             _trim_metrics(out / "metrics.jsonl", start)
         train_idx, val_idx = ts.indices("train"), ts.indices("val")
         if tc.val_episodes and len(val_idx):
@@ -425,7 +419,8 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                     if tc.rollouts and (epoch + 1 > tc.warmup_epochs or epoch + 1 == tc.epochs):
                         bar.update(task, status=f"epoch {epoch + 1}: rollouts in the simulator")
                         metrics.update({f"rollout_{k}": v for k, v in
-                                        rollouts(out, policy, ts, tc, epoch + 1, device).items()})
+                                        rollouts(out, policy, ts, tc, epoch + 1, device,
+                                                 run_json["action_prior"]).items()})
                     score = selection_score(metrics, tc.select)
                     with open(out / "metrics.jsonl", "a") as f:
                         f.write(json.dumps(metrics) + "\n")
@@ -449,18 +444,17 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         dist.close()
 
 
-def rollouts(out: Path, model, ts: TrainSet, tc: TrainConfig, epoch: int, device) -> dict:
+def rollouts(out: Path, model, ts: TrainSet, tc: TrainConfig, epoch: int, device, action_prior: dict) -> dict:
     """The epoch's policy in closed loop (trainer/evaluate.py): `tc.rollouts` episodes per setting, the same
-    episodes every epoch, recorded in RUN/rollouts/epoch-N; returns the mean of every score."""
+    episodes every epoch, recorded in RUN/rollouts/epoch-N; returns the mean of every score. action_prior: the run's
+    config.json "action_prior", for a decoding with a prior correction."""
     from .evaluate import evaluate as closed_loop
     from .infer import Policy
     where = out / "rollouts" / f"epoch-{epoch}"
     if (where / "results.json").exists():   # an epoch redone after a crash: its first rollouts are kept aside
         where.rename(where.with_name(f"{where.name}.superseded-{time.strftime('%Y%m%d-%H%M%S')}"))
-    action_prior = json.loads((out / "config.json").read_text()).get("action_prior")   # for a prior correction
     policy = Policy(model, ts.info, ts.pre, ts.spec, str(device), action_prior=action_prior)
-    cfg = rollout_config(tc, ts.spec, epoch, device)
-    r = closed_loop(out, cfg, quiet=True, policy=policy, out=where)
+    r = closed_loop(out, rollout_config(tc, epoch, device), quiet=True, policy=policy, out=where)
     return {k: v["mean"] for k, v in r["overall"]["scores"].items()}
 
 

@@ -327,6 +327,9 @@ def test_select_rollout_needs_rollouts(pouring_trainset, tmp_path, monkeypatch, 
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: --") and word in err[0], err
     assert not (tmp_path / "r").exists()
+    from trainer.evaluate import EvalConfig, check_decoding
+    with pytest.raises(UserError, match=r"^--stage-prior 0.5: expected a mapping"):   # as a config file may say
+        check_decoding(EvalConfig(stage_prior=0.5), load_task("pouring"))
     # the simulator's error where it has one (lower is better), else its success rate; no rollouts never wins
     assert selection_score({"rollout_error_g": 3.0, "rollout_success": 0.0}, "rollout") > \
         selection_score({"rollout_error_g": 4.0, "rollout_success": 1.0}, "rollout")
