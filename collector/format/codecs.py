@@ -3,6 +3,9 @@
     kind   encoding                 schema                       frames
     image  jpeg[:quality=90]        foxglove.CompressedImage     each on its own (what versions before 0.2 wrote)
            h264[:crf=23,gop_s=1]    foxglove.CompressedVideo     one Annex B access unit per frame, closed GOPs
+           h265, av1, vp9           foxglove.CompressedVideo     imported video kept as it was encoded (remuxed,
+                                                                 never decoded): Annex B (h265), low-overhead
+                                                                 OBUs, a sequence header with every keyframe (av1)
     depth  raw                      foxglove.RawImage 16UC1      millimetres, only the chunk's zstd
            delta[:step_mm=1]        msbot.CompressedDepth        left-neighbour residuals + zstd (depth_codec);
                                                                  step_mm > 1 keeps every pixel within step_mm // 2
@@ -62,8 +65,16 @@ CODECS = {
     "h264": ("image", CompressedVideo, {"crf": 23, "gop_s": 1.0}),
     "raw": ("depth", RawImage, {}),
     "delta": ("depth", CompressedDepth, {"step_mm": 1}),
+    "h265": ("image", CompressedVideo, {}),
+    "av1": ("image", CompressedVideo, {}),
+    "vp9": ("image", CompressedVideo, {}),
 }
-CODEC_OF_SCHEMA = {cls.DESCRIPTOR.full_name: codec for codec, (_, cls, _) in CODECS.items()}
+VIDEO = ("h264", "h265", "av1", "vp9")      # foxglove.CompressedVideo's formats: decoded from a keyframe on
+STORED_ONLY = ("h265", "av1", "vp9")        # kept from an import, never encoded here
+# what a file without "msbot.encoding" holds, by its schema (another writer's CompressedVideo: h264, Foxglove's own)
+CODEC_OF_SCHEMA = {cls.DESCRIPTOR.full_name: codec for codec, (_, cls, _) in CODECS.items()
+                   if codec not in STORED_ONLY}
+
 LEGACY = {"image": "jpeg", "depth": "raw"}                      # what files without "msbot.encoding" hold
 DEFAULTS = {"rgb": "h264:crf=23", "tactile": "h264:crf=12", "depth": "delta:step_mm=5"}
 DEFAULT_OF_KIND = {"image": "h264:crf=23", "depth": "delta:step_mm=5"}
@@ -95,10 +106,11 @@ def parse_encoding(text: str, kind: str | None = None, where: str = "encoding") 
     """'h264', 'h264:crf=18', 'jpeg:quality=95', 'raw', 'delta:step_mm=3' -> Encoding; a bad one is one line
     naming `where`."""
     codec, _, rest = str(text).strip().partition(":")
-    if codec not in CODECS:
-        raise UserError(f"{where}: unknown encoding {codec!r} (choose from {', '.join(CODECS)})")
+    if codec not in CODECS or codec in STORED_ONLY:
+        raise UserError(f"{where}: unknown encoding {codec!r} "
+                        f"(choose from {', '.join(c for c in CODECS if c not in STORED_ONLY)})")
     if kind is not None and CODECS[codec][0] != kind:
-        allowed = ", ".join(c for c, v in CODECS.items() if v[0] == kind) or "none"
+        allowed = ", ".join(c for c, v in CODECS.items() if v[0] == kind and c not in STORED_ONLY) or "none"
         raise UserError(f"{where}: {codec} encodes {CODECS[codec][0]} streams, not {kind} (choose from {allowed})")
     opts = dict(CODECS[codec][2])
     for part in filter(None, rest.split(",")):
@@ -199,18 +211,110 @@ class StreamEncoder:
         return unit
 
 
+class PassThrough:
+    """Frames encoded elsewhere (an import), kept as they were: each video access unit (or AV1 temporal unit) or
+    image one foxglove message, never decoded. The channel records the format, the frame size and the keyframes
+    (as a GOP length where they are evenly spaced from the first frame, else as frame indices)."""
+
+    def __init__(self, fmt: str, size: tuple[int, int] | None = None, keyframes=(), frames: int = 0):
+        self.fmt, self.size = fmt, size
+        self.encoding = Encoding(fmt) if fmt in CODECS else Encoding("jpeg")
+        self.keyframes, self.frames = list(keyframes), frames
+
+    def channel_metadata(self) -> dict[str, str]:
+        md = {"msbot.encoding": self.fmt}
+        if self.size:
+            md["msbot.size"] = f"{self.size[0]}x{self.size[1]}"
+        if self.fmt in VIDEO and self.keyframes:
+            k = self.keyframes
+            gop = k[1] - k[0] if len(k) > 1 else max(self.frames, 1)
+            if k == list(range(0, self.frames, gop)):
+                md["msbot.gop"] = str(gop)
+            else:
+                md["msbot.keyframes"] = ",".join(map(str, k))
+        return md
+
+    def message(self, data: bytes, stamp_ns: int, frame_id: str) -> bytes:
+        msg = CompressedVideo(frame_id=frame_id, data=data, format=self.fmt) if self.fmt in VIDEO else \
+            CompressedImage(frame_id=frame_id, data=data, format=self.fmt)
+        _stamp(msg, stamp_ns)
+        return msg.SerializeToString()
+
+
 # ---------------------------------------------------------------- decoding helpers
 
-def is_keyframe(unit: bytes | memoryview) -> bool:
-    """Whether the access unit's first slice is an IDR slice (NAL type 5); stops at the first slice."""
+def is_keyframe(unit: bytes | memoryview, fmt: str = "h264") -> bool:
+    """Whether a foxglove.CompressedVideo message of this format starts a GOP: a decoder can begin with it (h264 an
+    IDR slice, h265 an IRAP picture, av1 a key frame with its sequence header, vp9 a key frame). Reads headers only."""
     unit = bytes(unit)
+    if fmt == "av1":
+        return _av1_keyframe(unit)
+    if fmt == "vp9":
+        return _vp9_keyframe(unit)
     i = unit.find(b"\x00\x00\x01")
     while 0 <= i < len(unit) - 3:
-        t = unit[i + 3] & 0x1F
-        if 1 <= t <= 5:
-            return t == 5
+        if fmt == "h265":
+            t = (unit[i + 3] >> 1) & 0x3F
+            if t < 32:                 # the first slice (VCL NAL unit): IRAP types 16..23
+                return 16 <= t <= 23
+        else:
+            t = unit[i + 3] & 0x1F
+            if 1 <= t <= 5:
+                return t == 5
         i = unit.find(b"\x00\x00\x01", i + 3)
     return False
+
+
+def _leb128(b: bytes, pos: int) -> tuple[int, int]:
+    value = 0
+    for k in range(8):
+        byte = b[pos + k]
+        value |= (byte & 0x7F) << (7 * k)
+        if not byte & 0x80:
+            return value, pos + k + 1
+    raise ValueError("leb128 longer than 8 bytes")
+
+
+def av1_obus(unit: bytes):
+    """(type, start, end) of each OBU in a low-overhead AV1 temporal unit (start: where its header begins)."""
+    pos = 0
+    while pos < len(unit):
+        head = unit[pos]
+        kind, ext, has_size = (head >> 3) & 0xF, (head >> 2) & 1, (head >> 1) & 1
+        body = pos + 1 + ext
+        if has_size:
+            size, body = _leb128(unit, body)
+        else:
+            size = len(unit) - body
+        yield kind, pos, body, body + size
+        pos = body + size
+
+
+def _av1_keyframe(unit: bytes) -> bool:
+    seq = False
+    try:
+        for kind, _, body, end in av1_obus(unit):
+            if kind == 1:              # OBU_SEQUENCE_HEADER: seq_profile(3) still_picture(1) reduced_header(1)
+                seq = True
+                if (unit[body] >> 3) & 1:
+                    return True       # a reduced still-picture header: every frame is a key frame
+            elif kind in (3, 6) and body < end:   # OBU_FRAME_HEADER, OBU_FRAME
+                first = unit[body]
+                return seq and not first >> 7 and (first >> 5) & 3 == 0   # shown anew, frame_type KEY_FRAME
+    except (IndexError, ValueError):
+        return False
+    return False
+
+
+def _vp9_keyframe(unit: bytes) -> bool:
+    """The uncompressed header: frame_marker(2) profile(2) [reserved(1)] show_existing_frame(1) frame_type(1)."""
+    if not unit or unit[0] >> 6 != 2:
+        return False
+    bits = "".join(f"{b:08b}" for b in unit[:2])
+    pos = 2
+    profile = int(bits[pos]) | int(bits[pos + 1]) << 1
+    pos += 2 + (profile == 3)
+    return bits[pos] == "0" and bits[pos + 1] == "0"
 
 
 def delta_value(msg) -> np.ndarray:

@@ -89,7 +89,8 @@ class Dataset:
         return Episode(self.path_of(self.catalog.episode(episode_id)))
 
     def register(self, path: str | Path, with_truth: bool = True) -> EpisodeRow:
-        """Add a finished episode file to the catalog (and its physics truth labels, when it has them)."""
+        """Add a finished episode file to the catalog with the labels it carries (its physics truth, and the
+        "msbot.labels" record an import or an MCAP export wrote), all in one catalog write."""
         path = Path(path)
         with Episode(path) as ep:
             meta, spec = ep.meta, ep.spec
@@ -101,9 +102,14 @@ class Dataset:
                    "operator": meta.get("operator"), "robot": meta.get("robot"),
                    "recording_status": ep.recording.get("status", "unknown")}
             truth = [t["stage"] for t in ep.truth()] if with_truth else []
-        new = self.catalog.register(row)
-        if new and truth and len(truth) == n_steps:
-            self.catalog.add_revision(row["id"], truth, "truth", "physics")
+            carried = carried_labels(ep)
+        with self.catalog.batch():
+            new = self.catalog.register(row)
+            if new and truth and len(truth) == n_steps:
+                self.catalog.add_revision(row["id"], truth, "truth", "physics")
+            if new and carried is not None and len(carried["labels"]) == n_steps:
+                self.catalog.add_revision(row["id"], carried["labels"], carried["source"], carried["author"],
+                                          info=carried["info"])
         return self.catalog.episode(row["id"])
 
     def rebuild(self, progress=None) -> dict:
@@ -232,6 +238,24 @@ def parse_labels(text: str) -> tuple[str, ...]:
         if s not in SOURCES:
             raise UserError(f"--labels: unknown source {s!r} (known: {', '.join(SOURCES)})")
     return out
+
+
+def carried_labels(ep: Episode) -> dict | None:
+    """The stage labels an episode file carries in its "msbot.labels" record (an import's, an MCAP export's):
+    labels, source, author, info; None where it has none or they do not fit the file's spec."""
+    from .catalog import SOURCES
+    rec = ep.metadata.get("msbot.labels")
+    if not rec:
+        return None
+    try:
+        labels = [int(x) for x in json.loads(rec["labels"])]
+        info = json.loads(rec.get("info") or "{}")
+    except (KeyError, ValueError, TypeError):
+        return None
+    source = rec.get("source", "human")
+    if source not in SOURCES or any(not 0 <= x < ep.spec.num_stages for x in labels):
+        return None
+    return {"labels": labels, "source": source, "author": rec.get("author") or "import", "info": info}
 
 
 def read_jsonl(path: Path) -> list[dict]:

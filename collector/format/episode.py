@@ -1,14 +1,19 @@
 """The episode format: one MCAP file per episode, in Foxglove's protobuf schemas.
 
 Streams (topic "/<name>"; the image and depth encodings are chosen per stream, see collector.format.codecs):
-  image  foxglove.CompressedVideo (h264)      rgb, tactile, any other camera
-         or foxglove.CompressedImage (jpeg)
+  image  foxglove.CompressedVideo (h264;      rgb, tactile, any other camera (an imported one by its name)
+         h265, av1, vp9 as imported)
+         or foxglove.CompressedImage (jpeg, png)
   depth  msbot.CompressedDepth (delta-zstd)   depth, millimetres
          or foxglove.RawImage 16UC1
   audio  foxglove.RawAudio pcm-s16 chunks     audio
   pose   foxglove.PoseInFrame                 pose (x, y, z in metres; phi as a rotation about z)
+  vector JSON {"values": [...]} (msbot.Vector) state, and any vector sensor (a wrench); the channel's metadata
+                                              names the elements ("msbot.names", "msbot.units", JSON lists)
   json   JSON with a named JSON schema        action, truth, stage
   log    foxglove.Log                         log (sensor stalls, errors)
+A control step is one /action message: a named action of the spec ({"action": id, "name", "key", "move"}), a
+continuous action vector ({"values": [...]}, the spec's [action]), or both.
 Every message's log_time is its capture time on the recorder's one monotonic clock (collector.record.clock); the
 sensor's own stamp is publish_time and the message's `timestamp`. Metadata record "msbot.episode" (episode_meta)
 describes the episode (task, parameters, operator, robot, sensors, software version, the task spec's text);
@@ -49,7 +54,8 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from ..errors import EpisodeError, UserError
 from ..version import __version__
-from .codecs import CODEC_OF_SCHEMA, CODECS, LEGACY, Encoding, StoredLook, StreamEncoder, delta_value, is_keyframe
+from .codecs import (CODEC_OF_SCHEMA, CODECS, LEGACY, VIDEO, Encoding, StoredLook, StreamEncoder, delta_value,
+                     is_keyframe)
 
 try:
     import fcntl
@@ -101,7 +107,8 @@ KIND_OF_SCHEMA = {**{cls.DESCRIPTOR.full_name: kind for kind, cls in PROTO.items
 JSON_SCHEMAS = {
     "action": ("msbot.Action", {"type": "object", "properties": {
         "step": {"type": "integer"}, "action": {"type": "integer"}, "name": {"type": "string"},
-        "key": {"type": ["string", "null"]}, "move": {"type": "array", "items": {"type": "number"}}}}),
+        "key": {"type": ["string", "null"]}, "move": {"type": "array", "items": {"type": "number"}},
+        "values": {"type": "array", "items": {"type": "number"}}}}),
     "truth": ("msbot.Truth", {"type": "object", "properties": {
         "step": {"type": "integer"}, "stage": {"type": "integer"}, "events": {"type": "array"},
         "state": {"type": "object"}}}),
@@ -109,8 +116,11 @@ JSON_SCHEMAS = {
         "step": {"type": "integer"}, "stage": {"type": "integer"}, "name": {"type": "string"},
         "source": {"type": "string"}, "revision": {"type": ["integer", "null"]}}}),
 }
+VECTOR_SCHEMA = ("msbot.Vector", {"type": "object", "properties": {
+    "values": {"type": "array", "items": {"type": "number"}}}})
 DEFAULT_KINDS = {"rgb": "image", "tactile": "image", "depth": "depth", "audio": "audio", "pose": "pose",
-                 "action": "json", "truth": "json", "stage": "json", "log": "log"}
+                 "action": "json", "truth": "json", "stage": "json", "log": "log", "state": "vector"}
+JSON_KINDS = ("json", "vector")
 
 
 def _stamp(msg, ns: int):
@@ -165,6 +175,10 @@ def encode_json(obj: dict) -> bytes:
     return json.dumps(obj, separators=(",", ":")).encode()
 
 
+def encode_vector(values) -> bytes:
+    return encode_json({"values": [float(v) for v in values]})
+
+
 # ---------------------------------------------------------------- writing
 
 def episode_meta(spec, params: dict, episode_id: str, operator: str, robot: str, sensors: dict,
@@ -207,14 +221,17 @@ class EpisodeWriter:
         """The stream's payloads come from this encoder: its channel gets the encoding's schema and metadata."""
         self._encoders[stream] = encoder
 
-    def channel(self, stream: str, kind: str | None = None) -> int:
+    def channel(self, stream: str, kind: str | None = None, metadata: dict | None = None) -> int:
+        """The stream's channel, registered on first use with its schema; `metadata` adds to the channel's (a vector
+        stream's element names: {"msbot.names": [...], "msbot.units": [...]})."""
         kind = kind or DEFAULT_KINDS.get(stream)
         if kind is None:
             raise ValueError(f"stream {stream!r} needs an explicit kind")
         if stream in self._channels:
             return self._channels[stream][0]
-        if kind == "json":
-            schema_name, schema = JSON_SCHEMAS.get(stream, (f"msbot.{stream}", {"type": "object"}))
+        if kind in JSON_KINDS:
+            schema_name, schema = VECTOR_SCHEMA if kind == "vector" else \
+                JSON_SCHEMAS.get(stream, (f"msbot.{stream}", {"type": "object"}))
             sid = self._schema(schema_name, "jsonschema", json.dumps(schema).encode())
             encoding = "json"
         else:
@@ -224,6 +241,7 @@ class EpisodeWriter:
                                build_file_descriptor_set(cls).SerializeToString())
             encoding = "protobuf"
         extra = self._encoders[stream].channel_metadata() if stream in self._encoders else {}
+        extra.update(_strings(metadata or {}))
         cid = self._mcap.register_channel(topic=f"/{stream}", message_encoding=encoding, schema_id=sid,
                                           metadata={"msbot.kind": kind, **extra})
         self._channels[stream] = (cid, kind)
@@ -254,8 +272,15 @@ class EpisodeWriter:
     def write_json(self, stream: str, log_ns: int, obj: dict, stamp_ns: int | None = None):
         self.write(stream, log_ns, encode_json(obj), stamp_ns, "json")
 
+    def write_vector(self, stream: str, log_ns: int, values, stamp_ns: int | None = None):
+        self.write(stream, log_ns, encode_vector(values), stamp_ns, "vector")
+
     def flush(self):
         self._mcap.flush()
+
+    def add_metadata(self, name: str, record: dict):
+        """A metadata record of the episode (values that are not strings are stored as JSON)."""
+        self._mcap.add_metadata(name, _strings(record))
 
     def close(self, recording: dict | None = None) -> Path:
         """Finish the file (summary and indexes), make it durable, then give it its final name."""
@@ -322,7 +347,7 @@ class Sample:
     t_ns: int        # capture time on the recorder's clock (log_time)
     stamp_ns: int    # the sensor's own stamp (publish_time)
     data: bytes | memoryview = field(repr=False)
-    codec: str = ""  # collector.format.codecs name ("jpeg", "h264", "raw", "delta"); "" for the other kinds
+    codec: str = ""  # collector.format.codecs name ("jpeg", "h264", "av1", "raw", "delta"); "" for other kinds
     run: "_VideoRun | None" = field(default=None, repr=False, compare=False)
     index: int = -1  # this frame's place in `run`
 
@@ -330,7 +355,7 @@ class Sample:
     def message(self):
         data = bytes(self.data)    # a window read hands out views into the chunk; copy only what is parsed
         try:
-            if self.kind == "json":
+            if self.kind in JSON_KINDS:
                 return json.loads(data)
             msg = (CODECS[self.codec][1] if self.codec in CODECS else PROTO[self.kind])()
             msg.ParseFromString(data)
@@ -345,7 +370,7 @@ class Sample:
 
     def decode(self):
         """The decoded value, not kept (a pass over a whole stream holds one frame at a time)."""
-        if self.codec == "h264":
+        if self.codec in VIDEO:
             if self.run is None:
                 raise EpisodeError(f"/{self.stream}: a video frame at {self.t_ns} read without its keyframe")
             return self.run.frame(self.index)
@@ -366,6 +391,8 @@ class Sample:
             return np.array([p.x, p.y, p.z, 2 * math.atan2(q.z, q.w)])
         if self.kind == "log":
             return m.message
+        if self.kind == "vector":
+            return np.asarray(m["values"], np.float64)
         return m
 
 
@@ -424,18 +451,23 @@ class Episode:
                                f"run: msbot recover {self.path}")
         self._summary = summary
         self._topic_of = {cid: ch.topic for cid, ch in summary.channels.items()}
-        self._kind, self._codec, self._gop, self._size = {}, {}, {}, {}
+        self._kind, self._codec, self._gop, self._size, self._keys = {}, {}, {}, {}, {}
         for cid, ch in summary.channels.items():
             schema = summary.schemas.get(ch.schema_id)
             kind = ch.metadata.get("msbot.kind") or (
                 "json" if ch.message_encoding == "json" else KIND_OF_SCHEMA.get(schema.name if schema else "", "raw"))
             name = ch.topic.lstrip("/")
             self._kind[name] = kind
-            if kind in LEGACY:   # the codec follows the schema (files of other writers carry no msbot.encoding)
-                self._codec[name] = CODEC_OF_SCHEMA.get(schema.name if schema else "", LEGACY[kind])
+            if kind in LEGACY:   # the channel's own record, else the schema's (other writers' files)
+                named = ch.metadata.get("msbot.encoding", "").partition(":")[0]
+                self._codec[name] = named if named in CODECS else \
+                    CODEC_OF_SCHEMA.get(schema.name if schema else "", LEGACY[kind])
             gop, size = ch.metadata.get("msbot.gop", ""), ch.metadata.get("msbot.size", "")
             if gop.isdigit() and int(gop) > 0:
                 self._gop[name] = int(gop)
+            keys = ch.metadata.get("msbot.keyframes", "")
+            if keys:   # an imported video's keyframes where they are not evenly spaced (frame indices)
+                self._keys[name] = np.array([int(k) for k in keys.split(",")], np.int64)
             w, _, h = size.partition("x")
             if w.isdigit() and h.isdigit():
                 self._size[name] = (int(w), int(h))
@@ -565,20 +597,21 @@ class Episode:
         start = 0 if start_ns is None else start_ns
         end = (1 << 64) if end_ns is None else end_ns
         # a video stream is read from the keyframe before `start`: its frames decode from there
-        first = {s: self._keyframe_before(s, start) if self._codec.get(s) == "h264" else start for s in streams}
+        first = {s: self._keyframe_before(s, start) if self._codec.get(s) in VIDEO else start for s in streams}
         got = self._read_raw(streams, min(first.values(), default=start), end, first)
         out = {}
         for name, items in got.items():
             items.sort(key=lambda x: x[0])
             codec = self._codec.get(name, "")
             samples = [Sample(name, self._kind[name], t, p, d, codec) for t, p, d in items]
-            if codec == "h264":
-                if samples and first[name] > int(self._times[name][0]) and not is_keyframe(samples[0].message.data):
+            if codec in VIDEO:
+                if samples and first[name] > int(self._times[name][0]) and \
+                        not is_keyframe(samples[0].message.data, codec):
                     # not where the GOP arithmetic says (a recovered file with a chunk skipped, another writer):
                     # decode from the stream's first frame
                     samples = [Sample(name, self._kind[name], t, p, d, codec)
                                for t, p, d in sorted(self._read_raw([name], 0, end, {name: 0})[name])]
-                run = _VideoRun(name, samples, self._size.get(name))
+                run = _VideoRun(name, samples, self._size.get(name), codec)
                 for i, x in enumerate(samples):
                     x.run, x.index = run, i
                 samples = [x for x in samples if x.t_ns >= start]
@@ -598,6 +631,10 @@ class Episode:
         i = int(np.searchsorted(times, np.uint64(max(t_ns, 0)), side="left"))
         if i == 0 or not len(times):
             return t_ns
+        keys = self._keys.get(stream)
+        if keys is not None:
+            k = int(np.searchsorted(keys, min(i, len(times) - 1), side="right")) - 1
+            return int(times[keys[k]]) if k >= 0 else int(times[0])
         gop = self._gop.get(stream)
         return int(times[i - i % gop]) if gop else int(times[0])
 
@@ -697,8 +734,39 @@ class Episode:
         return self.read_many(streams, t_ns - int(seconds * 1e9), t_ns)
 
     def actions(self) -> np.ndarray:
-        """The action id of every control step, in order."""
-        return np.array([s.message["action"] for s in self.read("action")], dtype=np.int64)
+        """The action id of every control step, in order (a spec of named actions)."""
+        msgs = [s.message for s in self.read("action")]
+        if msgs and "action" not in msgs[0]:
+            raise EpisodeError(f"{self.path}: its actions are continuous vectors, not named actions")
+        return np.array([m["action"] for m in msgs], dtype=np.int64)
+
+    def action_values(self) -> np.ndarray:
+        """Every control step's action as a vector (n, D): the continuous action vector, or a named action's move
+        [dx_m, dy_m, dz_m, dphi_rad]."""
+        msgs = [s.message for s in self.read("action")]
+        rows = [m.get("values", m.get("move", ())) for m in msgs]
+        width = max((len(r) for r in rows), default=0)
+        if any(len(r) != width for r in rows):
+            raise EpisodeError(f"{self.path}: /action vectors of different lengths")
+        return np.array(rows, np.float64).reshape(len(rows), width)
+
+    def vectors(self, stream: str) -> tuple[np.ndarray, np.ndarray]:
+        """A vector stream whole: (log times, values (n, D))."""
+        samples = self.read(stream)
+        if self.kind(stream) != "vector":
+            raise EpisodeError(f"{self.path}: /{stream} is a {self.kind(stream)} stream, not a vector")
+        rows = [s.message["values"] for s in samples]
+        width = len(rows[0]) if rows else 0
+        if any(len(r) != width for r in rows):
+            raise EpisodeError(f"{self.path}: /{stream} holds vectors of different lengths")
+        return np.array([s.t_ns for s in samples], np.int64), np.array(rows, np.float64).reshape(len(rows), width)
+
+    def names(self, stream: str) -> list[str]:
+        """A vector stream's element names, as its channel records them (else its index numbers)."""
+        self._check(stream)
+        cid = next(c for c, t in self._topic_of.items() if t[1:] == stream)
+        got = _maybe_json(self._summary.channels[cid].metadata.get("msbot.names", ""))
+        return [str(n) for n in got] if isinstance(got, list) else []
 
     def truth(self) -> list[dict]:
         return [s.message for s in self.read("truth")] if "truth" in self._kind else []
@@ -733,8 +801,8 @@ class _VideoRun:
     A frame decodes forward from the nearest keyframe, or from the last frame decoded when that is nearer: reading a
     stream in order decodes each frame once."""
 
-    def __init__(self, stream: str, samples: list[Sample], size: tuple[int, int] | None):
-        self.stream, self.samples, self.size = stream, samples, size
+    def __init__(self, stream: str, samples: list[Sample], size: tuple[int, int] | None, fmt: str = "h264"):
+        self.stream, self.samples, self.size, self.fmt = stream, samples, size, fmt
         self._keys: dict[int, bool] = {}
         self._decoder = None
         self._pos = -1
@@ -742,7 +810,7 @@ class _VideoRun:
 
     def _is_key(self, j: int) -> bool:
         if j not in self._keys:
-            self._keys[j] = is_keyframe(self.samples[j].message.data)
+            self._keys[j] = is_keyframe(self.samples[j].message.data, self.fmt)
         return self._keys[j]
 
     def frame(self, i: int) -> np.ndarray:
@@ -754,7 +822,7 @@ class _VideoRun:
                 raise EpisodeError(f"/{self.stream}: video frame at {self.samples[i].t_ns} has no keyframe before "
                                    "it in the file")
             if key is not None:
-                self._decoder, start = VideoDecoder(), key
+                self._decoder, start = VideoDecoder(self.fmt), key
             else:
                 start = floor
             try:

@@ -1,11 +1,16 @@
 """Task specs: one declarative TOML file per task (see collector/tasks/*.toml).
 
-A spec names the task's actions (with key bindings and Cartesian steps), its stages in order, the rules that place
-stage boundaries in an action sequence, its modalities, its parameters and the text that describes it to an LLM.
-Nothing else in the toolkit knows a task by name: a new task is a new spec file.
+A spec names the task's stages in order, its sensors, its parameters and the text that describes it to an LLM, and
+what a control step's action is: named discrete actions (with key bindings and Cartesian steps, MS-Bot's keyboard
+teleoperation), a continuous vector (`[action]`: joint positions, a gripper opening, end-effector moves; any robot),
+or both. `[state]` names the robot's proprioception vector the same way. Rule sets place stage boundaries in a
+discrete action sequence; a spec without rules is valid. Nothing else in the toolkit knows a task by name: a new task
+is a new spec file, and every importer writes a starting one from its source's own metadata (`spec_text`).
 """
 from __future__ import annotations
 
+import json
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +20,14 @@ import numpy as np
 from ..errors import SpecError
 
 TASKS_DIR = Path(__file__).parent.parent / "tasks"
-MODALITIES = ("rgb", "depth", "tactile", "audio")
+MODALITIES = ("rgb", "depth", "tactile", "audio")          # the paper's sensors: their kind goes without saying
+CLASSIC_KINDS = {"rgb": "image", "tactile": "image", "depth": "depth", "audio": "audio"}
+SENSOR_KINDS = ("image", "depth", "audio", "vector")        # what a [sensors.NAME] table may declare
+RESERVED_STREAMS = ("action", "state", "pose", "truth", "stage", "log")   # streams the episode format itself names
+STREAM_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+UNITS = ("rad", "deg", "m", "mm", "cm", "rad/s", "deg/s", "m/s", "mm/s", "N", "Nm", "A", "percent", "normalized",
+         "unitless", "unknown")
+VECTOR_MODES = ("position", "delta", "velocity", "effort")  # what an action vector's values command
 STEP_FIELDS = ("dx_mm", "dy_mm", "dz_mm", "dphi_deg")
 MAX_FRAMES = 30    # the brief history T a spec (`frames`) or `msbot trainset build --frames` may ask for
 # Keys that control the recording session; no motion binding may reuse them.
@@ -86,6 +98,35 @@ class ContinuousActions:
 
 
 @dataclass(frozen=True)
+class Vector:
+    """A continuous vector of a control step or a sensor reading: each element's name and unit. `gripper` names
+    the element that is the gripper's opening (closing, opening and holding are primitives a labeller reads);
+    `mode` says what an action vector's values command (positions to go to, as LeRobot's joint-space arms record)."""
+    names: tuple[str, ...]
+    units: tuple[str, ...]
+    gripper: str | None = None
+    mode: str = "position"
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """One sensor stream of the task: its stream name, kind (image, depth, audio or vector), nominal rate and, for
+    a vector sensor (a wrench, joint efforts), its elements."""
+    name: str
+    kind: str
+    rate_hz: float | None = None
+    vector: Vector | None = None
+    description: str = ""
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     name: str
     path: str
@@ -105,7 +146,23 @@ class TaskSpec:
     fixed_cameras: tuple[str, ...] = ()
     # the brief history T: frames of each modality in one observation (None: the paper's 6, over the last 3 s)
     frames: int | None = None
+    sensors: dict[str, Sensor] = field(default_factory=dict)   # every modality's declaration, in modality order
+    action_vector: Vector | None = None   # [action]: a control step's continuous action vector
+    state: Vector | None = None           # [state]: the robot's proprioception vector
+    sources: dict = field(default_factory=dict)   # [sources.NAME]: how an importer maps its source onto this spec
     source: str = field(default="", repr=False)   # the TOML text, stored in every episode
+
+    @property
+    def discrete(self) -> bool:
+        """Whether a control step is one of named actions (what MS-Bot trains on and rules read)."""
+        return bool(self.actions)
+
+    def kind(self, stream: str) -> str:
+        return self.sensors[stream].kind
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(m for m in self.modalities if self.sensors[m].kind in ("image", "depth"))
 
     @property
     def num_actions(self) -> int:
@@ -123,7 +180,10 @@ class TaskSpec:
 
     @property
     def hold(self) -> Action:
-        return next(a for a in self.actions if a.is_hold)
+        for a in self.actions:
+            if a.is_hold:
+                return a
+        raise SpecError(f"task {self.name}: its actions are continuous vectors; it has no named hold action")
 
     def moves_from_vectors(self, vectors) -> np.ndarray:
         """Continuous action vectors (one row per step) as moves [dx_mm, dy_mm, dz_mm, dphi_deg], by the spec's
@@ -176,6 +236,9 @@ class TaskSpec:
         return out
 
     def rule_set(self, name: str | None = None) -> RuleSet:
+        if not self.rules:
+            raise SpecError(f"{self.path}: task {self.name} has no rule sets; label it by change points or an "
+                            "LLM, or add a [rules.NAME] table to its spec")
         name = name or self.default_rules
         if name not in self.rules:
             raise SpecError(f"task {self.name}: no rule set {name!r} (has {', '.join(self.rules)})")
@@ -244,7 +307,8 @@ class _Parser:
     def task(self) -> TaskSpec:
         d = self.doc
         known = {"name", "control_hz", "modalities", "stages", "default_rules", "sim", "test_sim", "description",
-                 "actions", "parameters", "rules", "continuous_actions", "fixed_cameras", "frames"}
+                 "actions", "parameters", "rules", "continuous_actions", "fixed_cameras", "frames", "sensors",
+                 "action", "state", "sources"}
         for key in d:
             if key not in known:
                 self.fail(key, f"unknown field (known: {', '.join(sorted(known))})")
@@ -252,38 +316,109 @@ class _Parser:
         hz = self.get(d, "control_hz", float, "")
         if hz <= 0:
             self.fail("control_hz", "must be positive")
-        modalities = tuple(self.get(d, "modalities", list, ""))
-        for i, m in enumerate(modalities):
-            if m not in MODALITIES:
-                self.fail(f"modalities[{i}]", f"{m!r} is not one of {', '.join(MODALITIES)}")
-        if not modalities:
-            self.fail("modalities", "must name at least one modality")
+        modalities = tuple(self.get(d, "modalities", list, "", []))
+        sensors = self.sensors(modalities, self.get(d, "sensors", dict, "", {}))
         stages = tuple(self.get(d, "stages", list, ""))
-        if len(stages) < 2 or len(set(stages)) != len(stages) or not all(isinstance(s, str) for s in stages):
-            self.fail("stages", "must be a list of at least two distinct stage names")
-        actions = self.actions(self.get(d, "actions", list, ""))
+        if not stages or len(set(stages)) != len(stages) or not all(isinstance(s, str) and s for s in stages):
+            self.fail("stages", "must be a list of distinct stage names")
+        action_vector = self.vector(d["action"], "action", action=True) if "action" in d else None
+        state = self.vector(d["state"], "state") if "state" in d else None
+        actions = self.actions(self.get(d, "actions", list, "", [])) if "actions" in d or action_vector is None \
+            else ()
         fixed = tuple(self.get(d, "fixed_cameras", list, "", []))
         for i, m in enumerate(fixed):
-            if m not in modalities or m == "audio":
+            if m not in modalities or sensors[m].kind not in ("image", "depth"):
                 self.fail(f"fixed_cameras[{i}]", f"{m!r} is not a camera modality of this task "
-                                                 f"({', '.join(x for x in modalities if x != 'audio')})")
+                                                 f"({', '.join(x for x in modalities if sensors[x].kind in ('image', 'depth'))})")
         frames = self.get(d, "frames", int, "", None)
         if frames is not None and not 1 <= frames <= MAX_FRAMES:
             self.fail("frames", f"must be between 1 and {MAX_FRAMES}, got {frames}")
         params = {k: self.parameter(k, v) for k, v in self.get(d, "parameters", dict, "", {}).items()}
-        rules_doc = self.get(d, "rules", dict, "")
-        if not rules_doc:
-            self.fail("rules", "must define at least one rule set")
+        rules_doc = self.get(d, "rules", dict, "", {})
+        if rules_doc and not actions:
+            self.fail("rules", "rule sets read named actions; this spec has none (add [[actions]])")
         rules = {k: self.rule_set(k, v, stages, actions) for k, v in rules_doc.items()}
-        default_rules = self.get(d, "default_rules", str, "", next(iter(rules)))
-        if default_rules not in rules:
+        default_rules = self.get(d, "default_rules", str, "", next(iter(rules), ""))
+        if rules and default_rules not in rules:
             self.fail("default_rules", f"{default_rules!r} is not a rule set (have {', '.join(rules)})")
+        sources = self.get(d, "sources", dict, "", {})
+        for key, table in sources.items():
+            if not isinstance(table, dict):
+                self.fail(f"sources.{key}", "must be a table")
         return TaskSpec(name=name, path=self.path, control_hz=hz, modalities=modalities, stages=stages,
                         actions=actions, rules=rules, default_rules=default_rules, parameters=params,
-                        description=self.get(d, "description", str, "").strip(),
+                        description=self.get(d, "description", str, "", "").strip(),
                         sim=self.get(d, "sim", str, "", None), test_sim=self.get(d, "test_sim", dict, "", {}),
                         continuous_actions=self.continuous(d.get("continuous_actions")), fixed_cameras=fixed,
-                        frames=frames, source=self.text)
+                        frames=frames, sensors=sensors, action_vector=action_vector, state=state,
+                        sources=sources, source=self.text)
+
+    def sensors(self, modalities: tuple, tables: dict) -> dict[str, Sensor]:
+        """Every modality's Sensor: the paper's four by their names, any other from its [sensors.NAME] table."""
+        out = {}
+        for i, m in enumerate(modalities):
+            where = f"modalities[{i}]"
+            if not isinstance(m, str) or not STREAM_NAME.match(m):
+                self.fail(where, f"{m!r} is not a stream name (lower-case letters, digits and _, a letter first)")
+            if m in RESERVED_STREAMS:
+                self.fail(where, f"{m!r} is a stream the episode format names itself "
+                                 f"({', '.join(RESERVED_STREAMS)})")
+            if m in out:
+                self.fail(where, f"{m!r} is listed twice")
+            if m not in tables and m not in CLASSIC_KINDS:
+                self.fail(where, f"{m!r} is not one of {', '.join(MODALITIES)}; declare its kind in a "
+                                 f"[sensors.{m}] table ({', '.join(SENSOR_KINDS)})")
+            out[m] = Sensor(m, CLASSIC_KINDS.get(m, ""))
+        for name, t in tables.items():
+            where = f"sensors.{name}"
+            if name not in out:
+                self.fail(where, f"{name!r} is not listed in modalities")
+            if not isinstance(t, dict):
+                self.fail(where, "must be a table")
+            for key in t:
+                if key not in ("kind", "rate_hz", "names", "units", "description"):
+                    self.fail(f"{where}.{key}", "unknown field (known: description, kind, names, rate_hz, units)")
+            kind = self.get(t, "kind", str, where, CLASSIC_KINDS.get(name, ...))
+            if kind not in SENSOR_KINDS:
+                self.fail(f"{where}.kind", f"{kind!r} is not one of {', '.join(SENSOR_KINDS)}")
+            rate = self.get(t, "rate_hz", float, where, None)
+            if rate is not None and rate <= 0:
+                self.fail(f"{where}.rate_hz", "must be positive")
+            vec = None
+            if kind == "vector":
+                vec = self.vector({k: t[k] for k in ("names", "units") if k in t}, where)
+            elif "names" in t or "units" in t:
+                self.fail(f"{where}.names", f"only a vector sensor names its elements, not a {kind} one")
+            out[name] = Sensor(name, kind, rate, vec, self.get(t, "description", str, where, ""))
+        return out
+
+    def vector(self, t, where: str, action: bool = False) -> Vector:
+        if not isinstance(t, dict):
+            self.fail(where, "must be a table")
+        allowed = ("names", "units", "gripper", "mode") if action else ("names", "units", "gripper")
+        for key in t:
+            if key not in allowed:
+                self.fail(f"{where}.{key}", f"unknown field (known: {', '.join(sorted(allowed))})")
+        names = self.get(t, "names", list, where)
+        if not names or not all(isinstance(n, str) and n for n in names):
+            self.fail(f"{where}.names", "must list the vector's element names")
+        if len(set(names)) != len(names):
+            dup = next(n for n in names if names.count(n) > 1)
+            self.fail(f"{where}.names", f"{dup!r} is listed twice")
+        units = t.get("units", "unknown")
+        units = [units] * len(names) if isinstance(units, str) else units
+        if not isinstance(units, list) or len(units) != len(names):
+            self.fail(f"{where}.units", f"must be one unit, or a list of {len(names)} (one per element)")
+        for i, u in enumerate(units):
+            if u not in UNITS:
+                self.fail(f"{where}.units[{i}]", f"{u!r} is not a unit ({', '.join(UNITS)})")
+        gripper = self.get(t, "gripper", str, where, None)
+        if gripper is not None and gripper not in names:
+            self.fail(f"{where}.gripper", f"{gripper!r} is not one of its names")
+        mode = self.get(t, "mode", str, where, "position")
+        if mode not in VECTOR_MODES:
+            self.fail(f"{where}.mode", f"{mode!r} is not one of {', '.join(VECTOR_MODES)}")
+        return Vector(tuple(names), tuple(units), gripper, mode)
 
     def continuous(self, c) -> ContinuousActions | None:
         if c is None:
@@ -391,3 +526,57 @@ class _Parser:
             out.append(Boundary(enters, at, acts, self.get(b, "offset", int, bw, 0)))
         trim = self.get(r, "trim_leading_holds", int, where, 0)
         return RuleSet(name, tuple(out), trim)
+
+
+# ---------------------------------------------------------------- starting specs (what importers write)
+
+def _toml(value) -> str:
+    """A TOML value for strings, numbers, booleans and lists of them (JSON's escapes are TOML's)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    return json.dumps(str(value), ensure_ascii=False)
+
+
+def _vector_lines(v: Vector, action: bool = False) -> list[str]:
+    units = v.units[0] if len(set(v.units)) == 1 else list(v.units)
+    lines = [f"names = {_toml(v.names)}", f"units = {_toml(units)}"]
+    if v.gripper:
+        lines.append(f"gripper = {_toml(v.gripper)}")
+    if action:
+        lines.append(f"mode = {_toml(v.mode)}")
+    return lines
+
+
+def spec_text(name: str, control_hz: float, stages, description: str = "", sensors=(), action: Vector | None = None,
+              state: Vector | None = None, sources: dict | None = None, notes=()) -> str:
+    """A starting spec, as TOML, for data an importer found: what it read from the source's own metadata, with
+    `notes` (one comment line each) saying what the user should check. `parse_task` accepts what it returns."""
+    out = [f"# Task spec written by an importer from its source's own metadata. Edit it: give the stages their "
+           "names,", "# check the units, and describe the task for the LLM labeller."]
+    out += [f"# {n}" for n in notes]
+    out += [f"name = {_toml(name)}", f"control_hz = {_toml(float(control_hz))}",
+            f"stages = {_toml(list(stages))}", f"modalities = {_toml([s.name for s in sensors])}",
+            f'description = """\n{(description or "(no description in the source)").strip()}\n"""']
+    for s in sensors:
+        if s.name in CLASSIC_KINDS and s.rate_hz is None and not s.description:
+            continue
+        out += ["", f"[sensors.{s.name}]", f"kind = {_toml(s.kind)}"]
+        if s.rate_hz:
+            out.append(f"rate_hz = {_toml(float(s.rate_hz))}")
+        if s.description:
+            out.append(f"description = {_toml(s.description)}")
+        if s.vector is not None:
+            out += _vector_lines(s.vector)
+    if action is not None:
+        out += ["", "[action]"] + _vector_lines(action, action=True)
+    if state is not None:
+        out += ["", "[state]"] + _vector_lines(state)
+    for key, table in (sources or {}).items():
+        out += ["", f"[sources.{key}]"] + [f"{k} = {_toml(v)}" for k, v in table.items()]
+    return "\n".join(out) + "\n"

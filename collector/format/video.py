@@ -47,13 +47,27 @@ class VideoEncoder:
         return bytes(packets[0]), bool(packets[0].is_keyframe)
 
 
-class VideoDecoder:
-    """Access units in order (the first a keyframe) -> RGB frames."""
+DECODERS = {"h264": ("h264",), "h265": ("hevc",), "av1": ("libdav1d", "av1"), "vp9": ("vp9", "libvpx-vp9")}
 
-    def __init__(self):
+
+class VideoDecoder:
+    """Access units of one format (collector.format.codecs.VIDEO) in order, the first a keyframe -> RGB frames, one
+    frame out for each unit in (one thread, no frame delay)."""
+
+    def __init__(self, fmt: str = "h264"):
         import av
-        self._ctx = av.CodecContext.create("h264", "r")
+        for name in DECODERS.get(fmt, ()):
+            try:
+                self._ctx = av.CodecContext.create(name, "r")
+                break
+            except (av.error.FFmpegError, ValueError, av.codec.codec.UnknownCodecError):
+                continue
+        else:
+            raise EpisodeError(f"no decoder for {fmt!r} video in this PyAV build")
         self._ctx.thread_count = 1
+        if name == "libdav1d":
+            self._ctx.options = {"max_frame_delay": "1"}
+        self.fmt = fmt
 
     def decode(self, unit: bytes, convert: bool = True) -> np.ndarray | None:
         """The frame of one access unit as RGB; convert=False only advances the decoder (frames before the one
@@ -62,9 +76,9 @@ class VideoDecoder:
         try:
             frames = self._ctx.decode(av.Packet(bytes(unit)))
         except av.error.FFmpegError as e:
-            raise EpisodeError(f"h264 frame does not decode ({e})") from None
+            raise EpisodeError(f"{self.fmt} frame does not decode ({e})") from None
         if len(frames) != 1:
-            raise EpisodeError("h264 frame does not decode on its own: decode from its keyframe")
+            raise EpisodeError(f"{self.fmt} frame does not decode on its own: decode from its keyframe")
         return frames[0].to_ndarray(format="rgb24") if convert else None
 
 

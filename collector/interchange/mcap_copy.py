@@ -6,7 +6,8 @@ metadata, attachments) plus:
                   {"step", "stage" (index), "name", "source", "revision"}; a /stage channel already in the source
                   (an earlier export) is replaced, never duplicated
   msbot.labels    a metadata record: the revision exported (id, source, author, created, parent), the labels,
-                  the stage names, the split, the label preference and when it was exported
+                  the stage names, the split, the label preference, when it was exported and the revision's
+                  info; registering the file (here, or `msbot catalog rebuild` on a copy) adds it as a revision
 The output is a dataset in its own right: episodes/<id>.mcap and a fresh catalog in which each episode is
 registered, carries the exported revision as its newest revision of that source, and keeps its review status.
 Everything is written to OUT.tmp and renamed to OUT at the end, so OUT is complete or absent.
@@ -89,11 +90,8 @@ def export_mcap(ds: Dataset, out: str | Path, cfg: McapExportConfig = McapExport
                 task = bar.add_task("exporting mcap", total=len(chosen), status="")
                 for s in chosen:
                     path = target.episodes_dir / f"{s.episode.id}.mcap"
-                    n_stage += copy_with_stages(ds.path_of(s.episode), path, s, cfg.prefer)
-                    target.register(path)
-                    r = s.revision
-                    target.catalog.add_revision(s.episode.id, r.labels, r.source, r.author, info={
-                        **r.info, "exported_from": str(ds.root), "source_revision": r.id, "split": s.split})
+                    n_stage += copy_with_stages(ds.path_of(s.episode), path, s, cfg.prefer, str(ds.root))
+                    target.register(path)   # with the revision its msbot.labels record carries
                     if s.episode.status != "unreviewed":
                         target.catalog.review(s.episode.id, s.episode.status, "export", s.episode.note)
                     bar.update(task, advance=1, status=s.episode.id)
@@ -118,7 +116,7 @@ def stage_messages(src: Path, s: Selected) -> tuple[list[tuple[int, dict]], tupl
                       "revision": s.revision.id}) for k, (a, st) in enumerate(zip(actions, labels))], stages
 
 
-def copy_with_stages(src: Path, dst: Path, s: Selected, prefer=DEFAULT_PREFERENCE) -> int:
+def copy_with_stages(src: Path, dst: Path, s: Selected, prefer=DEFAULT_PREFERENCE, origin: str = "") -> int:
     """Copy one episode file with the selected revision written in as /stage. Returns the /stage messages written."""
     stages, stage_names = stage_messages(src, s)
     tmp = dst.with_name(dst.name + ".partial")
@@ -160,14 +158,17 @@ def copy_with_stages(src: Path, dst: Path, s: Selected, prefer=DEFAULT_PREFERENC
                 w.flush()
                 last_flush = t
         for m in reader.iter_metadata():
-            w.add_metadata(m.name, dict(m.metadata))
+            if m.name != "msbot.labels":   # an earlier export's or import's labels: replaced below
+                w.add_metadata(m.name, dict(m.metadata))
         r = s.revision
         w.add_metadata("msbot.labels", {
             "revision": str(r.id), "source": r.source, "author": r.author, "created_at": r.created_at,
             "parent": json.dumps(r.parent_id), "labels": json.dumps(r.labels),
             "stages": json.dumps(list(stage_names)),
             "split": s.split, "preference": ",".join(prefer),
-            "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+            "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "info": json.dumps({**r.info, "exported_from": origin, "source_revision": r.id, "split": s.split},
+                               sort_keys=True)})
         for att in reader.iter_attachments():
             w.add_attachment(att.log_time, att.create_time, att.name, att.media_type, att.data)
         w.finish()
