@@ -272,6 +272,13 @@ class EpisodeWriter:
     def write_json(self, stream: str, log_ns: int, obj: dict, stamp_ns: int | None = None):
         self.write(stream, log_ns, encode_json(obj), stamp_ns, "json")
 
+    def name_vectors(self, spec):
+        """Register /action and /state with their element names and units from the spec's [action] and [state] (a
+        file then says what its vectors hold without its spec, in Foxglove too)."""
+        for stream, kind, vec in (("action", "json", spec.action_vector), ("state", "vector", spec.state)):
+            if vec is not None:
+                self.channel(stream, kind, {"msbot.names": list(vec.names), "msbot.units": list(vec.units)})
+
     def write_vector(self, stream: str, log_ns: int, values, stamp_ns: int | None = None):
         self.write(stream, log_ns, encode_vector(values), stamp_ns, "vector")
 

@@ -65,6 +65,9 @@ class VideoDecoder:
         else:
             raise EpisodeError(f"no decoder for {fmt!r} video in this PyAV build")
         self._ctx.thread_count = 1
+        # no output delay: a stream whose headers allow reordering but whose frames come in display order (x264 at
+        # a short GOP, as LeRobot encodes) otherwise holds frames back; reordered streams are never stored
+        self._ctx.flags |= av.codec.context.Flags.low_delay
         if name == "libdav1d":
             self._ctx.options = {"max_frame_delay": "1"}
         self.fmt = fmt

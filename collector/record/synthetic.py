@@ -87,25 +87,31 @@ def write_synthetic(writer: EpisodeWriter, seconds: float, t0_ns: int = 0, sourc
 
 
 def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), rates=None, episode_id=None,
-                 operator="synthetic", seed=0, encodings: dict | None = None):
-    """Write and register a small episode with the given action ids (and optional per-step truth stages).
+                 operator="synthetic", seed=0, encodings: dict | None = None, states=None):
+    """Write and register a small episode with the given actions (and optional per-step truth stages).
 
-    Streams follow the spec's modalities (plus pose, action, truth) at reduced resolution, so tests and tools get a
-    real episode file in milliseconds. `encodings`: {stream: encoding} for the image and depth streams (default:
-    JPEG q90 and raw depth, the encodings before 0.2). Returns the catalog row.
+    `actions`: action ids for a spec of named actions, or one vector per step (n, D) for a spec whose [action] is a
+    continuous vector; `states`: the [state] vector per step (default: the action's). Streams follow the spec's
+    modalities by kind (plus pose or state, action, truth) at reduced resolution, so tests and tools get a real
+    episode file in milliseconds. `encodings`: {stream: encoding} for the image and depth streams (default: JPEG q90
+    and raw depth, the encodings before 0.2). Returns the catalog row.
     """
     rng = np.random.default_rng(seed)
     params = spec.resolve_params(params or {})
-    rates = {"rgb": 30.0, "depth": 30.0, "tactile": 15.0, "audio": 20.0, **(rates or {})}
+    kinds = {m: spec.kind(m) for m in spec.modalities}
+    rates = {**{m: 30.0 for m in kinds}, "tactile": 15.0, "audio": 20.0, **(rates or {})}
     w, h = size
     eid, path = ds.new_episode_path(spec.name) if episode_id is None else (episode_id, ds.episodes_dir / f"{episode_id}.mcap")
     sensors = {m: {"rate_hz": rates[m]} for m in spec.modalities}
     writer = EpisodeWriter(path, episode_meta(spec, params, eid, operator, "synthetic", sensors, seed=seed))
-    kinds = {"rgb": "image", "tactile": "image", "depth": "depth"}
-    encoders = {m: StreamEncoder(parse_encoding(encodings.get(m, LEGACY[kinds[m]]), kinds[m], f"encodings[{m}]"),
-                                 rates[m]) for m in spec.modalities if m in kinds and encodings}
+    encoders = {m: StreamEncoder(parse_encoding(encodings.get(m, LEGACY[k]), k, f"encodings[{m}]"), rates[m])
+                for m, k in kinds.items() if k in LEGACY and encodings}
     for m, e in encoders.items():
         writer.declare(m, e)
+    writer.name_vectors(spec)
+    vectors = None if spec.discrete else np.asarray(actions, np.float64).reshape(len(actions), -1)
+    if spec.state is not None:
+        states = np.asarray(states if states is not None else vectors, np.float64).reshape(len(actions), -1)
     dt = 1.0 / spec.control_hz
     n = len(actions)
     events = []
@@ -115,24 +121,35 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
     events.sort(key=lambda e: (e[0], e[1] != "step"))
     for t, name, i in events:
         ns = int(round(t * 1e9))
+        kind = kinds.get(name)
         if name == "step":
-            a = spec.action(int(actions[i]))
-            writer.write("pose", ns, encode_pose([0.001 * i, 0, 0.3, 0.0], ns))
-            writer.write_json("action", ns, {"step": i, "action": a.id, "name": a.name, "key": a.key,
-                                             "move": a.move()})
+            if spec.state is not None:
+                writer.write_vector("state", ns, states[i])
+            else:
+                writer.write("pose", ns, encode_pose([0.001 * i, 0, 0.3, 0.0], ns))
+            if vectors is not None:
+                writer.write_json("action", ns, {"step": i, "values": vectors[i].tolist()})
+            else:
+                a = spec.action(int(actions[i]))
+                writer.write_json("action", ns, {"step": i, "action": a.id, "name": a.name, "key": a.key,
+                                                 "move": a.move()})
             if truth is not None:
                 writer.write_json("truth", ns, {"step": i, "stage": int(truth[i]), "events": [], "state": {}})
-        elif name in ("rgb", "tactile"):
+        elif kind == "image":
             img = np.full((h, w, 3), 40 + 20 * (i % 8), np.uint8)
-            img[:, : w // 4] = (200, 60, 60) if name == "rgb" else (90, 90, 200)
+            img[:, : w // 4] = (90, 90, 200) if name == "tactile" else (200, 60, 60)
             writer.write(name, ns, encoders[name].encode(img, ns, name) if name in encoders else
                          encode_image(img, ns, name), ns, "image")
-        elif name == "depth":
+        elif kind == "depth":
             d = np.full((h, w), 500 + i, np.uint16)
             writer.write(name, ns, encoders[name].encode(d, ns, name) if name in encoders else encode_depth(d, ns), ns,
                          "depth")
-        elif name == "audio":
-            pcm = (rng.normal(0, 500, int(44100 / rates["audio"]))).astype(np.int16)
+        elif kind == "audio":
+            pcm = (rng.normal(0, 500, int(44100 / rates[name]))).astype(np.int16)
             writer.write(name, ns, encode_audio(pcm, ns, 44100), ns)
+        elif kind == "vector":
+            vec = spec.sensors[name].vector
+            writer.channel(name, "vector", {"msbot.names": list(vec.names), "msbot.units": list(vec.units)})
+            writer.write_vector(name, ns, np.sin(i / 7 + np.arange(vec.size)))
     writer.close({"steps": n})
     return ds.register(path)
