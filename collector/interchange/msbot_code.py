@@ -348,7 +348,8 @@ def choose_task(takes: list[Path], where: Path, task: str | None) -> tuple[TaskS
     found = {take: _task_of(take, candidates) for take in takes}
     unknown = [t for t, f in found.items() if f is None]
     if unknown:
-        marks = ", ".join(f"{s.data_folder}/ or {' or '.join(s.detect)} for {spec.name}" for spec, s in candidates)
+        marks = "; ".join(f"{spec.name}: a {s.data_folder}/ folder in its path" +
+                          (f", or {' or '.join(s.detect)} in it" if s.detect else "") for spec, s in candidates)
         raise UserError(f"{unknown[0]}: cannot tell its task ({marks}); give --task")
     names = sorted({f[0].name for f in found.values()})
     if len(names) > 1:
@@ -443,9 +444,8 @@ def count_frames(take: Take, source: CodeSource) -> dict[str, list[tuple[int, Pa
                 bad += 1
         absent = len(listed) - len(have) - bad
         if absent or bad:
-            text = f"{fs.name} {len(have)} of {len(listed)} frames"
-            text += f" ({', '.join(x for x in (f'{absent} missing' if absent else '', f'{bad} unreadable' if bad else '') if x)})"
-            take.gaps[fs.name] = text
+            lost = [f"{absent} missing"] * bool(absent) + [f"{bad} unreadable"] * bool(bad)
+            take.gaps[fs.name] = f"{fs.name} {len(have)} of {len(listed)} frames ({', '.join(lost)})"
             take.missing[fs.name] = {"listed": len(listed), "found": len(have), "missing": absent, "unreadable": bad}
         out[fs.name] = have
     return out
