@@ -136,14 +136,14 @@ def code_source(spec: TaskSpec) -> CodeSource:
     names = {a.name for a in spec.actions}
     actions = {}
     for key, name in raw.items():
-        if not key.isdigit():
+        if not _whole(key):
             fail(f"actions.{key}", "an action id is a whole number")
         if name not in names:
             fail(f"actions.{key}", f"{name!r} is not an action of {spec.name} ({', '.join(sorted(names))})")
         actions[int(key)] = name
     not_executed = strings("not_executed", required=False)
     for i, key in enumerate(not_executed):
-        if not key.isdigit() or int(key) not in actions:
+        if not _whole(key) or int(key) not in actions:
             fail(f"not_executed[{i}]", f"{key!r} is not one of the action ids")
         if actions[int(key)] != spec.hold.name:
             fail(f"not_executed[{i}]", f"action id {key} is not executed, so it must map to {spec.hold.name!r}")
@@ -167,11 +167,19 @@ def code_source(spec: TaskSpec) -> CodeSource:
                 fail(f"{where}.{key}", "must be a non-empty string")
         if not s.get("times"):
             fail(f"{where}.times", "is missing (the file that lists the stream's times)")
+        if "files" in s and "file" in s:
+            fail(where, "give files (frame pictures) or file (the audio .wav), not both")
         kind = spec.kind(name) if name in spec.modalities else None
         if "files" in s:
             fmt = FORMATS.get(Path(s["files"]).suffix.lower())
-            if "{i}" not in s["files"] or fmt is None:
-                fail(f"{where}.files", "must be a pattern with {i} (the frame number) of .png or .jpg files")
+            base = Path(s["files"]).name
+            try:
+                numbered = base.format(i=0) != base.format(i=1) and "{" not in str(Path(s["files"]).parent)
+            except (KeyError, IndexError, ValueError):
+                numbered = False
+            if not numbered or fmt is None:
+                fail(f"{where}.files", "must be a file name pattern with {i} (the frame number) of .png or .jpg "
+                                       "files, e.g. \"rgb/{i}.png\"")
             if kind not in (None, "image"):
                 fail(where, f"its files are pictures, but {name} is a {kind} stream of {spec.name}; name another "
                             "stream (one outside the spec's modalities is kept beside them)")
@@ -197,6 +205,11 @@ def _ns(text: str) -> int:
     return int((value * NS).to_integral_value())
 
 
+def _whole(text: str) -> bool:
+    text = text.strip()
+    return text.isascii() and text.isdigit()
+
+
 def _lines(path: Path):
     try:
         text = path.read_text(encoding="utf-8")
@@ -219,7 +232,7 @@ def read_record(path: Path, source: CodeSource) -> tuple[np.ndarray, np.ndarray,
             raise UserError(f"{where}: expected {{action id}},{{unix time}},[x, y, z, roll, pitch, yaw], "
                             f"got {line.strip()[:60]!r}")
         raw_id, raw_t, raw_pose = parts
-        if not raw_id.strip().isdigit():
+        if not _whole(raw_id):
             raise UserError(f"{where}: field 'action id': {raw_id.strip()!r} is not a whole number")
         a = int(raw_id)
         if a not in source.actions:
@@ -257,7 +270,7 @@ def read_index(path: Path) -> list[tuple[int, int]]:
         if "s" in line:
             continue
         i, sep, t = line.partition(",")
-        if not sep or not i.strip().isdigit():
+        if not sep or not _whole(i):
             raise UserError(f"{path}:{n}: field 'frame': expected {{frame}},{{unix time}}, got {line.strip()[:60]!r}")
         try:
             out.append((int(i), _ns(t)))
@@ -408,6 +421,8 @@ def _wav_header(path: Path) -> tuple[int, int]:
             channels, width, rate, n = w.getnchannels(), w.getsampwidth(), w.getframerate(), w.getnframes()
     except (wave.Error, EOFError, OSError) as e:
         raise UserError(f"{path}: not a readable WAV file ({e})") from None
+    if rate <= 0:
+        raise UserError(f"{path}: sample rate {rate}")
     if channels != 1 or width != 2:
         raise UserError(f"{path}: {channels} channels of {8 * width} bits; the MS-Bot code records mono 16-bit")
     return rate, n

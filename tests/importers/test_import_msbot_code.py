@@ -378,3 +378,11 @@ def test_the_codes_depth_pictures_as_a_modality_is_a_spec_change(tmp_path, capsy
         (row,) = d.catalog.episodes()
         with Episode(d.path_of(row)) as ep:
             assert ep.spec.cameras == ("rgb", "depth_jet", "tactile") and ep.meta["lacking"] == []
+
+
+def test_encode_re_encodes_a_picture_stream(good_take, tmp_path):
+    assert msbot("import", "msbot-code", good_take, tmp_path / "ds", "--encode", "rgb=h264:crf=18") == 0
+    with Episode(tmp_path / "ds" / "episodes" / "msbot-pour-90-40-1.mcap") as ep:
+        assert ep.encoding("rgb").startswith("h264:crf=18") and ep.encoding("tactile") == "png"
+        frames = ep.read("rgb")
+        assert len(frames) == 6 and frames[-1].value.shape == (12, 16, 3)
