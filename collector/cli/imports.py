@@ -24,7 +24,7 @@ def register(sub):
                                   "the takes hold)")
     p.add_argument("--encode", action="append", metavar="STREAM=ENCODING",
                    help="re-encode a picture stream, e.g. rgb=h264:crf=23 (default: the PNG files stored as they "
-                        "are: lossless, about six times the size of h264); repeatable")
+                        "are: lossless, six times the size of h264 or more); repeatable")
     p.add_argument("--operator", default="msbot-code-import", help="operator recorded with the episodes")
     p.set_defaults(func=cmd_import_msbot_code)
 

@@ -14,8 +14,8 @@ task of the same code is a spec change.
 
 An episode holds the code's unix times as its clock; at each step /action (the spec's named action, with the code's
 id as `source_action`), /pose and /arm_pose (the 6-D pose as the arm reported it); every frame at its listed time,
-its PNG file stored as it is (foxglove.CompressedImage "png": lossless and never decoded, but about six times the
-size of h264, which `--encode rgb=h264` re-encodes to); the audio in 50 ms chunks from 03audio.txt's start time.
+its PNG file stored as it is (foxglove.CompressedImage "png": lossless and never decoded, but six times the size of
+h264 or more, which `--encode rgb=h264` re-encodes to); the audio in 50 ms chunks from 03audio.txt's start time.
 /pose's phi is the turn about the base axis of the spec's `phi` angle since the take's first step: the xArm reports
 fixed X-Y-Z angles, which fold over at pitch 90 deg, right where the code pours, so its pitch column is no angle to
 follow. Each step's pose change is checked against its action's move.
