@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 from importlib.metadata import entry_points
@@ -41,6 +42,15 @@ def main(argv=None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as e:   # a write refused or failed below the checks: say where, in one line
+        if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT):
+            print(f"msbot: error: {e.filename or 'a file'}: {e.strerror}", file=sys.stderr)
+            return 2
+        if os.environ.get("MSBOT_DEBUG"):
+            raise
+        print(f"msbot: internal error: {type(e).__name__}: {e} (rerun with MSBOT_DEBUG=1 for details)",
+              file=sys.stderr)
+        return 1
     except Exception as e:  # no traceback reaches a user; MSBOT_DEBUG=1 shows it
         if os.environ.get("MSBOT_DEBUG"):
             raise

@@ -119,6 +119,9 @@ class Dataset:
         (a torn last line, an append that never finished, is left out and reported). The new catalog is built
         beside the live one and swapped in with one rename; the old one is kept under catalog-backups/ with a name
         no other rebuild uses. Killed at any point, the live catalog is the old one or the new one, never a part."""
+        if not os.access(self.root, os.W_OK) or (self.root / CATALOG).exists() and \
+                not os.access(self.root / CATALOG, os.W_OK):
+            raise UserError(f"{self.root}: the dataset is read-only here; nothing was changed")
         with self.journal.locked():
             lines, torn = self.journal.read_all()
             if self.catalog is not None:

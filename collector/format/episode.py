@@ -806,13 +806,16 @@ class Episode:
 class _VideoRun:
     """The frames of one video stream that one read returned, from the keyframe before the first one asked for.
     A frame decodes forward from the nearest keyframe, or from the last frame decoded when that is nearer: reading a
-    stream in order decodes each frame once."""
+    stream in order decodes each frame once. A decoder that holds frames back (imported video) is fed the next units
+    until the frame asked for comes out, and drained at the end of the run."""
 
     def __init__(self, stream: str, samples: list[Sample], size: tuple[int, int] | None, fmt: str = "h264"):
         self.stream, self.samples, self.size, self.fmt = stream, samples, size, fmt
         self._keys: dict[int, bool] = {}
         self._decoder = None
-        self._pos = -1
+        self._fed = -1       # the last unit given to the decoder
+        self._out = 0        # the index of the next frame it gives back
+        self._ready: dict[int, object] = {}   # frames given back after the one asked for (a late decoder's)
         self._lock = threading.Lock()   # a viewer's prefetch thread and its page may ask at once
 
     def _is_key(self, j: int) -> bool:
@@ -823,23 +826,35 @@ class _VideoRun:
     def frame(self, i: int) -> np.ndarray:
         from .video import VideoDecoder
         with self._lock:
-            floor = self._pos + 1 if self._decoder is not None and i > self._pos else 0
-            key = next((j for j in range(i, floor - 1, -1) if self._is_key(j)), None)
-            if key is None and floor == 0:
-                raise EpisodeError(f"/{self.stream}: video frame at {self.samples[i].t_ns} has no keyframe before "
-                                   "it in the file")
-            if key is not None:
-                self._decoder, start = VideoDecoder(self.fmt), key
-            else:
-                start = floor
-            try:
-                for j in range(start, i):
-                    self._decoder.decode(self.samples[j].message.data, convert=False)
-                img = self._decoder.decode(self.samples[i].message.data)
-            except EpisodeError as e:
-                self._decoder, self._pos = None, -1
-                raise EpisodeError(f"/{self.stream}: frame at {self.samples[i].t_ns}: {e}") from None
-            self._pos = i
+            if i not in self._ready:
+                going = self._decoder is not None and i >= self._out
+                floor = self._out if going else 0
+                key = next((j for j in range(i, floor - 1, -1) if self._is_key(j) and (not going or j > self._fed)),
+                           None)
+                if key is None and not going:
+                    raise EpisodeError(f"/{self.stream}: video frame at {self.samples[i].t_ns} has no keyframe "
+                                       "before it in the file")
+                if key is not None:   # a keyframe after what was decoded: start afresh there
+                    self._decoder, self._fed, self._out, self._ready = VideoDecoder(self.fmt), key - 1, key, {}
+                try:
+                    while self._out <= i:
+                        if self._fed + 1 < len(self.samples):
+                            self._fed += 1
+                            frames = self._decoder.send(self.samples[self._fed].message.data)
+                        else:
+                            frames = self._decoder.drain()
+                            if not frames:
+                                raise EpisodeError("the decoder gave back fewer frames than the file holds")
+                        for f in frames:
+                            if self._out >= i:
+                                self._ready[self._out] = f
+                            self._out += 1
+                except EpisodeError as e:
+                    self._decoder, self._fed, self._out, self._ready = None, -1, 0, {}
+                    raise EpisodeError(f"/{self.stream}: frame at {self.samples[i].t_ns}: {e}") from None
+            img = self._ready.pop(i).to_ndarray(format="rgb24")
+            for k in [k for k in self._ready if k < i]:
+                del self._ready[k]
         if self.size and img.shape[:2] != (self.size[1], self.size[0]):
             img = img[:self.size[1], :self.size[0]]   # the padding to even sides
         return img

@@ -543,10 +543,10 @@ def _toml(value) -> str:
     return json.dumps(str(value), ensure_ascii=False)
 
 
-def _vector_lines(v: Vector, action: bool = False) -> list[str]:
+def _vector_lines(v: Vector, action: bool = False, sensor: bool = False) -> list[str]:
     units = v.units[0] if len(set(v.units)) == 1 else list(v.units)
     lines = [f"names = {_toml(v.names)}", f"units = {_toml(units)}"]
-    if v.gripper:
+    if v.gripper and not sensor:
         lines.append(f"gripper = {_toml(v.gripper)}")
     if action:
         lines.append(f"mode = {_toml(v.mode)}")
@@ -572,7 +572,7 @@ def spec_text(name: str, control_hz: float, stages, description: str = "", senso
         if s.description:
             out.append(f"description = {_toml(s.description)}")
         if s.vector is not None:
-            out += _vector_lines(s.vector)
+            out += _vector_lines(s.vector, sensor=True)
     if action is not None:
         out += ["", "[action]"] + _vector_lines(action, action=True)
     if state is not None:

@@ -51,8 +51,9 @@ DECODERS = {"h264": ("h264",), "h265": ("hevc",), "av1": ("libdav1d", "av1"), "v
 
 
 class VideoDecoder:
-    """Access units of one format (collector.format.codecs.VIDEO) in order, the first a keyframe -> RGB frames, one
-    frame out for each unit in (one thread, no frame delay)."""
+    """Access units of one format (collector.format.codecs.VIDEO) in order, the first a keyframe -> frames, on one
+    thread. Video we encode comes out one frame per unit; imported video may come out a frame or two late (x264 at
+    LeRobot's short GOP declares reordering it never uses), so `send` returns what is ready and `drain` the rest."""
 
     def __init__(self, fmt: str = "h264"):
         import av
@@ -65,21 +66,30 @@ class VideoDecoder:
         else:
             raise EpisodeError(f"no decoder for {fmt!r} video in this PyAV build")
         self._ctx.thread_count = 1
-        # no output delay: a stream whose headers allow reordering but whose frames come in display order (x264 at
-        # a short GOP, as LeRobot encodes) otherwise holds frames back; reordered streams are never stored
-        self._ctx.flags |= av.codec.context.Flags.low_delay
         if name == "libdav1d":
             self._ctx.options = {"max_frame_delay": "1"}
         self.fmt = fmt
 
-    def decode(self, unit: bytes, convert: bool = True) -> np.ndarray | None:
-        """The frame of one access unit as RGB; convert=False only advances the decoder (frames before the one
-        wanted, from its keyframe on)."""
+    def send(self, unit: bytes) -> list:
+        """Decode one access unit: the frames (av.VideoFrame) it completes, in display order."""
         import av
         try:
-            frames = self._ctx.decode(av.Packet(bytes(unit)))
+            return self._ctx.decode(av.Packet(bytes(unit)))
         except av.error.FFmpegError as e:
             raise EpisodeError(f"{self.fmt} frame does not decode ({e})") from None
+
+    def drain(self) -> list:
+        """The frames still held back at the end of the units; the decoder is spent afterwards."""
+        import av
+        try:
+            return self._ctx.decode(None)
+        except av.error.FFmpegError as e:
+            raise EpisodeError(f"{self.fmt} video does not decode ({e})") from None
+
+    def decode(self, unit: bytes, convert: bool = True) -> np.ndarray | None:
+        """The frame of one access unit as RGB, for streams that give one frame per unit (what we encode);
+        convert=False only advances the decoder (frames before the one wanted, from its keyframe on)."""
+        frames = self.send(unit)
         if len(frames) != 1:
             raise EpisodeError(f"{self.fmt} frame does not decode on its own: decode from its keyframe")
         return frames[0].to_ndarray(format="rgb24") if convert else None

@@ -273,7 +273,9 @@ def test_read_only_dataset_opens_for_reading(readonly_dataset):
                  ["export", "lerobot", root, out / "lerobot", "--labels", "human,truth"], ["tasks"]):
         r = msbot(*args, user=nobody)
         assert r.returncode == 0, (args, r.stderr)
-    for args in (["label", "rules", root], ["review", root, "peg-0", "accepted"]):
+    sample = Path(__file__).resolve().parents[1] / "data" / "lerobot-v21-lerobot-0.3.3-so101"
+    for args in (["label", "rules", root], ["review", root, "peg-0", "accepted"], ["catalog", "rebuild", root],
+                 ["import", "lerobot", sample, root]):
         r = msbot(*args, user=nobody)
         assert r.returncode == 2 and "read-only" in r.stderr and r.stderr.count("\n") == 1, (args, r.stderr)
     assert not list(root.glob("*-wal")) and not list(root.glob("*-shm"))

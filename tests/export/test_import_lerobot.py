@@ -99,9 +99,13 @@ def plain_lerobot(src, dst):
 def test_a_plain_lerobot_dataset_imports_through_a_spec_mapping(pour5, msbot, tmp_path, capsys):
     src = plain_lerobot(pour5, tmp_path / "plain")
     capsys.readouterr()
-    assert msbot(["import", "lerobot", src, tmp_path / "a"]) == 2          # no spec named anywhere
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--task" in err
+    assert msbot(["import", "lerobot", src, tmp_path / "a"]) == 0          # its own vectors, a starting spec
+    with Dataset(tmp_path / "a") as d:
+        row = d.catalog.episodes()[0]
+        with d.open(row.id) as ep:
+            assert not ep.spec.discrete and ep.spec.action_vector.names == ("dx_m", "dy_m", "dz_m", "dphi_rad")
+            assert ep.action_values().shape == (row.n_steps, 4)
+    capsys.readouterr()
     assert msbot(["import", "lerobot", src, tmp_path / "b", "--task", "pouring"]) == 2
     assert "[continuous_actions]" in capsys.readouterr().err
     spec = tmp_path / "pouring_continuous.toml"                            # a spec change, no code change
@@ -138,6 +142,6 @@ def test_bad_lerobot_input_is_one_line(msbot, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a LeRobot dataset" in err
     (tmp_path / "v2" / "meta").mkdir(parents=True)
-    (tmp_path / "v2" / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v2.1"}))
+    (tmp_path / "v2" / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v1.6"}))
     assert msbot(["import", "lerobot", tmp_path / "v2", tmp_path / "ds"]) == 2
-    assert "only LeRobot v3.0" in capsys.readouterr().err
+    assert "codebase_version 'v1.6'" in capsys.readouterr().err
