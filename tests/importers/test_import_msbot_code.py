@@ -133,9 +133,9 @@ def test_synthetic_takes_frames_audio_and_steps_where_the_code_logged_them(synth
 
 def test_real_pour_take(tmp_path, capsys):
     assert msbot("import", "msbot-code", POUR, tmp_path / "ds") == 0
-    out = capsys.readouterr().out
-    assert "pour/120-40-1: rgb 1 of 2258 frames (2257 missing), tactile 1 of 1222 frames (1221 missing), " \
-           "audio.wav missing\n" in out
+    err = capsys.readouterr().err
+    assert "note: pour/120-40-1: rgb 1 of 2258 frames (2257 missing), tactile 1 of 1222 frames (1221 missing), " \
+           "audio.wav missing\n" in err
     with Episode(tmp_path / "ds" / "episodes" / "msbot-pour-120-40-1.mcap") as ep:
         assert ep.meta["parameters"] == {"initial_mass_g": 120, "target_mass_g": 40} and ep.meta["take"] == 1
         names = [s.message["name"] for s in ep.read("action")]
@@ -157,7 +157,7 @@ def test_real_pour_take(tmp_path, capsys):
 
 def test_real_peg_take_keeps_the_codes_depth_pictures_apart(tmp_path, capsys):
     assert msbot("import", "msbot-code", DATA / "peg", tmp_path / "ds") == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "peg_insertion's depth is not among the code's streams (sources.msbot_code.streams): the episodes have " \
            "no /depth" in out and "/depth_jet (not a modality of peg_insertion): the code's depth picture" in out
     assert "peg/1: rgb 1 of 2855 frames (2854 missing), tactile 1 of 2024 frames (2023 missing), depth_jet 1 of " \
@@ -372,7 +372,7 @@ def test_the_codes_depth_pictures_as_a_modality_is_a_spec_change(tmp_path, capsy
     spec = tmp_path / "peg_code.toml"
     spec.write_text(text + '\n[sensors.depth_jet]\nkind = "image"\n')
     assert msbot("import", "msbot-code", PEG, tmp_path / "ds", "--task", spec) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "not among the code's streams" not in out and "not a modality" not in out
     with Dataset(tmp_path / "ds") as d:
         (row,) = d.catalog.episodes()
