@@ -583,7 +583,7 @@ def _write_take(run: ImportRun, spec: TaskSpec, source: CodeSource, take: Take, 
             "code_actions": {str(k): v for k, v in sorted(source.actions.items())},
             "phi": f"the turn about the base {'xyz'[ANGLES.index(source.phi)]} axis ({source.phi}) since the "
                    "first step",
-            "missing": take.missing, "lacking": lacking,
+            "missing": take.missing, "lacking_streams": lacking,
             "move_check": {"steps": max(len(steps) - 1, 0), "disagree": int(len(off)),
                            "first": [int(x) for x in off[:10]]},
             **({"not_executed_steps": len(held)} if held else {})}

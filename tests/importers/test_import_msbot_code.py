@@ -150,7 +150,8 @@ def test_real_pour_take(tmp_path, capsys):
         assert arm[:, 4].max() == 89.949045 and arm[157, 4] == 79.643597
         assert np.allclose(np.degrees(pose[157, 3]), -12.4, atol=1e-3) and abs(np.degrees(pose[-1, 3]) + 0.2) < 1e-3
         assert ep.meta["move_check"] == {"steps": 355, "disagree": 0, "first": []}
-        assert ep.meta["missing"]["audio"] == {"missing": ["audio.wav"]} and ep.meta["lacking"] == ["audio"]
+        assert ep.meta["missing"]["audio"] == {"missing": ["audio.wav"]}
+        assert ep.meta["lacking_streams"] == ["audio"]
         assert ep.meta["missing"]["rgb"] == {"listed": 2258, "found": 1, "missing": 2257, "unreadable": 0}
         assert ep.read("rgb")[0].value.shape == (480, 640, 3)
 
@@ -377,7 +378,7 @@ def test_the_codes_depth_pictures_as_a_modality_is_a_spec_change(tmp_path, capsy
     with Dataset(tmp_path / "ds") as d:
         (row,) = d.catalog.episodes()
         with Episode(d.path_of(row)) as ep:
-            assert ep.spec.cameras == ("rgb", "depth_jet", "tactile") and ep.meta["lacking"] == []
+            assert ep.spec.cameras == ("rgb", "depth_jet", "tactile") and ep.meta["lacking_streams"] == []
 
 
 def test_encode_re_encodes_a_picture_stream(good_take, tmp_path):
