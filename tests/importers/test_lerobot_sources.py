@@ -245,10 +245,11 @@ def test_a_killed_import_continues_where_it_stopped(tmp_path):
         if sig == signal.SIGINT and p.returncode != 0:
             assert p.returncode == 130 and "interrupted" in err
     with Dataset(ds) as d:
-        partial = {r.id for r in d.catalog.episodes()}
-    assert 1 <= len(partial) < 6
+        registered = {r.id for r in d.catalog.episodes()}
+    finished = {p.stem for p in (ds / "episodes").glob("*.mcap")}   # a kill between rename and catalog write
+    assert registered <= finished and 1 <= len(finished) < 6          # leaves a file the rerun registers
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    assert r.returncode == 0 and f"({len(partial)} already there)" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and f"({len(finished)} already there)" in r.stdout, r.stdout + r.stderr
     with Dataset(ds) as d:
         rows = d.catalog.episodes()
         assert len(rows) == 6 and len({r.id for r in rows}) == 6
