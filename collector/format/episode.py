@@ -7,7 +7,8 @@ Streams (topic "/<name>"; the image and depth encodings are chosen per stream, s
   depth  msbot.CompressedDepth (delta-zstd)   depth, millimetres
          or foxglove.RawImage 16UC1
   audio  foxglove.RawAudio pcm-s16 chunks     audio
-  pose   foxglove.PoseInFrame                 pose (x, y, z in metres; phi as a rotation about z)
+  pose   foxglove.PoseInFrame                 pose (x, y, z in metres; a quaternion: phi about z as MS-Bot's arm
+                                              turns, or any rotation, as imported from ROS)
   vector JSON {"values": [...]} (msbot.Vector) state, and any vector sensor (a wrench); the channel's metadata
                                               names the elements ("msbot.names", "msbot.units", JSON lists)
   json   JSON with a named JSON schema        action, truth, stage
@@ -157,10 +158,18 @@ def encode_audio(pcm: np.ndarray, stamp_ns: int, sample_rate: int) -> bytes:
 
 
 def encode_pose(xyzphi, stamp_ns: int, frame_id: str = "world") -> bytes:
+    """A gripper pose as MS-Bot's arm moves: a position and a rotation phi about z."""
     x, y, z, phi = (float(v) for v in xyzphi)
+    return encode_pose_full((x, y, z), (0.0, 0.0, math.sin(phi / 2), math.cos(phi / 2)), stamp_ns, frame_id)
+
+
+def encode_pose_full(position, orientation, stamp_ns: int, frame_id: str = "world") -> bytes:
+    """Any pose: a position in metres and an orientation quaternion (x, y, z, w), as ROS and Foxglove write it.
+    Readers that take [x, y, z, phi] read phi as the rotation about z."""
     msg = PoseInFrame(frame_id=frame_id)
-    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = x, y, z
-    msg.pose.orientation.z, msg.pose.orientation.w = math.sin(phi / 2), math.cos(phi / 2)
+    p, q = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in position)
+    q.x, q.y, q.z, q.w = (float(v) for v in orientation)
     _stamp(msg, stamp_ns)
     return msg.SerializeToString()
 
