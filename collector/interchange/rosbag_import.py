@@ -17,10 +17,12 @@ written: a mistake in the map, a topic the bag lacks, a type or an image encodin
 """
 from __future__ import annotations
 
-import cv2
-import numpy as np
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import cv2
+import numpy as np
 
 from ..errors import UserError
 from ..format.codecs import PassThrough, StreamEncoder, parse_encoding
@@ -73,24 +75,17 @@ def _mapping(bag: Bag, map_path: str | None) -> Mapping:
     if map_path is not None:
         return resolve(load_map(map_path), bag)
     text = starting_map(bag)
-    bmap = parse_map(text, f"{bag.given} (its starting map)")
-    return resolve(bmap, bag)
-
-
-def _no_steps(bag: Bag) -> UserError:
-    return UserError(f"{bag.given}: no topic gives control steps (no JointState or command topic); write a map "
-                     f"(msbot import rosbag {bag.given} --print-map > map.toml), name one in [steps] and pass --map")
+    if "steps" not in tomllib.loads(text):
+        raise UserError(f"{bag.given}: no topic gives control steps (no JointState or command topic); write a map "
+                        f"(msbot import rosbag {bag.given} --print-map > map.toml), name one in [steps] and pass "
+                        "--map")
+    return resolve(parse_map(text, f"{bag.given} (its starting map)"), bag)
 
 
 def plan(bag: Bag, map_path: str | None) -> BagPlan:
     """The episodes of one bag: the map resolved, the steps read, the bag cut into episodes."""
-    try:
-        m = _mapping(bag, map_path)
-    except UserError as e:
-        if map_path is None and "field 'steps'" in str(e):
-            raise _no_steps(bag) from None
-        raise
-    s, notes = m.steps, []
+    m = _mapping(bag, map_path)
+    s, notes = m.steps, list(m.notes)
     rows, unusable = [], 0
     for _, rt, msg in bag.messages([s.topic]):
         v = s.vector.values(msg)
@@ -103,9 +98,7 @@ def plan(bag: Bag, map_path: str | None) -> BagPlan:
     if not rows:
         raise UserError(f"{bag.given}: {s.topic} (the steps topic) has no usable message")
     windows = _windows(m, rows, notes)
-    mapped = {t for src in m.streams.values() for t in src.topics}
-    total = sum(bag.topics[t].count for t in mapped) + len(rows)
-    span = max(bag.end_ns - bag.start_ns, 1)
+    received = np.sort(np.concatenate([np.zeros(0, np.int64), *bag.receive_times(m.topics).values()]))
     episodes = []
     for w0, w1 in windows:
         steps = [r for r in rows if w0 <= r.receive_ns < w1]
@@ -113,8 +106,8 @@ def plan(bag: Bag, map_path: str | None) -> BagPlan:
             notes.append(f"{bag.given}: {(w1 - w0) / 1e9:.1f} s from {(w0 - bag.start_ns) / 1e9:.1f} s hold no "
                          "step; not imported")
             continue
-        episodes.append(Planned("", w0, w1, _actions(steps, s.rate_hz, s.action),
-                                total if len(windows) == 1 else int(total * (w1 - w0) / span)))
+        messages = int(np.searchsorted(received, w1) - np.searchsorted(received, w0))
+        episodes.append(Planned("", w0, w1, _actions(steps, s.rate_hz, s.action), messages + len(steps)))
     for k, e in enumerate(episodes):
         e.episode_id = bag.name if len(windows) == 1 else f"{bag.name}-{k:03d}"
     if s.rate_hz:
@@ -251,6 +244,17 @@ class _StreamWriter:
             pos, quat = pose_of(msg)
             w.write(src.name, t, encode_pose_full(pos, quat, stamp, frame), stamp, "pose")
 
+    def start(self, t_ns: int):
+        """A frame pair that static transforms alone join has one pose, written at the episode's first step."""
+        if self.tree is not None and self.tree.lookup(*self.src.tf) is not None:
+            self._pose(t_ns, t_ns, self.tree.lookup(*self.src.tf))
+
+    def _pose(self, t: int, stamp: int, got):
+        if self.src.kind == "pose":
+            self.writer.write(self.src.name, t, encode_pose_full(*got, stamp, self.src.tf[0]), stamp, "pose")
+        else:
+            self.writer.write_vector(self.src.name, t, got[0] + got[1], stamp)
+
     def _tf(self, topic: str, receive_ns: int, msg):
         self.tree.update(msg)
         parent, child = self.src.tf
@@ -263,11 +267,7 @@ class _StreamWriter:
             return
         stamps = [header_stamp(tr) for tr in touched]
         stamp = max((s for s in stamps if s), default=receive_ns)
-        t = stamp if self.src.time == "header" else receive_ns
-        if self.src.kind == "pose":
-            self.writer.write(self.src.name, t, encode_pose_full(*got, stamp, parent), stamp, "pose")
-        else:
-            self.writer.write_vector(self.src.name, t, got[0] + got[1], stamp)
+        self._pose(stamp if self.src.time == "header" else receive_ns, stamp, got)
 
 
 def _write(run: ImportRun, bp: BagPlan, e: Planned, spec: TaskSpec):
@@ -280,6 +280,8 @@ def _write(run: ImportRun, bp: BagPlan, e: Planned, spec: TaskSpec):
     with run.episode(e.episode_id, spec.resolve_params({}), sensors, expected=e.expected, **meta) as writer:
         writer.name_vectors(spec)
         streams = [_StreamWriter(s, writer, spec, str(bag.given)) for s in m.streams.values()]
+        for sw in streams:
+            sw.start(e.steps[0].t_ns)
         by_topic: dict[str, list[_StreamWriter]] = {}
         for sw in streams:
             for t in sw.src.topics:

@@ -48,6 +48,7 @@ from .rosbag_msgs import (AUDIO, AUDIO_INFO, AUDIO_STAMPED, COMMAND_WORDS, COMPR
                           compressed_format, header_stamp, image_size)
 
 TIMES = ("header", "receive")
+CLOCKS_APART_NS = 10 * 10**9   # header stamps this far from the receive times are on another clock (sim time)
 ACTIONS = ("value", "next")
 NOT_STREAMS = ("action", "truth", "stage", "log")          # streams an import never fills from a topic
 IMAGE_TYPES = (IMAGE, COMPRESSED)
@@ -189,8 +190,6 @@ class _MapParser:
         if split is not None and gap is not None:
             self.fail("episodes", "split by split_topic or by gap_s, not both")
         tables = self.get(doc, "streams", dict, "", {})
-        if not tables:
-            self.fail("streams", "is missing: map at least one topic to a stream ([streams.NAME] topic = ...)")
         streams = {name: self.stream(name, t) for name, t in tables.items()}
         return BagMap(self.path, steps, streams, time, split, gap)
 
@@ -409,7 +408,15 @@ def resolve(bmap: BagMap, bag: Bag) -> Mapping:
         if name == "state" and src.kind != "vector":
             fail(f"{where}.topic", f"the state stream is a vector (JointState, ...); {rule.topic} is {msgtype}")
         sources[name] = src
-    return Mapping(bmap, bag, sources, _steps(bmap, bag, fail, need_topic))
+    steps = _steps(bmap, bag, fail, need_topic)
+    notes = []
+    for topic, time, where in [(s.topic, s.time, f"streams.{s.name}") for s in sources.values() if s.tf is None] + \
+            [(steps.topic, steps.time, "steps")]:
+        lag = (header_stamp(bag.first(topic)) or 0) - (bag.first_receive_ns(topic) or 0)
+        if time == "header" and abs(lag) > CLOCKS_APART_NS:
+            notes.append(f"{bag.given}: {topic}'s header stamps are {lag / 1e9:+.0f} s from its receive times "
+                         f"(another clock?): if its stream does not line up, set time = \"receive\" in {where}")
+    return Mapping(bmap, bag, sources, steps, notes)
 
 
 def _steps(bmap: BagMap, bag: Bag, fail, need_topic) -> Steps:
@@ -534,6 +541,7 @@ def starting_map(bag: Bag) -> str:
     """A map for this bag: every topic msbot converts mapped to a stream, the control steps from a command
     topic (else the joint states, the action being the next state), the rest listed as comments."""
     rows, skipped = {}, []
+    bag.receive_times(list(bag.topics))   # one pass for every topic's rate
     for t in bag.topics.values():
         note = f"{t.msgtype}, {t.count} message{'s' if t.count != 1 else ''}" + \
                (f", ~{bag.rate_hz(t.name):.3g} Hz" if t.count > 1 else "")

@@ -407,6 +407,7 @@ class Bag:
             t.connections.append(c)
         self.topics = dict(sorted(topics.items()))
         self._first: dict[str, object] = {}
+        self._times: dict[str, np.ndarray] = {}
 
     def close(self):
         self.reader.close()
@@ -425,19 +426,40 @@ class Bag:
     def end_ns(self) -> int:
         return self.reader.end_time
 
+    def receive_times(self, topics) -> dict[str, np.ndarray]:
+        """Every message's receive time per topic, read in one pass over the topics not read before (the
+        messages are not deserialised)."""
+        todo = [t for t in topics if t not in self._times]
+        if todo:
+            got: dict[str, list[int]] = {t: [] for t in todo}
+            conns = [c for t in todo for c in self.topics[t].connections]
+            try:
+                for c, t, _ in self.reader.messages(connections=conns):
+                    got[c.topic].append(t)
+            except Exception as e:
+                raise UserError(f"{self.given}: unreadable ({type(e).__name__}: {_why(e)})") from None
+            self._times.update({t: np.array(v, np.int64) for t, v in got.items()})
+        return {t: self._times[t] for t in topics}
+
     def rate_hz(self, topic: str) -> float:
-        """A topic's mean rate over the bag's span (an estimate: the bag's index gives counts, not spans)."""
-        span = (self.end_ns - self.start_ns) / 1e9
-        n = self.topics[topic].count
-        return (n - 1) / span if n > 1 and span > 0 else 0.0
+        """A topic's typical rate: one over the median interval between its messages (0 for fewer than two)."""
+        d = np.diff(self.receive_times([topic])[topic])
+        d = d[d > 0]
+        return 1e9 / float(np.median(d)) if len(d) else 0.0
 
     def decodable(self, topic: str) -> bool:
         return self.topics[topic].msgtype in self.reader.typestore.fielddefs
 
     def first(self, topic: str):
         """The topic's first message, deserialised (None for a topic without messages)."""
+        return self._first_of(topic)[1]
+
+    def first_receive_ns(self, topic: str) -> int | None:
+        return self._first_of(topic)[0]
+
+    def _first_of(self, topic: str):
         if topic not in self._first:
-            self._first[topic] = next((m for _, _, m in self.messages([topic])), None)
+            self._first[topic] = next(((t, m) for _, t, m in self.messages([topic])), (None, None))
         return self._first[topic]
 
     def messages(self, topics, start: int | None = None, stop: int | None = None):
