@@ -7,7 +7,11 @@ after its last). Episodes are cut on the bag's receive times, the one clock ever
 each message is placed at its header stamp where it has one and the map does not ask for receive times (the
 episode's `sensors` record says which each stream used). A control step is one message of the steps topic (or a
 point of its `rate_hz` grid) whose values are the step's action vector, or with `action = "next"` the values at the
-next step (the last step keeps its own): the position the robot went to, for a bag that recorded no commands.
+next step (the last step keeps its own): the position the robot went to, for a bag that recorded no commands. An
+audio chunk starts at its header stamp (AudioDataStamped), else its length before it was received (AudioData). A
+frame pair of /tf is a pose at each /tf message that moves a transform between the two (a pair that static
+transforms alone join: one pose, at the first step); before every transform of the chain has come within the
+episode there is none.
 
 Raw images are stored as the episode format stores recordings (h264 for colour, 5 mm steps for depth; the map may
 choose another encoding, or "png" to keep colour lossless); JPEG and PNG frames are kept as they are. Episode ids
@@ -17,6 +21,7 @@ written: a mistake in the map, a topic the bag lacks, a type or an image encodin
 """
 from __future__ import annotations
 
+import copy
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,7 +132,7 @@ def _windows(m: Mapping, rows: list[Step], notes: list[str]) -> list[tuple[int, 
         if bmap.split_topic not in bag.topics:
             raise UserError(f"{bmap.path}: field 'episodes.split_topic': no topic {bmap.split_topic!r} in "
                             f"{bag.given} (topics: {', '.join(bag.topics)})")
-        starts = [rt for _, rt, _ in bag.messages([bmap.split_topic])]
+        starts = bag.receive_times([bmap.split_topic])[bmap.split_topic].tolist()
         if not starts:
             raise UserError(f"{bmap.path}: field 'episodes.split_topic': {bmap.split_topic} has no messages in "
                             f"{bag.given}")
@@ -181,7 +186,6 @@ class _StreamWriter:
                 (src.vector.names, src.vector.units)
             writer.channel(src.name, "vector", {"msbot.names": list(names), "msbot.units": list(units)})
         if src.tf is not None:
-            import copy
             self.tree = copy.deepcopy(src.statics)
 
     def _encoder(self, first_frame):
@@ -314,18 +318,6 @@ def _write_step(writer, i: int, s: Step):
 
 # ---------------------------------------------------------------- the command
 
-def _open(paths) -> list[Bag]:
-    bags = []
-    try:
-        for p in paths:
-            bags.append(Bag(p))
-    except BaseException:
-        for b in bags:
-            b.close()
-        raise
-    return bags
-
-
 def print_map(path) -> str:
     with Bag(path) as bag:
         return starting_map(bag)
@@ -341,9 +333,12 @@ def import_rosbag(paths, dataset, cfg: RosbagImportConfig = RosbagImportConfig()
     """Import bags into a dataset (created if missing); returns what was done."""
     if not paths:
         raise UserError("no bag given")
-    bags = _open(paths)
+    bags, plans = [], []
     try:
-        plans = [plan(b, cfg.map) for b in bags]
+        for p in paths:   # each planned, then let go until its episodes are written
+            bags.append(Bag(p))
+            plans.append(plan(bags[-1], cfg.map))
+            bags[-1].close()
         ids: dict[str, Path] = {}
         for bp in plans:
             for e in bp.episodes:
@@ -366,6 +361,7 @@ def import_rosbag(paths, dataset, cfg: RosbagImportConfig = RosbagImportConfig()
                 for e in bp.episodes:
                     if not run.done(e.episode_id):
                         _write(run, bp, e, spec)
+                bp.mapping.bag.close()
             for bp in plans:
                 run.report.notes += bp.notes
         return run.report

@@ -37,13 +37,13 @@ from __future__ import annotations
 
 import re
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from ..errors import UserError
 from ..format.codecs import DEFAULT_OF_KIND, DEFAULTS, parse_encoding
 from ..format.spec import CLASSIC_KINDS, STREAM_NAME, UNITS, VECTOR_MODES, Sensor, Vector, _toml, spec_text
-from .rosbag_msgs import (AUDIO, AUDIO_INFO, AUDIO_STAMPED, COMMAND_WORDS, COMPRESSED, DEPTH_ENCODINGS, IMAGE,
-                          IMAGE_ENCODINGS, JOINT_FIELDS, JOINTS, POSE_NAMES, POSE_STAMPED, POSE_UNITS, TF, TF_TOPICS,
+from .rosbag_msgs import (AUDIO, AUDIO_FORMATS, AUDIO_INFO, AUDIO_STAMPED, COMMAND_WORDS, COMPRESSED,
+                          DEPTH_ENCODINGS, IMAGE, IMAGE_ENCODINGS, JOINT_FIELDS, JOINTS, POSE_STAMPED, TF, TF_TOPICS,
                           VECTOR_TYPES, AudioFormat, Bag, TfTree, VectorSource, audio_format_of_info,
                           compressed_format, header_stamp, image_size)
 
@@ -53,6 +53,7 @@ ACTIONS = ("value", "next")
 NOT_STREAMS = ("action", "truth", "stage", "log")          # streams an import never fills from a topic
 IMAGE_TYPES = (IMAGE, COMPRESSED)
 AUDIO_TYPES = (AUDIO, AUDIO_STAMPED)
+CONVERTED = tuple(t.split("/")[-1] for t in IMAGE_TYPES + AUDIO_TYPES + VECTOR_TYPES)
 STAGES = ("stage_1", "stage_2", "stage_3")
 STREAM_KEYS = ("topic", "tf", "field", "names", "units", "encoding", "time", "info", "sample_rate", "channels",
                "sample_format")
@@ -301,166 +302,183 @@ class Mapping:
         return sorted({t for s in self.streams.values() for t in s.topics})
 
 
-def _chosen_time(rule_time: str | None, default: str, first) -> str:
-    want = rule_time or default
-    return "header" if want == "header" and header_stamp(first) is not None else "receive"
-
-
-def _vector_units(v: VectorSource, units, fail, where):
-    if units is None:
-        return
-    units = list(units) * len(v.names) if len(units) == 1 else list(units)
-    if len(units) != len(v.names):
-        fail(f"{where}.units", f"must be one unit or {len(v.names)} (one per element)")
-    v.units = units
-
-
 def resolve(bmap: BagMap, bag: Bag) -> Mapping:
     """Check the map against the bag and say how each stream is read; one line naming the field for a mistake."""
-    where_bag = str(bag.given)
+    return _Resolver(bmap, bag).mapping()
 
-    def fail(fld: str, msg: str):
-        raise UserError(f"{bmap.path}: field '{fld}': {msg} (in {where_bag})")
 
-    def need_topic(topic: str, fld: str):
+class _Resolver:
+    """A map against one bag: each stream's Source from its topic's type (and first message)."""
+    TOPIC_KEYS = ("field", "names", "units", "encoding", "info", "sample_rate", "channels", "sample_format")
+
+    def __init__(self, bmap: BagMap, bag: Bag):
+        self.map, self.bag = bmap, bag
+
+    def fail(self, fld: str, msg: str):
+        raise UserError(f"{self.map.path}: field '{fld}': {msg} (in {self.bag.given})")
+
+    def need_topic(self, topic: str, fld: str):
+        bag = self.bag
         if topic not in bag.topics:
-            fail(fld, f"no topic {topic!r} in the bag (topics: {', '.join(bag.topics) or 'none'})")
+            self.fail(fld, f"no topic {topic!r} in the bag (topics: {', '.join(bag.topics) or 'none'})")
         if not bag.decodable(topic):
-            fail(fld, f"{topic} is {bag.topics[topic].msgtype}, whose definition the bag does not carry")
+            self.fail(fld, f"{topic} is {bag.topics[topic].msgtype}, whose definition the bag does not carry")
         if bag.first(topic) is None:
-            fail(fld, f"{topic} has no messages")
+            self.fail(fld, f"{topic} has no messages")
 
-    def no_keys(rule: StreamRule, where: str, keys, why: str):
-        for key in keys:
-            if getattr(rule, key) is not None:
-                fail(f"{where}.{key}", why)
+    def only(self, rule, where: str, allowed, why: str):
+        """Refuse the settings a stream of this kind does not take."""
+        for key in self.TOPIC_KEYS:
+            if key not in allowed and getattr(rule, key) is not None:
+                self.fail(f"{where}.{key}", why)
 
-    sources = {}
-    for name, rule in bmap.streams.items():
-        where = f"streams.{name}"
-        if rule.tf is not None:
-            sources[name] = _tf_source(name, rule, bmap, bag, fail, where)
-            continue
-        need_topic(rule.topic, f"{where}.topic")
-        msgtype, first = bag.topics[rule.topic].msgtype, bag.first(rule.topic)
-        time = _chosen_time(rule.time, bmap.time, first)
-        rate = bag.rate_hz(rule.topic)
-        at = f"{bag.given}: {rule.topic}"
+    def time(self, rule_time: str | None, first) -> str:
+        want = rule_time or self.map.time
+        return "header" if want == "header" and header_stamp(first) is not None else "receive"
+
+    def mapping(self) -> Mapping:
+        sources = {}
+        for name, rule in self.map.streams.items():
+            where = f"streams.{name}"
+            src = self.tf(name, rule, where) if rule.tf is not None else self.stream(name, rule, where)
+            if name == "state" and src.kind != "vector":
+                self.fail(f"{where}.topic", f"the state stream is a vector (JointState, ...); {rule.topic} is "
+                                            f"{src.msgtype}")
+            sources[name] = src
+        steps = self.steps()
+        notes = []
+        for topic, time, where in [(s.topic, s.time, f"streams.{s.name}") for s in sources.values()
+                                   if s.tf is None] + [(steps.topic, steps.time, "steps")]:
+            lag = (header_stamp(self.bag.first(topic)) or 0) - (self.bag.first_receive_ns(topic) or 0)
+            if time == "header" and abs(lag) > CLOCKS_APART_NS:
+                notes.append(f"{self.bag.given}: {topic}'s header stamps are {lag / 1e9:+.0f} s from its receive "
+                             f"times (another clock?): if its stream does not line up, set time = \"receive\" in "
+                             f"{where}")
+        return Mapping(self.map, self.bag, sources, steps, notes)
+
+    def stream(self, name: str, rule: StreamRule, where: str) -> Source:
+        self.need_topic(rule.topic, f"{where}.topic")
+        msgtype, first = self.bag.topics[rule.topic].msgtype, self.bag.first(rule.topic)
+        src = Source(name, "", rule.topic, msgtype, self.time(rule.time, first), self.bag.rate_hz(rule.topic))
         if msgtype in IMAGE_TYPES:
-            no_keys(rule, where, ("field", "names", "units", "info", "sample_rate", "channels", "sample_format"),
-                    f"an image topic has no such setting ({rule.topic} is {msgtype})")
-            if msgtype == IMAGE:
-                kind = "depth" if first.encoding in DEPTH_ENCODINGS else "image"
-                if first.encoding not in IMAGE_ENCODINGS + DEPTH_ENCODINGS:
-                    fail(f"{where}.topic", f"{rule.topic}: image encoding {first.encoding!r} is not one msbot "
-                                           f"converts ({', '.join(IMAGE_ENCODINGS + DEPTH_ENCODINGS)})")
-                src = Source(name, kind, rule.topic, msgtype, time, rate)
-            else:
-                fmt = compressed_format(bytes(first.data[:16]), str(getattr(first, "format", "") or ""))
-                if fmt is None:
-                    fail(f"{where}.topic", f"{rule.topic}: its first frame is neither JPEG nor PNG nor "
-                                           f"compressedDepth (format {getattr(first, 'format', '')!r})")
-                src = Source(name, "depth" if fmt == "depth" else "image", rule.topic, msgtype, time, rate,
-                             compressed=fmt)
-                if fmt != "depth":
-                    src.size = image_size(bytes(first.data))
-                    if src.size is None:
-                        fail(f"{where}.topic", f"{rule.topic}: its first frame does not decode as {fmt}")
-                    if rule.encoding is not None:
-                        fail(f"{where}.encoding", f"{rule.topic} holds {fmt} frames, which are kept as they are")
-            if name in CLASSIC_KINDS and CLASSIC_KINDS[name] != src.kind:
-                fail(where, f"{name!r} names a {CLASSIC_KINDS[name]} stream; {rule.topic} is {src.kind}: "
-                            "give the stream another name")
-            if src.compressed not in ("jpeg", "png"):
-                text = rule.encoding or DEFAULTS.get(name) or DEFAULT_OF_KIND[src.kind]
-                if not (text == "png" and src.kind == "image"):
-                    try:
-                        parse_encoding(text, src.kind, f"{bmap.path}: field '{where}.encoding'")
-                    except UserError as e:
-                        raise UserError(f"{e} (png also keeps images lossless)" if src.kind == "image" else e) \
-                            from None
-                src.encoding = text
-        elif msgtype in AUDIO_TYPES:
-            no_keys(rule, where, ("field", "names", "units", "encoding"), f"an audio topic has no such setting")
-            src = Source(name, "audio", rule.topic, msgtype, time, rate, audio=_audio_format(rule, bag, fail, where))
-        elif msgtype in VECTOR_TYPES:
-            no_keys(rule, where, ("encoding", "info", "sample_rate", "channels", "sample_format"),
-                    f"a vector topic has no such setting ({rule.topic} is {msgtype})")
-            if rule.field is not None and msgtype != JOINTS:
-                fail(f"{where}.field", f"only a JointState has fields; {rule.topic} is {msgtype}")
-            if name == "pose" and msgtype == POSE_STAMPED:
-                no_keys(rule, where, ("names", "units"), "a pose stream has position and orientation")
-                src = Source(name, "pose", rule.topic, msgtype, time, rate)
-            else:
-                if name == "pose":
-                    fail(f"{where}.topic", f"the pose stream takes a PoseStamped or a tf pair; {rule.topic} is "
-                                           f"{msgtype} (name it another way to keep it as a vector)")
-                try:
-                    vec = VectorSource(msgtype, first, rule.field, rule.names, at)
-                except UserError as e:
-                    fail(f"{where}.names" if rule.names else f"{where}.field", str(e))
-                _vector_units(vec, rule.units, fail, where)
-                src = Source(name, "vector", rule.topic, msgtype, time, rate, vector=vec)
+            self.only(rule, where, ("encoding", "time"), f"an image topic has no such setting ({rule.topic} is "
+                                                         f"{msgtype})")
+            return self.image(src, rule, first, where)
+        if msgtype in AUDIO_TYPES:
+            self.only(rule, where, ("info", "sample_rate", "channels", "sample_format"),
+                      "an audio topic has no such setting")
+            src.kind, src.audio = "audio", self.audio(rule, where)
+            return src
+        if msgtype not in VECTOR_TYPES:
+            self.fail(f"{where}.topic", f"{rule.topic} is {msgtype}, which msbot does not convert (it converts "
+                                        f"{', '.join(CONVERTED)}, and /tf frame pairs)")
+        self.only(rule, where, ("field", "names", "units"), f"a vector topic has no such setting ({rule.topic} is "
+                                                            f"{msgtype})")
+        if name == "pose":
+            if msgtype != POSE_STAMPED:
+                self.fail(f"{where}.topic", f"the pose stream takes a PoseStamped or a tf pair; {rule.topic} is "
+                                            f"{msgtype} (name it another way to keep it as a vector)")
+            self.only(rule, where, (), "a pose stream has a position and an orientation")
+            src.kind = "pose"
+            return src
+        src.kind, src.vector = "vector", self.vector(msgtype, first, rule, where)
+        return src
+
+    def image(self, src: Source, rule: StreamRule, first, where: str) -> Source:
+        if src.msgtype == IMAGE:
+            enc = str(first.encoding)
+            if enc not in IMAGE_ENCODINGS + DEPTH_ENCODINGS:
+                self.fail(f"{where}.topic", f"{rule.topic}: image encoding {enc!r} is not one msbot converts "
+                                            f"({', '.join(IMAGE_ENCODINGS + DEPTH_ENCODINGS)})")
+            src.kind = "depth" if enc in DEPTH_ENCODINGS else "image"
         else:
-            fail(f"{where}.topic", f"{rule.topic} is {msgtype}, which msbot does not convert (it converts "
-                                   f"{', '.join(t.split('/')[-1] for t in IMAGE_TYPES + AUDIO_TYPES + VECTOR_TYPES)}"
-                                   ", and /tf frame pairs)")
-        if name == "state" and src.kind != "vector":
-            fail(f"{where}.topic", f"the state stream is a vector (JointState, ...); {rule.topic} is {msgtype}")
-        sources[name] = src
-    steps = _steps(bmap, bag, fail, need_topic)
-    notes = []
-    for topic, time, where in [(s.topic, s.time, f"streams.{s.name}") for s in sources.values() if s.tf is None] + \
-            [(steps.topic, steps.time, "steps")]:
-        lag = (header_stamp(bag.first(topic)) or 0) - (bag.first_receive_ns(topic) or 0)
-        if time == "header" and abs(lag) > CLOCKS_APART_NS:
-            notes.append(f"{bag.given}: {topic}'s header stamps are {lag / 1e9:+.0f} s from its receive times "
-                         f"(another clock?): if its stream does not line up, set time = \"receive\" in {where}")
-    return Mapping(bmap, bag, sources, steps, notes)
+            fmt = compressed_format(bytes(first.data[:16]), str(getattr(first, "format", "") or ""))
+            if fmt is None:
+                self.fail(f"{where}.topic", f"{rule.topic}: its first frame is neither JPEG nor PNG nor "
+                                            f"compressedDepth (format {getattr(first, 'format', '')!r})")
+            src.kind, src.compressed = "depth" if fmt == "depth" else "image", fmt
+            if fmt != "depth":
+                src.size = image_size(bytes(first.data))
+                if src.size is None:
+                    self.fail(f"{where}.topic", f"{rule.topic}: its first frame does not decode as {fmt}")
+                if rule.encoding is not None:
+                    self.fail(f"{where}.encoding", f"{rule.topic} holds {fmt} frames, which are kept as they are")
+                return src
+        if src.name in CLASSIC_KINDS and CLASSIC_KINDS[src.name] != src.kind:
+            self.fail(where, f"{src.name!r} names a {CLASSIC_KINDS[src.name]} stream; {rule.topic} is {src.kind}: "
+                             "give the stream another name")
+        text = rule.encoding or DEFAULTS.get(src.name) or DEFAULT_OF_KIND[src.kind]
+        if not (text == "png" and src.kind == "image"):
+            try:
+                parse_encoding(text, src.kind, f"{self.map.path}: field '{where}.encoding'")
+            except UserError as e:
+                raise UserError(f"{e} (png also keeps images lossless)" if src.kind == "image" else e) from None
+        src.encoding = text
+        return src
 
-
-def _steps(bmap: BagMap, bag: Bag, fail, need_topic) -> Steps:
-    rule = bmap.steps
-    need_topic(rule.topic, "steps.topic")
-    msgtype, first = bag.topics[rule.topic].msgtype, bag.first(rule.topic)
-    if msgtype not in VECTOR_TYPES:
-        fail("steps.topic", f"{rule.topic} is {msgtype}; steps take a vector topic "
-                            f"({', '.join(t.split('/')[-1] for t in VECTOR_TYPES)})")
-    if rule.field is not None and msgtype != JOINTS:
-        fail("steps.field", f"only a JointState has fields; {rule.topic} is {msgtype}")
-    try:
-        vec = VectorSource(msgtype, first, rule.field, rule.names, f"{bag.given}: {rule.topic}")
-    except UserError as e:
-        fail("steps.names" if rule.names else "steps.field", str(e))
-    _vector_units(vec, rule.units, fail, "steps")
-    return Steps(rule.topic, vec, _chosen_time(rule.time, bmap.time, first), rule.action, rule.rate_hz,
-                 rule.mode or vec.mode)
-
-
-def _audio_format(rule: StreamRule, bag: Bag, fail, where: str) -> AudioFormat:
-    at = f"{bag.given}: {rule.topic}"
-    explicit = (rule.sample_rate, rule.channels, rule.sample_format)
-    if rule.info is not None:
-        if any(v is not None for v in explicit):
-            fail(where, "give either info (an AudioInfo topic) or sample_rate/channels/sample_format")
-        if rule.info not in bag.topics or bag.first(rule.info) is None:
-            fail(f"{where}.info", f"no messages on {rule.info!r} in the bag")
-        if bag.topics[rule.info].msgtype != AUDIO_INFO:
-            fail(f"{where}.info", f"{rule.info} is {bag.topics[rule.info].msgtype}, not {AUDIO_INFO}")
+    def vector(self, msgtype: str, first, rule, where: str) -> VectorSource:
+        if rule.field is not None and msgtype != JOINTS:
+            self.fail(f"{where}.field", f"only a JointState has fields; {rule.topic} is {msgtype}")
         try:
-            return audio_format_of_info(bag.first(rule.info), f"{bag.given}: {rule.info}")
+            vec = VectorSource(msgtype, first, rule.field, rule.names, f"{self.bag.given}: {rule.topic}")
         except UserError as e:
-            fail(f"{where}.info", str(e))
-    if rule.sample_rate is None:
-        fail(where, f"{at} is audio: give info (its AudioInfo topic) or sample_rate (and channels, "
-                    "sample_format)")
-    fmt = rule.sample_format or "S16LE"
-    try:
-        return audio_format_of_info(type("Info", (), {"sample_rate": rule.sample_rate,
-                                                      "channels": rule.channels or 1, "sample_format": fmt,
-                                                      "coding_format": "wave"})(), at)
-    except UserError as e:
-        fail(f"{where}.sample_format", str(e))
+            self.fail(f"{where}.names" if rule.names else f"{where}.field", str(e))
+        if rule.units is not None:
+            units = list(rule.units) * len(vec.names) if len(rule.units) == 1 else list(rule.units)
+            if len(units) != len(vec.names):
+                self.fail(f"{where}.units", f"must be one unit or {len(vec.names)} (one per element)")
+            vec.units = units
+        return vec
+
+    def steps(self) -> Steps:
+        rule = self.map.steps
+        self.need_topic(rule.topic, "steps.topic")
+        msgtype, first = self.bag.topics[rule.topic].msgtype, self.bag.first(rule.topic)
+        if msgtype not in VECTOR_TYPES:
+            self.fail("steps.topic", f"{rule.topic} is {msgtype}; steps take a vector topic "
+                                     f"({', '.join(t.split('/')[-1] for t in VECTOR_TYPES)})")
+        vec = self.vector(msgtype, first, rule, "steps")
+        return Steps(rule.topic, vec, self.time(rule.time, first), rule.action, rule.rate_hz, rule.mode or vec.mode)
+
+    def audio(self, rule: StreamRule, where: str) -> AudioFormat:
+        bag, at = self.bag, f"{self.bag.given}: {rule.topic}"
+        if rule.info is not None:
+            if any(v is not None for v in (rule.sample_rate, rule.channels, rule.sample_format)):
+                self.fail(where, "give either info (an AudioInfo topic) or sample_rate/channels/sample_format")
+            if rule.info not in bag.topics or bag.first(rule.info) is None:
+                self.fail(f"{where}.info", f"no messages on {rule.info!r} in the bag")
+            if bag.topics[rule.info].msgtype != AUDIO_INFO:
+                self.fail(f"{where}.info", f"{rule.info} is {bag.topics[rule.info].msgtype}, not {AUDIO_INFO}")
+            try:
+                return audio_format_of_info(bag.first(rule.info), f"{bag.given}: {rule.info}")
+            except UserError as e:
+                self.fail(f"{where}.info", str(e))
+        if rule.sample_rate is None:
+            self.fail(where, f"{at} is audio: give info (its AudioInfo topic) or sample_rate (and channels, "
+                             "sample_format)")
+        fmt = AudioFormat(rule.sample_rate, rule.channels or 1, rule.sample_format or "S16LE")
+        if fmt.sample_format not in AUDIO_FORMATS:
+            self.fail(f"{where}.sample_format", f"{fmt.sample_format!r} is not one of {', '.join(AUDIO_FORMATS)}")
+        return fmt
+
+    def tf(self, name: str, rule: StreamRule, where: str) -> Source:
+        self.only(rule, where, (), "a tf pair has no such setting")
+        bag = self.bag
+        topics = tuple(t for t in TF_TOPICS if t in bag.topics and bag.topics[t].msgtype == TF)
+        if not topics:
+            self.fail(f"{where}.tf", "the bag has no /tf or /tf_static topic")
+        static, every = read_tf(bag, topics)
+        for f in rule.tf:
+            if f not in every.frames():
+                self.fail(f"{where}.tf", f"no frame {f!r} in {' and '.join(topics)} "
+                                         f"(frames: {', '.join(sorted(every.frames()))})")
+        if every.lookup(*rule.tf) is None:
+            self.fail(f"{where}.tf", f"frames {rule.tf[0]!r} and {rule.tf[1]!r} are not connected in the TF tree")
+        first = bag.first(topics[0])
+        time = self.time(rule.time, first.transforms[0] if len(first.transforms) else first)
+        vec = VectorSource("geometry_msgs/msg/Pose", None) if name != "pose" else None
+        return Source(name, "vector" if vec else "pose", "/tf", TF, time, bag.rate_hz("/tf") if "/tf" in topics
+                      else 0.0, vector=vec, tf=rule.tf, statics=static, tf_topics=topics)
 
 
 def read_tf(bag: Bag, topics) -> tuple[TfTree, TfTree]:
@@ -471,30 +489,6 @@ def read_tf(bag: Bag, topics) -> tuple[TfTree, TfTree]:
         if topic == "/tf_static":
             static.update(msg)
     return static, every
-
-
-def _tf_source(name: str, rule: StreamRule, bmap: BagMap, bag: Bag, fail, where: str) -> Source:
-    for key in ("field", "names", "units", "encoding", "info", "sample_rate", "channels", "sample_format"):
-        if getattr(rule, key) is not None:
-            fail(f"{where}.{key}", "a tf pair has no such setting")
-    topics = tuple(t for t in TF_TOPICS if t in bag.topics and bag.topics[t].msgtype == TF)
-    if not topics:
-        fail(f"{where}.tf", "the bag has no /tf or /tf_static topic")
-    static, every = read_tf(bag, topics)
-    parent, child = rule.tf
-    for f in rule.tf:
-        if f not in every.frames():
-            fail(f"{where}.tf", f"no frame {f!r} in /tf and /tf_static (frames: {', '.join(sorted(every.frames()))})")
-    if every.lookup(parent, child) is None:
-        fail(f"{where}.tf", f"frames {parent!r} and {child!r} are not connected in the TF tree")
-    first = bag.first(topics[0])
-    time = _chosen_time(rule.time, bmap.time, first.transforms[0] if first.transforms else first)
-    rate = bag.rate_hz("/tf") if "/tf" in topics else 0.0
-    vec = None
-    if name != "pose":
-        vec = VectorSource("geometry_msgs/msg/Pose", None, None, None)
-    return Source(name, "pose" if name == "pose" else "vector", "/tf", TF, time, rate, vector=vec, tf=rule.tf,
-                  statics=static, tf_topics=topics)
 
 
 # ---------------------------------------------------------------- the starting map

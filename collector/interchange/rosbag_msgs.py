@@ -385,32 +385,44 @@ def _bag_path(path: Path) -> Path:
 
 
 class Bag:
-    """One open bag: its topics, their first messages, and its messages in receive-time order (deserialised)."""
+    """One bag: its topics, their first messages, and its messages in receive-time order (deserialised). Open
+    while in use; `close()` lets it go (an import of many bags plans them all, then reads one at a time), and
+    any read opens it again."""
 
     def __init__(self, path: str | Path):
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
         self.given = Path(path)
         self.path = _bag_path(self.given)
         self.name = re.sub(r"[^A-Za-z0-9_.-]+", "_", self.path.stem if self.path.is_file() else self.path.name)
-        default = get_typestore(Stores.LATEST)
-        try:
-            self.reader = AnyReader([self.path], default_typestore=default)
-            self.reader.open()
-        except Exception as e:   # rosbags' reader errors, and what a damaged file makes its parsers raise
-            raise UserError(f"{self.given}: not a readable ROS bag ({type(e).__name__}: {_why(e)})") from None
-        _add_standard_types(self.reader.typestore, default, {c.msgtype for c in self.reader.connections})
-        topics: dict[str, Topic] = {}
-        for c in self.reader.connections:
-            t = topics.setdefault(c.topic, Topic(c.topic, c.msgtype, 0))
-            t.count += c.msgcount
-            t.connections.append(c)
-        self.topics = dict(sorted(topics.items()))
+        self._reader = None
         self._first: dict[str, object] = {}
         self._times: dict[str, np.ndarray] = {}
+        self.reader   # opened now: a bag that does not read is refused before anything else
+
+    @property
+    def reader(self):
+        if self._reader is None:
+            from rosbags.highlevel import AnyReader
+            from rosbags.typesys import Stores, get_typestore
+            default = get_typestore(Stores.LATEST)
+            try:
+                reader = AnyReader([self.path], default_typestore=default)
+                reader.open()
+            except Exception as e:   # rosbags' reader errors, and what a damaged file makes its parsers raise
+                raise UserError(f"{self.given}: not a readable ROS bag ({type(e).__name__}: {_why(e)})") from None
+            _add_standard_types(reader.typestore, default, {c.msgtype for c in reader.connections})
+            topics: dict[str, Topic] = {}
+            for c in reader.connections:
+                t = topics.setdefault(c.topic, Topic(c.topic, c.msgtype, 0))
+                t.count += c.msgcount
+                t.connections.append(c)
+            self.topics = dict(sorted(topics.items()))
+            self._reader = reader
+        return self._reader
 
     def close(self):
-        self.reader.close()
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
 
     def __enter__(self):
         return self
@@ -432,9 +444,10 @@ class Bag:
         todo = [t for t in topics if t not in self._times]
         if todo:
             got: dict[str, list[int]] = {t: [] for t in todo}
+            reader = self.reader
             conns = [c for t in todo for c in self.topics[t].connections]
             try:
-                for c, t, _ in self.reader.messages(connections=conns):
+                for c, t, _ in reader.messages(connections=conns):
                     got[c.topic].append(t)
             except Exception as e:
                 raise UserError(f"{self.given}: unreadable ({type(e).__name__}: {_why(e)})") from None
@@ -464,10 +477,11 @@ class Bag:
 
     def messages(self, topics, start: int | None = None, stop: int | None = None):
         """(topic, receive time ns, message) of the topics' messages with start <= receive time < stop."""
+        reader = self.reader
         conns = [c for t in topics for c in self.topics[t].connections]
         if not conns:
             return
-        it = self.reader.messages(connections=conns, start=start, stop=stop)
+        it = reader.messages(connections=conns, start=start, stop=stop)
         while True:
             try:
                 c, t, raw = next(it)
@@ -476,7 +490,7 @@ class Bag:
             except Exception as e:   # a damaged chunk or record
                 raise UserError(f"{self.given}: unreadable ({type(e).__name__}: {_why(e)})") from None
             try:
-                msg = self.reader.deserialize(raw, c.msgtype)
+                msg = reader.deserialize(raw, c.msgtype)
             except Exception as e:
                 raise UserError(f"{self.given}: {c.topic}: a {c.msgtype} message at {t} ns does not "
                                 f"deserialise ({type(e).__name__}: {_why(e)})") from None

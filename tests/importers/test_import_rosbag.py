@@ -340,13 +340,26 @@ def test_bad_bags_are_one_line(tmp_path, small_bag, msbot, capsys):
              ((small_bag, tmp_path / "ds", "--task", tmp_path / "spec.toml"),
               "spec.toml: [action] has 6 elements; the steps (/arm/joint_command) have 3"),
              ((DATA / "rosbag1-ubiquity-fiducials-images" / "aruco_images.bag", tmp_path / "ds"),
-              "aruco_images.bag: no topic gives control steps")]
+              "aruco_images.bag: no topic gives control steps"),
+             ((switching_bag(tmp_path), tmp_path / "ds"),
+              f"switch.bag: /camera/image_raw at {T0 + 10**8} ns: image encoding 'bayer_rggb8' is not one")]
     (tmp_path / "bayer.toml").write_text('[steps]\ntopic = "/joint_states"\n[streams.cam]\ntopic = "/cam"\n')
     for argv, expected in cases:
         assert msbot("import", "rosbag", *argv) == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("msbot: error: ") and expected in err, err
-        assert not (tmp_path / "ds").exists()
+        assert not list((tmp_path / "ds").glob("episodes/*")) and not list((tmp_path / "ds").glob(".importing/*"))
+        assert not (tmp_path / "ds").exists() or catalog_ids(tmp_path / "ds") == []
+
+
+def switching_bag(tmp_path) -> Path:
+    """A camera whose second frame is in an encoding msbot does not convert: found while writing the episode."""
+    m = Msgs("ros1")
+    frames = [(T0, m.image(T0, "rgb8", rgb_frame(0))), (T0 + 10**8, m.image(T0 + 10**8, "bayer_rggb8",
+                                                                           rgb_frame(1)[..., 0].copy()))]
+    joints = [(T0 + k * 10**8, m.joints(T0 + k * 10**8, JOINT_NAMES, [k, 0, 0])) for k in range(3)]
+    return write_bag(tmp_path / "switch", "ros1", {"/camera/image_raw": ("sensor_msgs/msg/Image", frames),
+                                                   "/joint_states": ("sensor_msgs/msg/JointState", joints)})
 
 
 def test_a_spec_of_ones_own(tmp_path, small_bag, msbot, capsys):
