@@ -16,10 +16,13 @@ def register(sub):
     p.set_defaults(func=cmd_import_lerobot)
 
     p = g.add_parser("rosbag", help="ROS 1 and ROS 2 bags as episodes of a dataset (created if missing)",
+                     usage="msbot import rosbag BAG... DATASET [--map MAP] [--task SPEC] [--operator NAME]\n"
+                           "       msbot import rosbag BAG --print-map\n"
+                           "       msbot import rosbag BAG --print-spec [--map MAP]",
                      description="Import ROS bags (ROS 1 .bag files, ROS 2 bag folders with sqlite3 or MCAP "
                                  "storage, .mcap files) as episodes: one bag is one episode unless the map splits it. "
                                  "Without --map, the starting map that --print-map shows is used.")
-    p.add_argument("paths", nargs="+", metavar="BAG... DATASET",
+    p.add_argument("paths", nargs="+", metavar="BAG",
                    help="the bags, then the msbot dataset directory to add the episodes to (with --print-map or "
                         "--print-spec: one bag and no dataset)")
     p.add_argument("--map", help="TOML map: which topic becomes which stream, which gives the control steps, "

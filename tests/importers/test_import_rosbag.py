@@ -434,7 +434,7 @@ REAL = {   # bag -> (steps topic, {stream: topic}) the starting map should give
 
 
 @pytest.mark.parametrize("name", sorted(REAL))
-def test_public_bags_with_the_starting_map(name, tmp_path):
+def test_public_bags_with_the_starting_map(name, tmp_path, msbot, capsys):
     """Each public bag imports with no hand-written map; every stream holds the messages rosbags reads from
     the bag, at their header stamps where they have them, else their receive times."""
     path = DATA / name
@@ -459,6 +459,10 @@ def test_public_bags_with_the_starting_map(name, tmp_path):
             frame = ep.read("rgb")[0].value
             first = bag.first("/camera/wrist/image_raw")
             assert frame.shape == (first.height, first.width, 3)
+        n_steps = len(ep.times("action"))
+    capsys.readouterr()
+    assert msbot("info", tmp_path / "ds", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["episodes"][0]["n_steps"] == n_steps
 
 
 def test_public_bag_print_maps_are_sensible(msbot, capsys):
