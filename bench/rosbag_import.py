@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests" / "importers"))
 
-from conftest import JOINT_NAMES, Msgs, T0, write_bag  # noqa: E402
+from bag_testkit import JOINT_NAMES, Msgs, T0, write_bag  # noqa: E402
 
 from collector.errors import UserError  # noqa: E402
 from collector.interchange.rosbag_import import import_rosbag  # noqa: E402

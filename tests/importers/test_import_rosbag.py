@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import (AUDIO_CHUNK, AUDIO_RATE, HEADER_LAG_NS, JOINT_NAMES, STORAGES, T0, Msgs, rgb_frame, scene,
+from bag_testkit import (AUDIO_CHUNK, AUDIO_RATE, HEADER_LAG_NS, JOINT_NAMES, STORAGES, T0, Msgs, rgb_frame, scene,
                       write_bag)
 
 from collector.errors import UserError
