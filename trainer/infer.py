@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from collector import UserError, parse_task
-from collector.format.codecs import StoredLook, parse_encoding
+from collector.format.codecs import stored_look
 from collector.format.episode import as_stored
 from collector.format.stages import rule_boundaries
 
@@ -55,7 +55,7 @@ def stored_looks(pre: Preprocess, kinds: dict[str, str]) -> dict:
     """Per image and depth modality, what recording does to a frame, as the training set's episodes stored it
     (pre.stored_as); training sets built before encodings were chosen hold JPEG q90 images and exact depth."""
     chosen = dict(item.split("=", 1) for item in pre.stored_as)
-    return {m: StoredLook(parse_encoding(chosen[m])) if m in chosen else (lambda f, k=k: as_stored(k, f))
+    return {m: stored_look(chosen[m]) if m in chosen else (lambda f, k=k: as_stored(k, f))
             for m, k in kinds.items() if k in ("image", "depth")}
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sqlite3
 import threading
 import time
@@ -212,16 +213,18 @@ class Catalog:
                     size = self.journal.size()
                 yield
                 entries = self._pending
-                if entries and self.journal is not None:
-                    spans = self.journal.append(entries)
-                    appended = True
-                    for e, (start, end) in zip(entries, spans):
-                        self._mark(e, start, end)
-                self.db.execute("COMMIT")
+                with _deferred_interrupts():   # the commit point: Ctrl-C waits until both files agree
+                    if entries and self.journal is not None:
+                        spans = self.journal.append(entries)
+                        appended = True
+                        for e, (start, end) in zip(entries, spans):
+                            self._mark(e, start, end)
+                    self.db.execute("COMMIT")
             except BaseException:
-                self.db.execute("ROLLBACK")
-                if appended:   # our lines are in the journal but not committed: take them back
-                    self.journal.truncate(size)
+                with _deferred_interrupts():
+                    self.db.execute("ROLLBACK")
+                    if appended:   # our lines are in the journal but not committed: take them back
+                        self.journal.truncate(size)
                 raise
             finally:
                 self._pending = None
@@ -551,6 +554,24 @@ def _revision_json(r: Revision) -> dict:
 def _revision_entry(r: Revision) -> dict:
     return {"op": "revision", "id": r.id, "episode": r.episode_id, "source": r.source, "labels": r.labels,
             "author": r.author, "created_at": r.created_at, "parent": r.parent_id, "info": r.info}
+
+
+@contextmanager
+def _deferred_interrupts():
+    """SIGINT and SIGTERM wait until the block is done (then raise as they would have): a journal append and its
+    commit, or a rollback, is never cut in half by Ctrl-C. Only the main thread receives signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    old = {sig: signal.signal(sig, lambda n, f: got.append(n)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        for sig in got[:1]:
+            signal.raise_signal(sig)
 
 
 def _inode(path: Path) -> int | None:

@@ -323,6 +323,16 @@ def delta_value(msg) -> np.ndarray:
     return depth_codec.unpack(msg.data, (msg.height, msg.width), max(1, msg.step_mm))
 
 
+def stored_look(text: str):
+    """What storing a frame in this channel encoding ("h264:crf=23,gop_s=1", "jpeg", "png", "av1", ...) does to
+    it, as a function of the frame: PNG is lossless, and video an import kept as it was encoded elsewhere
+    (h265, av1, vp9) cannot be imitated frame by frame, so those frames pass unchanged."""
+    codec = str(text).partition(":")[0]
+    if codec == "png" or codec in STORED_ONLY:
+        return lambda frame: frame
+    return StoredLook(parse_encoding(text))
+
+
 class StoredLook:
     """A live frame as it reads back once recorded, for policies that were trained on recorded frames: images
     through the stream's codec (h264: as a keyframe at the stream's crf, which stands for any frame of the GOP),

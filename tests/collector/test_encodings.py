@@ -242,3 +242,15 @@ def test_viewer_frames_of_a_video_episode_match_a_direct_decode(recorded):
             assert np.array_equal(media._frame("rgb", i, None), whole[i]), step
     finally:
         media.close()
+
+
+def test_the_stored_look_of_imported_encodings():
+    """A policy trained on imported episodes sees live frames as those episodes stored them: PNG (the MS-Bot code's
+    frames) and video kept as encoded elsewhere pass unchanged; encodings of our own are imitated."""
+    from collector.format.codecs import stored_look
+    frame = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    for text in ("png", "av1", "h265", "vp9"):
+        assert stored_look(text)(frame) is frame
+    for text in ("jpeg", "h264", "h264:crf=23,gop_s=1"):
+        out = stored_look(text)(frame)
+        assert out.shape == frame.shape and not np.array_equal(out, frame)
