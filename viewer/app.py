@@ -24,8 +24,9 @@ from collector.format.catalog import STATUSES
 
 from .guard import Guard, guarding
 from .labels import Draft, boundaries_of, describe_changes
-from .media import EpisodeMedia, MediaConfig
-from .timelines import MODALITY_COLOURS, STAGE_COLOURS, action_chart, colour, legend_html, score_chart, stage_chart
+from .media import EpisodeMedia, MediaConfig, declaration
+from .timelines import (MODALITY_COLOURS, STAGE_COLOURS, action_chart, colour, legend_html, marker, score_chart,
+                        stage_chart, vector_chart)
 from .workbench import SORTS, Bridge, layout, sort_rows, state_html, table_html
 
 ROW_SOURCES = ("human", "llm", "rule", "changepoint", "truth")   # stage-label rows, top to bottom
@@ -481,7 +482,9 @@ class Session:
             return
         label = " · ".join(m.streams) + "".join(
             f"; {s}: spectrogram of the last {m.config.audio_window_s:g} s, low frequencies at the bottom"
-            for s in m.audio)
+            for s in m.audio if s not in m.missing)
+        if m.missing:
+            label += f" · missing from this episode (the spec lists them): {', '.join(m.missing)}"
         with self._streams_tab:
             self._frame = g.add_image(np.zeros((3, 4, 3), np.uint8), label=label, format="jpeg",
                                       jpeg_quality=m.config.jpeg_quality)
@@ -502,9 +505,8 @@ class Session:
             bar.on_click(lambda e: self._bar[e.target.value]())
             keys = g.add_markdown("<small>keys: J / L step · K play · B boundary to here · Z undo · Ctrl+S save · "
                                   "A accept · R reject · N / P next / previous episode · U next to do</small>")
-            self._charts["actions"] = g.add_uplot(**action_chart(self.media.actions, [a.name for a in spec.actions], 0))
-            self._timeline_widgets += [self._charts["stages"], self._legend, self._changes, bar, keys,
-                                       self._charts["actions"]]
+            self._timeline_widgets += [self._charts["stages"], self._legend, self._changes, bar, keys]
+            self._layout_vectors()
             a = self.analysis
             if a is None:
                 self._timeline_widgets.append(g.add_markdown(
@@ -518,6 +520,27 @@ class Session:
                     self.media.n_steps, a.step, a.gate, a.stages, lambda j, name: colour(STAGE_COLOURS, j),
                     "stage scores (gate)", 0))
                 self._timeline_widgets += [self._charts["attention"], self._charts["gate"]]
+
+    def _layout_vectors(self):
+        """The actions (named: a row per action; continuous: a line per element), then the state and any vector
+        sensor, a chart each; a vector the spec lists that the file lacks is said in words."""
+        g, m, spec = self.client.gui, self.media, self.media.spec
+        if m.discrete:
+            self._charts["actions"] = g.add_uplot(**action_chart(m.actions, [a.name for a in spec.actions], 0))
+            self._timeline_widgets.append(self._charts["actions"])
+        charts = [] if m.discrete else ["action"]
+        charts += [v for v in m.vectors if v not in m.missing]
+        for stream in charts:
+            vec = declaration(spec, stream)
+            title = f"{stream} (each element over its own range)"
+            self._charts[f"vector:{stream}"] = chart = g.add_uplot(**vector_chart(
+                m.vector(stream), m.vector_names(stream), m.vector_units(stream), title, 0,
+                highlight=vec.gripper if vec is not None else None))
+            self._timeline_widgets.append(chart)
+        lacking = [v for v in m.missing if v == "state" or spec.sensors.get(v) and spec.kind(v) == "vector"]
+        if lacking:
+            self._timeline_widgets.append(g.add_markdown(
+                f"**Missing from this episode** (the spec lists them): {', '.join(f'`/{v}`' for v in lacking)}"))
 
     def _stage_rows(self) -> list[tuple[str, list[int]]]:
         rows = [("edit" + (" (unsaved)" if self.draft.dirty else ""), self.draft.labels)]
@@ -623,8 +646,7 @@ class Session:
     def _move_marker(self, step: int):
         for chart in self._charts.values():
             data = list(chart.data)
-            lo, hi = float(data[-1].min()), float(data[-1].max())
-            data[-1] = np.where(np.arange(len(data[0])) == step, hi, lo).astype(np.float64)
+            data[-1] = marker(data[0], step, float(data[-1].min()), float(data[-1].max()))
             chart.data = tuple(data)
 
     def toggle_play(self):

@@ -4,6 +4,11 @@ Opening reads the MCAP summary and message indexes only; a frame is read (one in
 time a step needs it. The frame shown at step k is the stream's latest message at or before the moment action k was
 chosen: what the operator (and the policy) saw when deciding. The viewer shows a step as one composite picture of
 captioned tiles, one per stream, cached per step and built from the cached tiles.
+
+Any robot's episode reads the same way: every camera of the spec (image or depth, whatever its name and codec) and
+then any other camera the file holds get a tile, in the spec's modality order; a stream the spec lists that the file
+lacks (an import that skipped a missing video) gets a tile saying so. A control step is a named action or a
+continuous action vector; vector streams (the state, a wrench) are sampled at the control steps for the charts.
 """
 from __future__ import annotations
 
@@ -16,8 +21,10 @@ import cv2
 import numpy as np
 
 from collector import Episode
+from collector.format.codecs import VIDEO
 
 VISUAL = ("image", "depth")
+MISSING_GREY = 48   # a missing stream's tile: dark grey, so it reads as a placeholder, not as a black frame
 
 
 @dataclass(frozen=True)
@@ -32,8 +39,35 @@ class MediaConfig:
     # scrub is per image (message, decode, React update), not per pixel
     tile_size: tuple[int, int] = (240, 180)          # width, height of one stream's tile
     columns: int = 2                                 # tiles per row: 2 × 240 = the streams panel's width
+    max_rows: int = 4    # more tiles than columns × max_rows: more (smaller) columns, the picture as wide
     cache_composites: int = 64
     jpeg_quality: int = 80
+
+
+def named_actions(ep: Episode) -> bool:
+    """Whether the episode's control steps are named actions (its spec may declare both kinds): its first /action
+    message says."""
+    if not ep.spec.discrete:
+        return False
+    t = ep.times("action") if "action" in ep.streams else ()
+    first = ep.read("action", int(t[0]), int(t[0]) + 1) if len(t) else []
+    return not first or "action" in first[0].message
+
+
+def declaration(spec, stream: str):
+    """The spec's declaration of a vector stream ([action], [state] or a vector sensor's), or None."""
+    if stream in ("action", "state"):
+        return spec.action_vector if stream == "action" else spec.state
+    return spec.sensors[stream].vector if stream in spec.sensors else None
+
+
+def element_names(ep: Episode, stream: str, width: int) -> list[str]:
+    """A vector's element names: the spec's, else the channel's (msbot.names), else numbered."""
+    vec = declaration(ep.spec, stream)
+    names = list(vec.names) if vec is not None else []
+    if len(names) != width and stream in ep.streams:
+        names = ep.names(stream)
+    return names if len(names) == width else [f"{stream}[{k}]" for k in range(width)]
 
 
 class LRU:
@@ -58,12 +92,27 @@ class EpisodeMedia:
         self.meta = self.ep.meta
         self.step_ns = self.ep.times("action") if "action" in self.ep.streams else np.zeros(0, np.uint64)
         self.n_steps = len(self.step_ns)
-        self.actions = self.ep.actions() if self.n_steps else np.zeros(0, np.int64)
+        # named actions (MS-Bot's moves): their ids; a continuous [action]: the vector of every step
+        self.discrete = named_actions(self.ep)
+        self.actions = self.ep.actions() if self.n_steps and self.discrete else np.zeros(0, np.int64)
+        self.action_values = self.ep.action_values() if self.n_steps and not self.discrete else \
+            np.zeros((self.n_steps, 0))
         order = {m: i for i, m in enumerate(self.spec.modalities)}
         by_order = sorted(self.ep.streams.values(), key=lambda s: (order.get(s.name, len(order)), s.name))
-        self.visual = [s.name for s in by_order if s.kind in VISUAL and s.count]
-        self.audio = [s.name for s in by_order if s.kind == "audio" and s.count]
+        have = {s.name for s in by_order if s.count}
+        kind_of = {m: self.spec.kind(m) for m in self.spec.modalities}
+        kind_of.update({s.name: s.kind for s in by_order})
+        listed = [m for m in self.spec.modalities if m not in have] + [s.name for s in by_order if s.count]
+        listed = sorted(dict.fromkeys(listed), key=lambda m: (order.get(m, len(order)), m))
+        self.visual = [m for m in listed if kind_of[m] in VISUAL]
+        self.audio = [m for m in listed if kind_of[m] == "audio"]
+        self.vectors = sorted((m for m in listed if kind_of[m] == "vector"), key=lambda m: m != "state")
+        # what the spec lists and the file lacks (or holds no message of): shown as such, never an error
+        self.missing = [m for m in self.spec.modalities if m not in have]
+        if self.spec.state is not None and "state" not in have:
+            self.missing.append("state")
         self._cache = LRU(config.cache_frames)
+        self._vectors: dict[str, np.ndarray] = {}
         self._composites = LRU(config.cache_composites)
         self._audio: dict[str, dict[int, np.ndarray]] = {s: {} for s in self.audio}   # message index -> pcm
         self._rate: dict[str, int] = {}
@@ -82,11 +131,41 @@ class EpisodeMedia:
         return int(self.step_ns[min(max(step, 0), self.n_steps - 1)]) if self.n_steps else self.ep.start_ns
 
     def action_name(self, step: int) -> str:
+        """The step's action as text: a named action's name, or the action vector, compactly."""
         if not self.n_steps:
             return "-"
-        return self.spec.action(int(self.actions[min(max(step, 0), self.n_steps - 1)])).name
+        step = min(max(step, 0), self.n_steps - 1)
+        if not self.discrete:
+            return "[" + ", ".join(f"{v:.3g}" for v in self.action_values[step]) + "]"
+        return self.spec.action(int(self.actions[step])).name
+
+    def vector_names(self, stream: str) -> list[str]:
+        return element_names(self.ep, stream, self.vector(stream).shape[1])
+
+    def vector_units(self, stream: str) -> list[str]:
+        vec, width = declaration(self.spec, stream), self.vector(stream).shape[1]
+        return list(vec.units) if vec is not None and len(vec.units) == width else [""] * width
+
+    def vector(self, stream: str) -> np.ndarray:
+        """A vector stream at every control step (n_steps, D): its latest sample at or before the step, as for
+        frames (the first sample before it arrived); the action vector itself for "action"."""
+        with self._lock:
+            if stream not in self._vectors:
+                self._vectors[stream] = self._vector(stream)
+            return self._vectors[stream]
+
+    def _vector(self, stream: str) -> np.ndarray:
+        if stream == "action":
+            return self.action_values
+        t, values = self.ep.vectors(stream)
+        if not len(t) or not self.n_steps:
+            return np.zeros((self.n_steps, values.shape[1] if values.ndim == 2 else 0))
+        i = np.clip(np.searchsorted(t, self.step_ns.astype(np.int64), side="right") - 1, 0, len(t) - 1)
+        return values[i]
 
     def frame_index(self, stream: str, step: int) -> int | None:
+        if stream in self.missing:
+            return None
         t = self.ep.times(stream)
         i = int(np.searchsorted(t, self.step_time(step), side="right")) - 1
         return i if i >= 0 else (0 if len(t) else None)
@@ -95,6 +174,8 @@ class EpisodeMedia:
         """The H×W×3 uint8 picture of `stream` at `step` (frame, colour-mapped depth or spectrogram), at most
         `max_width` wide, or fitted into `size` (width, height; a spectrogram fills it)."""
         with self._lock:
+            if stream in self.missing:
+                return self._placeholder(stream, size)
             if stream in self.audio:
                 size = size or self.config.spectrogram_size
                 return self._cache.get((stream, "spec", step, size), lambda: self._spectrogram(stream, step, size))
@@ -110,11 +191,24 @@ class EpisodeMedia:
             return self._composites.get(step, lambda: self._compose(step))
 
     def caption(self, stream: str) -> str:
+        if stream in self.missing:
+            return f"{stream}: missing"
         return f"{stream}: last {self.config.audio_window_s:g} s" if stream in self.audio else stream
+
+    def grid(self) -> tuple[int, tuple[int, int]]:
+        """Columns and tile size: `columns` of `tile_size` up to `max_rows` rows, beyond that more columns of
+        smaller tiles (the picture keeps its width, the panel's)."""
+        (tw, th), cols = self.config.tile_size, self.config.columns
+        n = len(self.streams)
+        if n > cols * self.config.max_rows:
+            wide = tw * cols
+            cols = -(-n // self.config.max_rows)
+            tw, th = wide // cols, th * (wide // cols) // tw
+        return cols, (tw, th)
 
     # -- rendering
     def _compose(self, step: int) -> np.ndarray:
-        (tw, th), cols = self.config.tile_size, self.config.columns
+        cols, (tw, th) = self.grid()
         streams = self.streams
         rows = [streams[k:k + cols] for k in range(0, len(streams), cols)] or [[]]
         out = np.zeros((th * len(rows), tw * cols, 3), np.uint8)
@@ -124,18 +218,26 @@ class EpisodeMedia:
                 tile = self.view(s, step, (w, th))
                 y, x = r * th + (th - tile.shape[0]) // 2, c * w + (w - tile.shape[1]) // 2
                 out[y:y + tile.shape[0], x:x + tile.shape[1]] = tile
-                _label(out, self.caption(s), c * w + 3, r * th + 3)
+                _label(out, self.caption(s), x + 3, y + 3)   # on the picture, where a tile is narrower than its cell
         return out
 
     def _blank(self, size: tuple[int, int] | None = None):
         w, h = size or (self.config.max_width, self.config.max_width * 3 // 4)
         return np.zeros((h, w, 3), np.uint8)
 
+    def _placeholder(self, stream: str, size: tuple[int, int] | None) -> np.ndarray:
+        """The tile of a stream the spec lists and the file lacks: grey, saying so in its middle."""
+        img = self._blank(size)
+        img[:] = MISSING_GREY
+        h, w = img.shape[:2]
+        _label(img, "not in this episode", max(w // 2 - 60, 3), h // 2 - 8)
+        return img
+
     def _sample(self, stream: str, i: int):
         """Message i of the stream. Video is read a second ahead and kept: the next steps of playback or of
         scrubbing forward continue its decoder (one frame each) instead of decoding again from the keyframe."""
         times = self.ep.times(stream)
-        if not self.ep.encoding(stream).startswith("h264"):
+        if self.ep.encoding(stream).partition(":")[0] not in VIDEO:
             t = int(times[i])
             got = self.ep.read(stream, t, t + 1)
             return got[-1] if got else None

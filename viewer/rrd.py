@@ -1,9 +1,12 @@
 """`msbot export rrd`: one episode as a Rerun recording, with a blueprint laid out like the viewer.
 
-Entities: streams/<name> (h264 video as a VideoStream and JPEG frames, both passed through undecoded; depth as
-lossless 16-bit PNG at the control rate; audio as its per-chunk RMS level), actions (a state lane), labels/<source>
-(stage lanes, one per label source), attention/<modality> and gate/<stage> (the trained model's scores, when an
-analysis exists). Two timelines: `time` (seconds since the episode start) and `step` (the control step in effect).
+Entities: streams/<name> (every camera by its own name: video, h264 as recorded or h265 / av1 / vp9 as imported, as
+a VideoStream and JPEG / PNG frames, both passed through undecoded; depth as lossless 16-bit PNG at the control
+rate; audio as its per-chunk RMS level; a vector stream such as the state or a wrench as one named series per
+element), actions (named actions: a state lane) or action (a continuous action vector: a series per element),
+labels/<source> (stage lanes, one per label source), attention/<modality> and gate/<stage> (the trained model's
+scores, when an analysis exists). Two timelines: `time` (seconds since the episode start) and `step` (the control
+step in effect).
 """
 from __future__ import annotations
 
@@ -16,7 +19,10 @@ import numpy as np
 from collector import Episode
 from collector.format.analysis import Analysis
 
-from .timelines import ACTION_COLOURS, MODALITY_COLOURS, STAGE_COLOURS, colour
+from .media import element_names, named_actions
+from .timelines import ACTION_COLOURS, MODALITY_COLOURS, STAGE_COLOURS, VECTOR_COLOURS, colour
+
+VIDEO_CODECS = ("h264", "h265", "av1", "vp9")   # what Rerun's VideoStream takes (as foxglove.CompressedVideo holds)
 
 
 @dataclass(frozen=True)
@@ -46,11 +52,20 @@ def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list
             rec.set_time("step", sequence=max(int(np.searchsorted(step_ns, t_ns, side="right")) - 1, 0))
 
         entities = []
-        visual = [s for s in ep.streams.values() if s.kind in ("image", "depth") and s.count]
-        audio = [s for s in ep.streams.values() if s.kind == "audio" and s.count]
-        total = sum(s.count for s in visual + audio) + len(step_ns)
+        order = {m: i for i, m in enumerate(spec.modalities)}
+        present = sorted((s for s in ep.streams.values() if s.count), key=lambda s: (order.get(s.name, len(order)),
+                                                                                       s.name))
+        visual = [s for s in present if s.kind in ("image", "depth")]
+        audio = [s for s in present if s.kind == "audio"]
+        vectors = sorted((s for s in present if s.kind == "vector"), key=lambda s: s.name != "state")
+        named = named_actions(ep)
+        total = sum(s.count for s in visual + audio + vectors) + len(step_ns)
         frames = [rrb.Spatial2DView(origin=f"streams/{s.name}", name=s.name) for s in visual]
-        timelines = [rrb.StateTimelineView(origin="/", contents=["actions", "labels/**"], name="actions and stages")]
+        timelines = [rrb.StateTimelineView(origin="/", contents=["actions", "labels/**"] if named else ["labels/**"],
+                                           name="actions and stages" if named else "stages")]
+        if not named and len(step_ns):
+            timelines.append(rrb.TimeSeriesView(origin="action", name="action"))
+        timelines += [rrb.TimeSeriesView(origin=f"streams/{s.name}", name=s.name) for s in vectors]
         if audio:
             timelines.append(rrb.TimeSeriesView(origin="streams", contents=[f"streams/{s.name}" for s in audio],
                                                 name="audio level"))
@@ -76,9 +91,10 @@ def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list
                     ok, png = cv2.imencode(".png", sample.value)
                     at(sample.t_ns)
                     rec.log(entity, rr.EncodedDepthImage(png.tobytes(), media_type="image/png", meter=1000.0))
-                elif s.kind == "image" and sample.codec == "h264":   # the recorded video as video, not re-encoded
+                elif s.kind == "image" and sample.codec in VIDEO_CODECS:   # video as video, not re-encoded
                     if last_step == -1:
-                        rec.log(entity, rr.VideoStream(codec=rr.VideoCodec.H264), static=True)
+                        rec.log(entity, rr.VideoStream(codec=getattr(rr.VideoCodec, sample.codec.upper())),
+                                static=True)
                         last_step = 0
                     at(sample.t_ns)
                     rec.log(entity, rr.VideoStream.from_fields(sample=bytes(sample.message.data)))
@@ -94,17 +110,28 @@ def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list
                     progress(done, total)
         for s in audio:
             rec.log(f"streams/{s.name}", rr.SeriesLines(names=[f"{s.name} RMS"]), static=True)
+        for s in vectors:
+            t_ns, values = ep.vectors(s.name)
+            _series(rec, f"streams/{s.name}", t_ns, values, element_names(ep, s.name, values.shape[1]), at)
+            entities.append(f"streams/{s.name}")
+            done += len(t_ns)
 
-        names = [a.name for a in spec.actions]
-        rec.log("actions", rr.StateConfiguration(values=names, colors=_rgba(colour(ACTION_COLOURS, i)
-                                                                            for i in range(len(names)))), static=True)
-        prev = None
-        for i, a in enumerate(ep.actions()):
-            if a != prev:
-                at(int(step_ns[i]))
-                rec.log("actions", rr.StateChange(state=spec.action(int(a)).name))
-                prev = a
-        entities.append("actions")
+        if named:
+            names = [a.name for a in spec.actions]
+            rec.log("actions", rr.StateConfiguration(values=names, colors=_rgba(colour(ACTION_COLOURS, i)
+                                                                                for i in range(len(names)))),
+                    static=True)
+            prev = None
+            for i, a in enumerate(ep.actions()):
+                if a != prev:
+                    at(int(step_ns[i]))
+                    rec.log("actions", rr.StateChange(state=spec.action(int(a)).name))
+                    prev = a
+            entities.append("actions")
+        elif len(step_ns):
+            values = ep.action_values()
+            _series(rec, "action", step_ns, values, element_names(ep, "action", values.shape[1]), at)
+            entities.append("action")
         done += len(step_ns)
 
         stage_colours = _rgba(colour(STAGE_COLOURS, s) for s in range(spec.num_stages))
@@ -137,6 +164,16 @@ def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list
         rec.disconnect()
     tmp.replace(out)
     return {"entities": entities, "frames": done}
+
+
+def _series(rec, entity: str, t_ns, values: np.ndarray, names: list[str], at):
+    """A vector stream as one named, coloured series per element (Rerun plots each element of Scalars)."""
+    import rerun as rr
+    rec.log(entity, rr.SeriesLines(names=names, colors=_rgba(colour(VECTOR_COLOURS, j) for j in range(len(names)))),
+            static=True)
+    for t, row in zip(t_ns, values):
+        at(int(t))
+        rec.log(entity, rr.Scalars(row))
 
 
 def _samples(ep: Episode, stream: str, window_s: float = 2.0):

@@ -9,12 +9,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..format.codecs import LEGACY, StreamEncoder, parse_encoding
+from ..format.codecs import LEGACY, STORED_ONLY, PassThrough, StreamEncoder, parse_encoding
 from ..format.episode import EpisodeWriter, encode_audio, encode_depth, encode_image, encode_pose, episode_meta
 
 PAPER_SENSORS = {"rgb": (30.0, 640, 480), "depth": (30.0, 640, 480), "tactile": (15.0, 400, 300)}
 AUDIO_RATE, AUDIO_CHUNK = 44100, 2205          # 50 ms chunks
 CONTROL_HZ = 5.0
+BANDS = ((200, 60, 60), (60, 170, 80), (220, 160, 40), (150, 80, 190))   # make_episode's cameras, in order
 
 
 @dataclass
@@ -87,14 +88,16 @@ def write_synthetic(writer: EpisodeWriter, seconds: float, t0_ns: int = 0, sourc
 
 
 def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), rates=None, episode_id=None,
-                 operator="synthetic", seed=0, encodings: dict | None = None, states=None):
+                 operator="synthetic", seed=0, encodings: dict | None = None, states=None, leave_out=()):
     """Write and register a small episode with the given actions (and optional per-step truth stages).
 
     `actions`: action ids for a spec of named actions, or one vector per step (n, D) for a spec whose [action] is a
     continuous vector; `states`: the [state] vector per step (default: the action's). Streams follow the spec's
     modalities by kind (plus pose or state, action, truth) at reduced resolution, so tests and tools get a real
     episode file in milliseconds. `encodings`: {stream: encoding} for the image and depth streams (default: JPEG q90
-    and raw depth, the encodings before 0.2). Returns the catalog row.
+    and raw depth, the encodings before 0.2); "h265", "av1" or "vp9" store an image stream as an import does: encoded
+    elsewhere (encode_video) and passed through. `leave_out`: modalities the file lacks although the spec lists them
+    (what an import that skipped a missing video writes). Returns the catalog row.
     """
     rng = np.random.default_rng(seed)
     params = spec.resolve_params(params or {})
@@ -104,19 +107,32 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
     eid, path = ds.new_episode_path(spec.name) if episode_id is None else (episode_id, ds.episodes_dir / f"{episode_id}.mcap")
     sensors = {m: {"rate_hz": rates[m]} for m in spec.modalities}
     writer = EpisodeWriter(path, episode_meta(spec, params, eid, operator, "synthetic", sensors, seed=seed))
+    encodings = encodings or {}
     encoders = {m: StreamEncoder(parse_encoding(encodings.get(m, LEGACY[k]), k, f"encodings[{m}]"), rates[m])
-                for m, k in kinds.items() if k in LEGACY and encodings}
+                for m, k in kinds.items() if k in LEGACY and encodings and encodings.get(m) not in STORED_ONLY}
+    dt = 1.0 / spec.control_hz
+    n = len(actions)
+    frames = {m: int(n * dt * rates[m]) + 1 for m in spec.modalities}
+    cameras = [m for m in spec.modalities if kinds[m] == "image" and m != "tactile"]
+
+    def picture(name, i):   # a band on the left in the camera's own colour (rgb, the first: red; tactile: blue)
+        img = np.full((h, w, 3), 40 + 20 * (i % 8), np.uint8)
+        img[:, : w // 4] = (90, 90, 200) if name == "tactile" else BANDS[cameras.index(name) % len(BANDS)]
+        return img
+    remuxed = {}   # stream -> its access units, encoded up front
+    for m in spec.modalities:
+        if kinds[m] == "image" and encodings.get(m) in STORED_ONLY:
+            remuxed[m], keyframes = encode_video([picture(m, k) for k in range(frames[m])], encodings[m], rates[m])
+            encoders[m] = PassThrough(encodings[m], (w, h), keyframes, frames[m])
     for m, e in encoders.items():
         writer.declare(m, e)
     writer.name_vectors(spec)
     vectors = None if spec.discrete else np.asarray(actions, np.float64).reshape(len(actions), -1)
     if spec.state is not None:
         states = np.asarray(states if states is not None else vectors, np.float64).reshape(len(actions), -1)
-    dt = 1.0 / spec.control_hz
-    n = len(actions)
     events = []
     for m in spec.modalities:
-        events += [(k / rates[m], m, k) for k in range(int(n * dt * rates[m]) + 1)]
+        events += [(k / rates[m], m, k) for k in range(frames[m]) if m not in leave_out]
     events += [(i * dt, "step", i) for i in range(n)]
     events.sort(key=lambda e: (e[0], e[1] != "step"))
     for t, name, i in events:
@@ -136,10 +152,10 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
             if truth is not None:
                 writer.write_json("truth", ns, {"step": i, "stage": int(truth[i]), "events": [], "state": {}})
         elif kind == "image":
-            img = np.full((h, w, 3), 40 + 20 * (i % 8), np.uint8)
-            img[:, : w // 4] = (90, 90, 200) if name == "tactile" else (200, 60, 60)
-            writer.write(name, ns, encoders[name].encode(img, ns, name) if name in encoders else
-                         encode_image(img, ns, name), ns, "image")
+            e = encoders.get(name)
+            writer.write(name, ns, e.message(remuxed[name][i], ns, name) if name in remuxed else
+                         e.encode(picture(name, i), ns, name) if e else encode_image(picture(name, i), ns, name), ns,
+                         "image")
         elif kind == "depth":
             d = np.full((h, w), 500 + i, np.uint16)
             writer.write(name, ns, encoders[name].encode(d, ns, name) if name in encoders else encode_depth(d, ns), ns,
@@ -153,3 +169,39 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
             writer.write_vector(name, ns, np.sin(i / 7 + np.arange(vec.size)))
     writer.close({"steps": n})
     return ds.register(path)
+
+
+# encoder and options per stored-only format: closed GOPs, no frame held back (one packet per frame, in order)
+VIDEO_ENCODERS = {
+    "av1": ("libsvtav1", lambda gop: {"g": str(gop), "preset": "12", "svtav1-params": "lp=1"}),
+    "h265": ("libx265", lambda gop: {"preset": "ultrafast", "x265-params": f"keyint={gop}:min-keyint={gop}:"
+                                     "scenecut=0:bframes=0:repeat-headers=1:log-level=error:pools=1"}),
+    "vp9": ("libvpx-vp9", lambda gop: {"g": str(gop), "deadline": "realtime", "lag-in-frames": "0",
+                                       "cpu-used": "8"}),
+}
+
+
+def encode_video(frames, fmt: str, rate_hz: float, gop_s: float = 1.0) -> tuple[list[bytes], list[int]]:
+    """RGB frames encoded as another tool would have (h265, av1, vp9 through FFmpeg's encoders in PyAV): the access
+    units (av1: temporal units) in order, one per frame, and the indices of the keyframes."""
+    import os
+    from fractions import Fraction
+
+    import av
+    os.environ.setdefault("SVT_LOG", "1")   # SVT-AV1 prints its configuration to stderr otherwise: errors only
+    name, options = VIDEO_ENCODERS[fmt]
+    h, w = frames[0].shape[:2]
+    ctx = av.CodecContext.create(name, "w")
+    ctx.width, ctx.height, ctx.pix_fmt = w, h, "yuv420p"
+    ctx.time_base = Fraction(1, 1000)
+    ctx.framerate = Fraction(rate_hz).limit_denominator(1000)
+    ctx.options = options(max(1, round(rate_hz * gop_s)))
+    packets = []
+    for k, rgb in enumerate(frames):
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24").reformat(format="yuv420p")
+        frame.pts = round(k * 1000 / rate_hz)
+        packets += ctx.encode(frame)
+    packets += ctx.encode(None)
+    if len(packets) != len(frames):
+        raise RuntimeError(f"{name}: {len(packets)} packets for {len(frames)} frames")
+    return [bytes(p) for p in packets], [k for k, p in enumerate(packets) if p.is_keyframe]

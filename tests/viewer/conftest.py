@@ -1,5 +1,7 @@
-"""A small real dataset for the viewer tests: two pouring episodes (truth + rule labels, one with a model analysis)
-and one peg-insertion episode (RGB, depth, tactile)."""
+"""Small real datasets for the viewer tests: two pouring episodes (truth + rule labels, one with a model analysis)
+and one peg-insertion episode (RGB, depth, tactile); a joint-space arm's dataset (continuous action and state)."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -37,5 +39,39 @@ def dataset(tmp_path):
 def viewer(dataset):
     from viewer.app import Viewer, ViewerConfig
     v = Viewer(dataset, ViewerConfig(host="127.0.0.1", port=0, annotator="alice"))
+    yield v
+    v.stop()
+
+
+SO101 = Path(__file__).resolve().parents[1] / "data" / "specs" / "so101_pick.toml"
+JOINT_STEPS = 90
+
+
+def joint_moves(n=JOINT_STEPS):
+    """An SO-101 pick as joint positions per step (degrees, the gripper in percent): reach, close the gripper,
+    carry, open it."""
+    s = np.linspace(0, 1, n)
+    gripper = np.where((s > 0.3) & (s < 0.8), 10.0, 80.0)
+    return np.stack([-20 + 50 * s, 40 * np.sin(np.pi * s), 90 - 60 * s, 10 * np.cos(3 * s), 5 * s, gripper], 1)
+
+
+@pytest.fixture
+def joint_dataset(tmp_path):
+    """A joint-space arm's dataset (continuous action and state, cameras front and wrist): so101-0 with its front
+    camera in AV1 as imported (passed through), so101-1 without its wrist camera (an import that skipped it)."""
+    ds = Dataset(tmp_path / "joints", create=True)
+    spec = load_task(SO101)
+    moves = joint_moves()
+    for j, extra in enumerate(({"encodings": {"front": "av1"}}, {"leave_out": ("wrist",)})):
+        row = make_episode(ds, spec, moves + j, episode_id=f"so101-{j}", seed=j, **extra)
+        ds.catalog.add_revision(row.id, staged(JOINT_STEPS, spec.num_stages, shift=4), "llm", "test-llm")
+    ds.close()
+    return tmp_path / "joints"
+
+
+@pytest.fixture
+def joint_viewer(joint_dataset):
+    from viewer.app import Viewer, ViewerConfig
+    v = Viewer(joint_dataset, ViewerConfig(host="127.0.0.1", port=0, annotator="alice"))
     yield v
     v.stop()
