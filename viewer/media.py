@@ -196,15 +196,14 @@ class EpisodeMedia:
         return f"{stream}: last {self.config.audio_window_s:g} s" if stream in self.audio else stream
 
     def grid(self) -> tuple[int, tuple[int, int]]:
-        """Columns and tile size: `columns` of `tile_size` up to `max_rows` rows, beyond that more columns of
-        smaller tiles (the picture keeps its width, the panel's)."""
+        """Columns and tile size. The picture is always `columns` tiles wide (the panel's width): one or two
+        streams stack in one column of larger tiles (the panel is tall), up to `columns` × `max_rows` fill that
+        many columns, more get more (smaller) columns."""
         (tw, th), cols = self.config.tile_size, self.config.columns
         n = len(self.streams)
-        if n > cols * self.config.max_rows:
-            wide = tw * cols
-            cols = -(-n // self.config.max_rows)
-            tw, th = wide // cols, th * (wide // cols) // tw
-        return cols, (tw, th)
+        wanted = 1 if n <= 2 else max(cols, -(-n // self.config.max_rows))
+        wide = tw * cols
+        return wanted, (wide // wanted, th * wide // (wanted * tw))
 
     # -- rendering
     def _compose(self, step: int) -> np.ndarray:

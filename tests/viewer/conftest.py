@@ -1,13 +1,12 @@
 """Small real datasets for the viewer tests: two pouring episodes (truth + rule labels, one with a model analysis)
 and one peg-insertion episode (RGB, depth, tactile); a joint-space arm's dataset (continuous action and state)."""
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from collector import Dataset, load_task
 from collector.format.analysis import write_analysis
 from collector.record.synthetic import make_episode
+from viewer_testkit import JOINT_STEPS, SO101, joint_moves
 
 N = 60
 
@@ -41,18 +40,6 @@ def viewer(dataset):
     v = Viewer(dataset, ViewerConfig(host="127.0.0.1", port=0, annotator="alice"))
     yield v
     v.stop()
-
-
-SO101 = Path(__file__).resolve().parents[1] / "data" / "specs" / "so101_pick.toml"
-JOINT_STEPS = 90
-
-
-def joint_moves(n=JOINT_STEPS):
-    """An SO-101 pick as joint positions per step (degrees, the gripper in percent): reach, close the gripper,
-    carry, open it."""
-    s = np.linspace(0, 1, n)
-    gripper = np.where((s > 0.3) & (s < 0.8), 10.0, 80.0)
-    return np.stack([-20 + 50 * s, 40 * np.sin(np.pi * s), 90 - 60 * s, 10 * np.cos(3 * s), 5 * s, gripper], 1)
 
 
 @pytest.fixture

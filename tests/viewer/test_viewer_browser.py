@@ -2,11 +2,14 @@
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from collector import Dataset
-from viewer_testkit import (ARTIFACTS, TIMEOUT, choose, human_revisions, image_sources, launch_browser, newest_id,
-                            open_episode, page_for, scrub, text_field, wait_for)
+from collector import Dataset, load_task
+from collector.record.synthetic import BANDS
+from viewer_testkit import (ARTIFACTS, JOINT_STEPS, SO101, TIMEOUT, boundaries_text, choose, drag_boundary,
+                            human_revisions, image_sources, launch_browser, newest_id, open_episode, page_for,
+                            received_picture, scrub, text_field, wait_for)
 
 pytestmark = pytest.mark.browser
 
@@ -244,4 +247,55 @@ def test_a_failed_save_is_shown_on_the_page(browser, viewer, dataset):
     page.get_by_role("button", name="Save revision").click()        # writable again: the same edit saves
     page.get_by_text(re.compile(r"Saved revision #\d+")).wait_for()
     assert len(human_revisions(dataset, "pour-1")) == 1
+    page.context.close()
+
+
+# ---------------------------------------------------------------- any robot: a joint-space arm
+
+def chart(page, title):
+    return page.locator(".uplot", has=page.locator(".u-title", has_text=re.compile(f"^{re.escape(title)}")))
+
+
+def test_a_joint_space_episode_shows_every_camera_and_its_vectors(browser, joint_viewer, joint_dataset):
+    """so101-0: front in AV1 as imported, wrist JPEG, a 6-joint action and state; so101-1 lacks its wrist camera."""
+    page = page_for(browser, joint_viewer, size=(1280, 800))
+    page.locator("tr[data-episode='so101-0']").click()
+    page.get_by_text(re.compile(rf"step 0 / {JOINT_STEPS - 1}")).first.wait_for()
+    page.get_by_text("front · wrist", exact=False).first.wait_for()
+    picture = wait_for(lambda: (p := received_picture(page)).shape[0] > 10 and [p])[0]   # not the 3x4 placeholder
+    tile_h = picture.shape[0] // 2                                       # two cameras: one above the other
+    for k in range(2):      # each camera's tile shows its own frame: the band of its colour, left of a grey field
+        tile = picture[k * tile_h:(k + 1) * tile_h].astype(int)
+        tile_w = tile.shape[1]
+        band = tile[tile_h // 2, tile_w // 8]
+        assert np.abs(band - BANDS[k]).max() < 40, (k, band)
+        assert tile[tile_h // 2, tile_w // 2].max() > 20                 # the field: step 0's grey (40), not black
+    names = load_task(SO101).action_vector.names
+    for title in ("action", "state"):
+        legend = chart(page, title).locator(".u-legend").inner_text()
+        assert all(name in legend for name in names), (title, legend)
+    page.get_by_text(re.compile(r"action \[-20, 0, 90, 10, 0, 80\]")).first.wait_for()   # the vector, not a name
+    # the labels: drag a boundary, save a revision
+    wait_for(lambda: page.locator(".msbot-boundary").count() == 3)
+    seed = boundaries_text(page)
+    drag_boundary(page, 1, seed[1] + 6, JOINT_STEPS)
+    page.get_by_text(re.compile(rf"boundary 2 \(.*\): step {seed[1]} → {seed[1] + 6}")).first.wait_for()
+    scrub(page, 46)
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "workbench-joint-space.png"))
+    page.get_by_role("button", name="Save revision").click()
+    page.get_by_text(re.compile(r"Saved revision #\d+")).first.wait_for()
+    revs = human_revisions(joint_dataset, "so101-0")
+    assert len(revs) == 1 and revs[0].labels.index(2) == seed[1] + 6
+    page.get_by_role("button", name="Accept").click()
+    page.get_by_text("Status accepted").first.wait_for()
+    with Dataset(joint_dataset) as ds:
+        assert ds.catalog.episode("so101-0").status == "accepted"
+    # an episode without one of the spec's cameras opens, and says what is missing
+    page.locator("tr[data-episode='so101-1']").click()
+    page.get_by_text("missing from this episode (the spec lists them): wrist", exact=False).first.wait_for()
+    wrist = wait_for(lambda: (p := received_picture(page)).shape[0] > 10 and
+                     abs(np.median(w := p[p.shape[0] // 2:]) - 48) <= 6 and [w])[0]     # the grey placeholder
+    assert (wrist > 200).any()                                          # ... saying so in white
+    assert page.locator(".mantine-Notification-root", has_text="Cannot").count() == 0
     page.context.close()

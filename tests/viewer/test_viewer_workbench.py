@@ -6,8 +6,8 @@ import re
 import pytest
 
 from collector import Dataset
-from viewer_testkit import (ARTIFACTS, TIMEOUT, choose, close_webgl_notice, human_revisions, launch_browser,
-                            page_for, wait_for)
+from viewer_testkit import (ARTIFACTS, TIMEOUT, boundaries_text, choose, close_webgl_notice, drag_boundary,
+                            human_revisions, launch_browser, page_for, stage_area, wait_for)
 
 pytestmark = pytest.mark.browser
 LAPTOP = (1280, 800)
@@ -24,28 +24,6 @@ def queued(dataset):
     with Dataset(dataset) as ds:
         ds.catalog.assign([("pour-0", "alice"), ("pour-1", "alice"), ("pour-1", "bob"), ("peg-0", "bob")])
     return dataset
-
-
-def boundaries_text(page):
-    text = page.get_by_text(re.compile(r"boundaries \d+, \d+, \d+")).first.inner_text()
-    return [int(x) for x in re.search(r"boundaries (\d+, \d+, \d+)", text).group(1).split(", ")]
-
-
-def stage_area(page):
-    """The plotting area of the stage chart, where x = step / n_steps of its width."""
-    chart = page.locator(".uplot", has=page.locator(".u-title", has_text=re.compile("^stage labels$")))
-    return chart.locator(".u-over").bounding_box()
-
-
-def drag_boundary(page, k, step, n_steps):
-    """One drag of boundary k's handle on the stage timeline to `step`."""
-    handle = page.locator(".msbot-boundary").nth(k).bounding_box()
-    area = stage_area(page)
-    y = area["y"] + area["height"] * 0.6
-    page.mouse.move(handle["x"] + handle["width"] / 2, y)
-    page.mouse.down()
-    page.mouse.move(area["x"] + area["width"] * step / n_steps, y, steps=6)
-    page.mouse.up()
 
 
 def test_click_a_row_drag_three_boundaries_and_save_in_six_actions(browser, viewer, queued):

@@ -1,8 +1,9 @@
 """Driving the viewer in a real headless Chromium: the browser, a tab answering "Who is annotating?", the widgets
-Viser draws without ids, and waiting for the server."""
+Viser draws without ids, and waiting for the server; and the joint-space arm the datasets of conftest.py move."""
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from collector import Dataset
@@ -13,6 +14,16 @@ ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
 TIMEOUT = 20_000
 STREAM_IMG = "img[src^='blob:']"     # frames viser sends; the logo and icons are data: URLs
+SO101 = Path(__file__).resolve().parents[1] / "data" / "specs" / "so101_pick.toml"   # a joint-space arm
+JOINT_STEPS = 90
+
+
+def joint_moves(n=JOINT_STEPS):
+    """An SO-101 pick as joint positions per step (degrees, the gripper in percent): reach, close the gripper,
+    carry, open it."""
+    s = np.linspace(0, 1, n)
+    gripper = np.where((s > 0.3) & (s < 0.8), 10.0, 80.0)
+    return np.stack([-20 + 50 * s, 40 * np.sin(np.pi * s), 90 - 60 * s, 10 * np.cos(3 * s), 5 * s, gripper], 1)
 
 
 def launch_browser():
@@ -71,6 +82,21 @@ def image_sources(page):
     return page.eval_on_selector_all(STREAM_IMG, "els => els.map(e => e.src)")
 
 
+def received_picture(page):
+    """The streams picture as the page holds it (the blob Viser made of the server's JPEG), decoded to RGB."""
+    import base64
+
+    import cv2
+    import numpy as np
+    b64 = page.evaluate(f"""async () => {{
+        const img = document.querySelector("{STREAM_IMG}");
+        const bytes = new Uint8Array(await (await fetch(img.src)).arrayBuffer());
+        let s = ""; for (const b of bytes) s += String.fromCharCode(b);
+        return btoa(s); }}""")
+    bgr = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def scrub(page, step):
     box = page.locator("input.mantine-NumberInput-input").first
     box.fill(str(step))
@@ -87,6 +113,28 @@ def wait_for(predicate, timeout=10.0):
             return got
         time.sleep(0.05)
     raise AssertionError("condition not met in time")
+
+
+def boundaries_text(page):
+    text = page.get_by_text(re.compile(r"boundaries \d+, \d+, \d+")).first.inner_text()
+    return [int(x) for x in re.search(r"boundaries (\d+, \d+, \d+)", text).group(1).split(", ")]
+
+
+def stage_area(page):
+    """The plotting area of the stage chart, where x = step / n_steps of its width."""
+    chart = page.locator(".uplot", has=page.locator(".u-title", has_text=re.compile("^stage labels$")))
+    return chart.locator(".u-over").bounding_box()
+
+
+def drag_boundary(page, k, step, n_steps):
+    """One drag of boundary k's handle on the stage timeline to `step`."""
+    handle = page.locator(".msbot-boundary").nth(k).bounding_box()
+    area = stage_area(page)
+    y = area["y"] + area["height"] * 0.6
+    page.mouse.move(handle["x"] + handle["width"] / 2, y)
+    page.mouse.down()
+    page.mouse.move(area["x"] + area["width"] * step / n_steps, y, steps=6)
+    page.mouse.up()
 
 
 def human_revisions(dataset, episode_id):
