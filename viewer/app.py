@@ -528,8 +528,7 @@ class Session:
         if m.discrete:
             self._charts["actions"] = g.add_uplot(**action_chart(m.actions, [a.name for a in spec.actions], 0))
             self._timeline_widgets.append(self._charts["actions"])
-        charts = [] if m.discrete else ["action"]
-        charts += [v for v in m.vectors if v not in m.missing]
+        charts = ([] if m.discrete else ["action"]) + m.vectors if m.n_steps else []
         for stream in charts:
             vec = declaration(spec, stream)
             title = f"{stream} (each element over its own range)"
@@ -537,7 +536,7 @@ class Session:
                 m.vector(stream), m.vector_names(stream), m.vector_units(stream), title, 0,
                 highlight=vec.gripper if vec is not None else None))
             self._timeline_widgets.append(chart)
-        lacking = [v for v in m.missing if v == "state" or spec.sensors.get(v) and spec.kind(v) == "vector"]
+        lacking = [v for v in m.missing if v == "state" or spec.kind(v) == "vector"]
         if lacking:
             self._timeline_widgets.append(g.add_markdown(
                 f"**Missing from this episode** (the spec lists them): {', '.join(f'`/{v}`' for v in lacking)}"))

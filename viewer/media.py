@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from threading import RLock
 
@@ -104,13 +105,13 @@ class EpisodeMedia:
         kind_of.update({s.name: s.kind for s in by_order})
         listed = [m for m in self.spec.modalities if m not in have] + [s.name for s in by_order if s.count]
         listed = sorted(dict.fromkeys(listed), key=lambda m: (order.get(m, len(order)), m))
-        self.visual = [m for m in listed if kind_of[m] in VISUAL]
-        self.audio = [m for m in listed if kind_of[m] == "audio"]
-        self.vectors = sorted((m for m in listed if kind_of[m] == "vector"), key=lambda m: m != "state")
         # what the spec lists and the file lacks (or holds no message of): shown as such, never an error
         self.missing = [m for m in self.spec.modalities if m not in have]
         if self.spec.state is not None and "state" not in have:
             self.missing.append("state")
+        self.visual = [m for m in listed if kind_of[m] in VISUAL]             # tiles, missing ones too
+        self.audio = [m for m in listed if kind_of[m] == "audio"]
+        self.vectors = sorted((m for m in listed if kind_of[m] == "vector" and m in have), key=lambda m: m != "state")
         self._cache = LRU(config.cache_frames)
         self._vectors: dict[str, np.ndarray] = {}
         self._composites = LRU(config.cache_composites)
@@ -136,8 +137,15 @@ class EpisodeMedia:
             return "-"
         step = min(max(step, 0), self.n_steps - 1)
         if not self.discrete:
-            return "[" + ", ".join(f"{v:.3g}" for v in self.action_values[step]) + "]"
+            return "[" + ", ".join(f"{v:.{d}f}" for v, d in zip(self.action_values[step], self._decimals)) + "]"
         return self.spec.action(int(self.actions[step])).name
+
+    @cached_property
+    def _decimals(self) -> list[int]:
+        """Decimals per action element: three significant digits of its largest value in the episode (degrees
+        -45.1, radians 0.70, a gripper's percent 80), so one line holds even a humanoid's vector."""
+        peak = np.nanmax(np.abs(self.action_values), axis=0) if self.n_steps else np.zeros(0)
+        return [int(np.clip(2 - np.floor(np.log10(p)), 0, 4)) if np.isfinite(p) and p > 0 else 0 for p in peak]
 
     def vector_names(self, stream: str) -> list[str]:
         return element_names(self.ep, stream, self.vector(stream).shape[1])
@@ -287,7 +295,8 @@ class EpisodeMedia:
                 return
             with self._lock:
                 for s in self.audio:
-                    self._audio_between(s, start, start + piece)
+                    if s not in self.missing:
+                        self._audio_between(s, start, start + piece)
 
     def _audio_between(self, stream: str, start_ns: int, end_ns: int) -> list[np.ndarray]:
         """Audio messages with start <= t <= end, each read from the file once: scrubbing by a step reads only

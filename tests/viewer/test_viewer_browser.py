@@ -274,7 +274,7 @@ def test_a_joint_space_episode_shows_every_camera_and_its_vectors(browser, joint
     for title in ("action", "state"):
         legend = chart(page, title).locator(".u-legend").inner_text()
         assert all(name in legend for name in names), (title, legend)
-    page.get_by_text(re.compile(r"action \[-20, 0, 90, 10, 0, 80\]")).first.wait_for()   # the vector, not a name
+    page.get_by_text("action [-20.0, 0.0, 90.0, 10.0, 0.00, 80.0]", exact=False).first.wait_for()   # not a name
     # the labels: drag a boundary, save a revision
     wait_for(lambda: page.locator(".msbot-boundary").count() == 3)
     seed = boundaries_text(page)

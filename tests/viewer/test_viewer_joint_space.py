@@ -40,6 +40,22 @@ def four_cameras(tmp_path_factory):
     return path
 
 
+def test_missing_audio_and_vector_sensor_are_placeholders_not_errors(tmp_path):
+    with Dataset(tmp_path / "ds", create=True) as ds:
+        row = make_episode(ds, four_camera_spec(), joint_moves(10), leave_out=("cam_high", "wrench", "audio"))
+        m = EpisodeMedia(ds.path_of(row))
+    try:
+        assert m.missing == ["cam_high", "wrench", "audio"] and m.vectors == ["state"]
+        assert m.streams == [*FOUR_CAMERAS, "audio"]                 # every tile the spec lists, in its order
+        m.prefetch_audio(5)
+        img = m.composite(5)
+        _, (tw, th) = m.grid()
+        assert np.median(img[th:2 * th, :tw]) == 48 and np.median(img[2 * th:]) == 48   # cam_high, audio: grey
+        assert m.caption("audio") == "audio: missing"
+    finally:
+        m.close()
+
+
 def episode_path(dataset, episode_id):
     with Dataset(dataset) as ds:
         return ds.path_of(ds.catalog.episode(episode_id))
@@ -55,7 +71,7 @@ def test_a_joint_space_episode_reads_its_vectors_and_every_camera(joint_dataset)
         assert np.allclose(m.vector("action"), moves) and np.allclose(m.vector("state"), moves)
         assert m.vector_names("action") == list(spec.action_vector.names) == m.vector_names("state")
         assert m.vector_units("state")[-1] == "percent"
-        assert m.action_name(0) == "[-20, 0, 90, 10, 0, 80]"        # the vector, compactly, not a name
+        assert m.action_name(0) == "[-20.0, 0.0, 90.0, 10.0, 0.00, 80.0]"   # the vector, 3 digits, not a name
         cols, (tw, th) = m.grid()
         img = m.composite(3)
         assert cols == 1 and img.shape == (2 * th, tw, 3)             # two cameras: stacked, larger tiles
