@@ -18,11 +18,10 @@ import numpy as np
 
 from collector import Episode
 from collector.format.analysis import Analysis
+from collector.format.codecs import VIDEO   # h264, h265, av1, vp9: each one Rerun's VideoStream takes
 
 from .media import element_names, named_actions
 from .timelines import ACTION_COLOURS, MODALITY_COLOURS, STAGE_COLOURS, VECTOR_COLOURS, colour
-
-VIDEO_CODECS = ("h264", "h265", "av1", "vp9")   # what Rerun's VideoStream takes (as foxglove.CompressedVideo holds)
 
 
 @dataclass(frozen=True)
@@ -91,7 +90,7 @@ def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list
                     ok, png = cv2.imencode(".png", sample.value)
                     at(sample.t_ns)
                     rec.log(entity, rr.EncodedDepthImage(png.tobytes(), media_type="image/png", meter=1000.0))
-                elif s.kind == "image" and sample.codec in VIDEO_CODECS:   # video as video, not re-encoded
+                elif s.kind == "image" and sample.codec in VIDEO:   # video as video, not re-encoded
                     if last_step == -1:
                         rec.log(entity, rr.VideoStream(codec=getattr(rr.VideoCodec, sample.codec.upper())),
                                 static=True)

@@ -31,9 +31,10 @@ def four_camera_spec():
 
 @pytest.fixture(scope="module")
 def four_cameras(tmp_path_factory):
-    """One episode: front h265, wrist AV1, cam_high VP9 (all passed through), cam_low JPEG; 20 steps."""
+    """One episode: front h265, wrist AV1, cam_high VP9 (all passed through; keyframes at frames 0 and 30),
+    cam_low JPEG; 40 steps."""
     ds = Dataset(tmp_path_factory.mktemp("four") / "ds", create=True)
-    row = make_episode(ds, four_camera_spec(), joint_moves(20), episode_id="four-0",
+    row = make_episode(ds, four_camera_spec(), joint_moves(40), episode_id="four-0",
                        encodings={"front": "h265", "wrist": "av1", "cam_high": "vp9"})
     path = ds.path_of(row)
     ds.close()
@@ -110,7 +111,13 @@ def test_four_cameras_in_every_codec_tile_in_the_spec_order(four_cameras):
             tile = img[r * th:(r + 1) * th, c * tw:(c + 1) * tw].astype(int)
             assert np.abs(tile[th // 2, tw // 8] - BANDS[k]).max() < 30, FOUR_CAMERAS[k]   # its own frame
         assert m.vector_names("wrench") == ["fx", "fy", "fz", "tx", "ty", "tz"]
-        assert m.vector("wrench").shape == (20, 6)
+        assert m.vector("wrench").shape == (40, 6)
+        for c in FOUR_CAMERAS[:3]:     # a frame read on its own decodes from its keyframe as a whole-stream read does
+            whole, times = [s.value for s in m.ep.read(c)], m.ep.times(c)
+            assert m.ep.gop(c) == 30 and len(whole) == 41
+            for i in (29, 31, 40):
+                alone = m.ep.read(c, int(times[i]), int(times[i]) + 1)
+                assert len(alone) == 1 and np.array_equal(alone[0].value, whole[i]), (c, i)
     finally:
         m.close()
 
@@ -157,9 +164,9 @@ def test_rrd_export_of_a_joint_space_episode_passes_rerun_verify(four_cameras, t
     def line(entity, column):
         return next(x for x in lines if x.startswith(f"/{entity} ") and column in x)
     for c in FOUR_CAMERAS[:3]:                                    # h265, av1, vp9: video, passed through
-        assert "VideoStream:sample" in line(f"streams/{c}", "rows=21")
+        assert "VideoStream:sample" in line(f"streams/{c}", "rows=41")
     assert "EncodedImage" in line("streams/cam_low", "static=False")
-    assert "rows=20" in line("action", "Scalars:scalars") and "SeriesLines:names" in line("action", "static=True")
+    assert "rows=40" in line("action", "Scalars:scalars") and "SeriesLines:names" in line("action", "static=True")
     names, codecs = {}, {}
     for chunk in RrdReader(out).store().stream().to_chunks():                # the series carry the element names
         batch = chunk.to_record_batch()
