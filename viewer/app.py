@@ -220,6 +220,7 @@ class Session:
         self._streams_tab = self.streams_panel.add_tab("Streams")
         with self._streams_tab:
             self.action_info = g.add_markdown("")
+            self.streams_note = g.add_markdown("")
         self.timeline_panel = g.add_panel()
         self._timeline_tab = self.timeline_panel.add_tab("Timelines")
         self.streams_panel.dock_right()
@@ -478,6 +479,7 @@ class Session:
             self._frame.remove()
             self._frame = None
         m = self.media
+        self.streams_note.content = "" if m.streams else "*No camera or audio stream in this episode.*"
         if not m.streams:
             return
         label = " · ".join(m.streams) + "".join(

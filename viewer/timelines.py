@@ -25,6 +25,7 @@ DISAGREE = "#d62728"
 NOW = "rgba(0,0,0,0.55)"
 HALF = 0.42
 VECTOR_POINTS = 1000   # steps a vector chart draws at most
+MARKER_SPAN = 0.005    # the "now" marker is at least this part of the chart wide (a 200-step episode: one step)
 
 
 def colour(palette, i: int) -> str:
@@ -45,9 +46,11 @@ def _band_series(label: str, row: float, fill: str) -> dict:
 
 
 def marker(x: np.ndarray, step: int, lo: float, hi: float) -> np.ndarray:
-    """The "now" series of a chart whose x holds these steps (every step, or a long vector chart's subsample)."""
+    """The "now" series of a chart whose x holds these steps (every step, or a long vector chart's subsample): hi
+    at the step, and around it over MARKER_SPAN of a long episode, so the marker stays visible at any length."""
     out = np.full(len(x), lo, np.float64)
     if len(x):
+        out[np.abs(x - step) <= MARKER_SPAN * (x[-1] - x[0]) / 2] = hi
         out[int(np.argmin(np.abs(x - step)))] = hi
     return out
 

@@ -149,7 +149,9 @@ def test_vector_chart_scales_each_element_to_its_range_and_names_it():
     assert now.argmax() == 10
     long = vector_chart(np.random.default_rng(0).normal(size=(5000, 2)), ["p", "q"], ["m", "m"], "t", 4321)
     assert len(long["data"][0]) == 1000 and long["data"][0][-1] == 4999                # a long episode, subsampled
-    assert abs(long["data"][0][long["data"][-1].argmax()] - 4321) <= 3                 # the marker near its step
+    x, now = long["data"][0], long["data"][-1]
+    on = x[now == now.max()]
+    assert abs(on.mean() - 4321) <= 3 and 20 <= np.ptp(on) <= 30         # the marker: around its step, visible
 
 
 def test_rrd_export_of_a_joint_space_episode_passes_rerun_verify(four_cameras, tmp_path, capsys):
