@@ -220,7 +220,7 @@ class Session:
         self._streams_tab = self.streams_panel.add_tab("Streams")
         with self._streams_tab:
             self.action_info = g.add_markdown("")
-            self.streams_note = g.add_markdown("")
+            self.streams_note = g.add_markdown("*No camera or audio stream in this episode.*", visible=False)
         self.timeline_panel = g.add_panel()
         self._timeline_tab = self.timeline_panel.add_tab("Timelines")
         self.streams_panel.dock_right()
@@ -479,7 +479,7 @@ class Session:
             self._frame.remove()
             self._frame = None
         m = self.media
-        self.streams_note.content = "" if m.streams else "*No camera or audio stream in this episode.*"
+        self.streams_note.visible = not m.streams
         if not m.streams:
             return
         label = " · ".join(m.streams) + "".join(
