@@ -53,13 +53,81 @@ def register(sub):
     p.set_defaults(func=cmd_tasks)
 
 
-def episode_info(ep) -> dict:
+def episode_info(ep, detail: bool = True) -> dict:
+    """What `msbot info --json` says of one episode file. `detail`: also read each vector stream's first message
+    (its size where the channel names no elements) and each camera's first frame (its size); without it only the
+    file's summary and channel records are read (a dataset's listing)."""
     meta = ep.meta
-    return {"path": str(ep.path), "episode_id": meta.get("episode_id"), "task": meta.get("task"),
-            "parameters": meta.get("parameters", {}), "operator": meta.get("operator"), "robot": meta.get("robot"),
-            "duration_s": round(ep.duration_s, 3), "recording": ep.recording,
-            "streams": {s.name: {"kind": s.kind, "schema": s.schema, "count": s.count, "rate_hz": round(s.rate_hz, 3)}
-                        for s in ep.streams.values()}}
+    streams = {}
+    for s in ep.streams.values():
+        row = {"kind": s.kind, "schema": s.schema, "count": s.count, "rate_hz": round(s.rate_hz, 3)}
+        if s.kind in ("image", "depth"):
+            row["encoding"] = ep.encoding(s.name)
+        if s.kind == "vector" or s.name == "action":
+            names = ep.names(s.name)
+            size = _width(ep, s.name) if detail and s.count else None
+            if names or size is not None:
+                row["size"], row["names"] = size if size is not None else len(names), names
+        streams[s.name] = row
+    out = {"path": str(ep.path), "episode_id": meta.get("episode_id"), "task": meta.get("task"),
+           "parameters": meta.get("parameters", {}), "operator": meta.get("operator"), "robot": meta.get("robot"),
+           "duration_s": round(ep.duration_s, 3), "recording": ep.recording, "streams": streams}
+    return {**out, **robot_info(ep, streams, detail)}
+
+
+def robot_info(ep, streams: dict, detail: bool = True) -> dict:
+    """The episode's action, state and cameras: {"action": {kind: "named", actions} or {kind: "vector", size, names,
+    units, gripper, mode}, "state": {size, names, units, gripper} or None, "cameras": {name: {kind, encoding, size
+    [w, h] (with `detail`), count, rate_hz}}}, from the file's channels and the spec stored in it."""
+    try:
+        spec = ep.spec
+    except UserError:
+        spec = None
+    action = None
+    if "action" in streams:
+        if spec is not None and spec.discrete:
+            action = {"kind": "named", "actions": [a.name for a in spec.actions]}
+        else:
+            vec = spec.action_vector if spec is not None else None
+            action = {"kind": "vector", **_vector_info(streams["action"], vec)}
+            if vec is not None:
+                action["mode"] = vec.mode
+    state = _vector_info(streams["state"], spec.state if spec is not None else None) if "state" in streams else None
+    cameras = {}
+    for name, row in streams.items():
+        if row["kind"] in ("image", "depth"):
+            cam = {"kind": row["kind"], "encoding": row.get("encoding", "")}
+            if detail:
+                cam["size"] = _frame_size(ep, name)
+            cameras[name] = {**cam, "count": row["count"], "rate_hz": row["rate_hz"]}
+    return {"action": action, "state": state, "cameras": cameras}
+
+
+def _vector_info(row: dict, vec) -> dict:
+    names = row.get("names") or (list(vec.names) if vec is not None else [])
+    return {"size": row.get("size", len(names) or None), "names": names,
+            "units": list(vec.units) if vec is not None else [], "gripper": vec.gripper if vec is not None else None}
+
+
+def _width(ep, stream: str) -> int | None:
+    """The number of values in a stream's first message (an /action of named actions: None)."""
+    t = int(ep.times(stream)[0])
+    got = ep.read(stream, t, t + 1)
+    m = got[0].message if got else None
+    values = m.get("values") if isinstance(m, dict) else None
+    return len(values) if isinstance(values, list) else None
+
+
+def _frame_size(ep, stream: str) -> list[int] | None:
+    """[width, height] of a camera's first frame (None where it does not decode)."""
+    t = int(ep.times(stream)[0]) if ep.streams[stream].count else None
+    if t is None:
+        return None
+    try:
+        frame = ep.read(stream, t, t + 1)[0].value
+    except (UserError, IndexError):
+        return None
+    return [int(frame.shape[1]), int(frame.shape[0])]
 
 
 def cmd_info(args):
@@ -80,7 +148,7 @@ def cmd_info(args):
                 order = sorted(episodes, key=lambda i: -episodes[i].duration_s)
             if args.flag:
                 order = [i for i in order if args.flag in table[i].raised]
-            rows = []
+            rows, tasks = [], {}
             for eid in order:
                 e, q = episodes[eid], table[eid]
                 row = {"id": e.id, "task": e.task, "parameters": e.parameters, "duration_s": round(e.duration_s, 3),
@@ -90,11 +158,13 @@ def cmd_info(args):
                                    "details": {k: v for k, v in q.flags.items() if k in FLAGS}}}
                 try:
                     with Episode(ds.path_of(e)) as ep:
-                        row["streams"] = episode_info(ep)["streams"]
+                        row["streams"] = episode_info(ep, detail=False)["streams"]
+                        if e.task not in tasks:   # each task's robot, described once (its first readable file)
+                            tasks[e.task] = robot_info(ep, episode_info(ep)["streams"])
                 except UserError as err:
                     row["error"] = str(err)
                 rows.append(row)
-            info = {"path": str(path), "episodes": rows, "count": len(rows),
+            info = {"path": str(path), "episodes": rows, "count": len(rows), "tasks": tasks,
                     "duration_s": round(sum(r["duration_s"] for r in rows), 3),
                     "sort": args.sort, "flag": args.flag, "total": len(episodes),
                     "unfinished": [str(p) for p in ds.unfinished()]}
@@ -128,10 +198,51 @@ def _print_episode(info: dict):
     c = Console()
     c.print(f"[bold]{info['path']}[/]  task {info['task']}  {info['duration_s']:.1f} s  "
             f"params {json.dumps(info['parameters'])}  status {info['recording'].get('status', '?')}")
-    t = Table("stream", "kind", "messages", "rate (Hz)")
+    t = Table("stream", "kind", "messages", "rate (Hz)", "holds")
     for name, s in info["streams"].items():
-        t.add_row(name, s["kind"], str(s["count"]), f"{s['rate_hz']:.2f}")
+        t.add_row(name, s["kind"], str(s["count"]), f"{s['rate_hz']:.2f}", _holds(s))
     c.print(t)
+    for line in _robot_lines(info):
+        c.print(line, highlight=False, markup=False)
+
+
+def _holds(stream: dict) -> str:
+    """A stream's content in a few words: a camera's encoding, a vector's size and element names."""
+    if "encoding" in stream:
+        return stream["encoding"]
+    return f"{stream['size']} values" if stream.get("size") is not None else ""
+
+
+def _robot_lines(info: dict) -> list[str]:
+    """The action, state and cameras of an episode (or a task) in a line each."""
+    out = []
+    a = info.get("action")
+    if a and a["kind"] == "named":
+        out.append(f"action: named ({', '.join(a['actions'])})")
+    elif a:
+        out.append(f"action: a vector of {a['size']}" + (f" ({a['mode']})" if a.get("mode") else "") +
+                   (f": {_elements(a)}" if a["names"] else "") + (f"; gripper {a['gripper']}" if a["gripper"] else ""))
+    if info.get("state"):
+        st = info["state"]
+        out.append(f"state: a vector of {st['size']}" + (f": {_elements(st)}" if st["names"] else ""))
+    for name, row in (info.get("streams") or {}).items():   # vector sensors: a wrench, joint efforts
+        if row["kind"] == "vector" and name != "state" and row.get("size") is not None:
+            out.append(f"{name}: a vector of {row['size']}" + (f": {', '.join(row['names'])}" if row["names"] else ""))
+    cams = info.get("cameras") or {}
+    if cams:
+        out.append("cameras: " + ", ".join(
+            f"{n} ({c['kind']}, {c['encoding'] or '?'}" + (f", {c['size'][0]}x{c['size'][1]}" if c.get("size") else "")
+            + ")" for n, c in cams.items()))
+    return out
+
+
+def _elements(v: dict) -> str:
+    """Element names, each run of one unit followed by it: "a, b [deg], c [percent]"."""
+    names, units = v["names"], v.get("units") or []
+    if len(units) != len(names):
+        return ", ".join(names)
+    return ", ".join(n + (f" [{u}]" if k + 1 == len(names) or units[k + 1] != u else "")
+                     for k, (n, u) in enumerate(zip(names, units)))
 
 
 def _print_dataset(info: dict):
@@ -142,6 +253,8 @@ def _print_dataset(info: dict):
         f"{info['count']} of {info['total']} episodes flagged {info['flag']}"
     c.print(f"[bold]{info['path']}[/]: {shown}, {info['duration_s'] / 60:.1f} min; "
             f"sorted by {info['sort']}", highlight=False)
+    for task, robot in info["tasks"].items():
+        c.print(f"task {task}: " + "; ".join(_robot_lines(robot)), highlight=False, markup=False)
     t = Table("task", "parameters", "s", "steps", "labels", "review", "score", "issues")
     t.columns.insert(0, Column("episode", no_wrap=True))   # an id is what one copies: never cut
     for r in info["episodes"]:
@@ -231,7 +344,12 @@ def cmd_tasks(args):
     names = [args.spec] if args.spec else available_tasks()
     for n in names:
         s = load_task(n)
-        keys = ", ".join(f"{a.name}={a.key or '(none)'}" for a in s.actions)
-        print(f"{s.name}: stages {' > '.join(s.stages)}; modalities {', '.join(s.modalities)}; actions {keys}; "
-              f"rules {', '.join(s.rules)} (default {s.default_rules})")
+        parts = [f"stages {' > '.join(s.stages)}", f"modalities {', '.join(s.modalities) or 'none'}"]
+        if s.discrete:
+            parts.append("actions " + ", ".join(f"{a.name}={a.key or '(none)'}" for a in s.actions))
+        for what, v in (("action", s.action_vector), ("state", s.state)):
+            if v is not None:
+                parts.append(f"{what} vector {', '.join(v.names)}" + (f" ({v.mode})" if what == "action" else ""))
+        parts.append(f"rules {', '.join(s.rules)} (default {s.default_rules})" if s.rules else "no rules")
+        print(f"{s.name}: " + "; ".join(parts))
     return 0

@@ -8,11 +8,17 @@ Per episode file, computed once and stored in the catalog (`Catalog.set_quality`
   stall        {stream: {s, at_s, n}}      the longest time a stream had no frame, where longer than
                                            max(3 periods, 0.5 s) (also a gap at the start or end, a sensor that
                                            never delivered, and the stalls the recorder logged); n: how many
-  frozen       {stream: {frames, s, at_s}} an image or depth stream repeating the identical frame for >= 1 s
+  frozen       {stream: {frames, s, at_s}} an image or depth stream (any camera) repeating the identical frame
+                                           for >= 1 s
   interrupted  true                        the recording was cut short (Ctrl-C, a failure) and kept
   recovered    {damaged_chunks}            the file was salvaged by `msbot recover` from one whose writer died
-  idle         {s, at_s, steps}            the longest run of the spec's idle action (its one action that does not
-                                           move, "hold" in the shipped specs), where >= IDLE_S
+  idle         {s, at_s, steps}            the longest idle stretch, where >= IDLE_S: a run of the spec's idle
+                                           action (its one action that does not move, "hold" in the shipped
+                                           specs); for a spec whose actions are continuous vectors, a stretch in
+                                           which no element of the action vector moves by more than IDLE_TOLERANCE
+                                           of its range over the episode (at least IDLE_FLOOR of its unit) from
+                                           where the stretch began -- for a delta or velocity vector, in which
+                                           every element stays that close to 0
   unreadable   "message"                   the file is missing or cannot be read (retried when the file changes)
 
 Stored with them: "version" (flags of an older version are computed again) and, for unreadable files, "file"
@@ -27,6 +33,15 @@ never stored:
 
 `quality_table` joins both into a `Quality` per episode: the flags, a short text per raised flag and a score
 (0: nothing raised; higher: look sooner). It reads only the catalog, so the viewer's episode list stays fast.
+
+Frozen frames. JPEG and depth frames, and video this toolkit encoded (x264 at zerolatency: an unchanged frame is a
+P-frame whose every macroblock is skipped), are compared as bytes, never decoded. Video encoded elsewhere (an import
+remuxed as it was: h264, h265, av1 or vp9) is decoded: other encoders spread their bits so that sizes say nothing
+(measured with lerobot's settings: frozen frames of up to 150 bytes, moving ones of 3, keyframes of an unchanged
+image growing by 1 % a frame), so a frame repeats when its luma, every fourth pixel each way, differs from the run's
+first frame by at most FROZEN_LEVEL grey levels on average (the frames of a live camera in a still scene, in an
+SO-101 dataset's AV1 video, differ by 0.14 or more; an unchanged image re-encoded, by 0.02 or less with x265, SVT-AV1
+and libvpx; x264 with lookahead re-encodes one with up to 1 level of difference, so those freezes are missed).
 """
 from __future__ import annotations
 
@@ -39,15 +54,18 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from google.protobuf.message import DecodeError
 
-from ..errors import UserError
-from .codecs import is_keyframe
+from ..errors import EpisodeError, UserError
+from .codecs import VIDEO, is_keyframe
 from .episode import Episode
 from .stages import boundaries_from_labels
 
-VERSION = 1
+VERSION = 2   # 2: idle for continuous action vectors, frozen frames of video encoded elsewhere
 STALL_PERIODS, STALL_S = 3.0, 0.5   # a gap longer than max(3 periods, 0.5 s) is a stall
 FROZEN_S, FROZEN_FRAMES = 1.0, 5    # identical consecutive frames for this long (and at least this many)
 IDLE_S = 5.0                        # the longest idle stretch raised
+IDLE_TOLERANCE = 0.02               # a continuous action element "does not move": within 2 % of its range
+IDLE_FLOOR = {"deg": 0.5, "rad": 0.01, "mm": 0.5, "cm": 0.05, "m": 0.0005, "percent": 0.5}   # ... or of this
+FROZEN_LEVEL = 0.05                 # decoded video: mean luma difference (grey levels) of a repeated frame
 LENGTH_Z, MIN_GROUP, MIN_SCALE = 3.0, 5, 0.05
 LABEL_STEPS = 3
 STORE_EVERY = 200                   # ensure_quality stores this many episodes per catalog write
@@ -60,7 +78,7 @@ FLAGS = {
     "stall": f"a stream had no frame for longer than max({STALL_PERIODS:g} periods, {STALL_S:g} s)",
     "frozen": f"an image or depth stream repeated the identical frame for {FROZEN_S:g} s or more",
     "dropped": "frames lost (the recorder's count or gaps in the stream's timestamps)",
-    "idle": f"the idle action ran for {IDLE_S:g} s or more",
+    "idle": f"the robot was idle (the hold action, or an action vector that did not move) for {IDLE_S:g} s or more",
     "length": f"duration unusual for its task (robust z-score beyond {LENGTH_Z:g})",
     "labels": f"label sources place a stage boundary more than {LABEL_STEPS} steps apart",
 }
@@ -178,7 +196,7 @@ def _period_ns(name: str, info, sensor, control_hz: float) -> float | None:
             rate = None   # a sample rate, not a chunk rate: take the stream's own typical interval
             if info is not None and info.count > 2:
                 return (info.last_ns - info.first_ns) / (info.count - 1)
-    elif name in ("action", "pose"):
+    elif name in ("action", "pose", "state"):
         rate = control_hz
     try:
         rate = float(rate)
@@ -190,8 +208,9 @@ def _period_ns(name: str, info, sensor, control_hz: float) -> float | None:
 def _one_pass(episode: Episode, spec, control_hz: float):
     """One pass over the chunks that hold the actions (what reading the actions decompresses anyway): the actions
     give the longest idle stretch, the image and depth frames in the same chunks give frozen streams (compared as
-    bytes, never decoded). Where other data fills chunks of its own (depth between control steps), the frames
-    compared are those near each step, so a freeze is measured to within a step; those chunks stay compressed."""
+    bytes). Where other data fills chunks of its own (depth between control steps), the frames compared are those
+    near each step, so a freeze is measured to within a step; those chunks stay compressed. Video encoded elsewhere
+    is decoded, so its every frame is read."""
     streams = episode.streams
     holds = {a.id for a in spec.actions if a.is_hold}   # a spec names exactly one (the parser checks)
     images = [n for n, s in streams.items() if s.kind in ("image", "depth") and s.count > 1]
@@ -199,16 +218,18 @@ def _one_pass(episode: Episode, spec, control_hz: float):
     if not want:
         return {}, None
     start = episode.start_ns
-    runs = {n: _Run(episode.encoding(n).partition(":")[0] == "h264") for n in images}
+    runs = {n: _run_of(episode.encoding(n)) for n in images}
+    decoded = any(isinstance(r, _DecodedRun) for r in runs.values())
     best: dict[str, dict] = {}
     actions, action_t = [], []
-    for name, t, data in episode.scan(want, "action" if "action" in streams else None):
+    for name, t, data in episode.scan(want, "action" if "action" in streams and not decoded else None):
         if name == "action":
             try:
                 m = json.loads(bytes(data))
-                actions.append(_int(m.get("action")) if isinstance(m, dict) else -1)
             except ValueError:
-                actions.append(-1)
+                m = None
+            m = m if isinstance(m, dict) else {}
+            actions.append(_int(m.get("action", -1)) if holds else m.get("values"))
             action_t.append(t)
         else:
             runs[name].see(name, t, _payload(data), best, start)
@@ -216,10 +237,33 @@ def _one_pass(episode: Episode, spec, control_hz: float):
         runs[n].close(n, best, start)
 
     idle = None
+    t = np.array(action_t, np.int64)
     if holds and actions:
-        idle = _longest(np.isin(np.array(actions), list(holds)), np.array(action_t, np.int64), 1.0 / control_hz,
-                        start)
+        idle = _longest(np.isin(np.array(actions), list(holds)), t, 1.0 / control_hz, start)
+    elif spec.action_vector is not None and actions:
+        values = _vectors(actions, spec.action_vector.size)
+        if values is not None:
+            idle = _longest_still(values, spec.action_vector, t, 1.0 / control_hz, start)
     return dict(sorted(best.items())), idle
+
+
+def _vectors(rows: list, width: int) -> np.ndarray | None:
+    """The action vectors as (n, width), None where a message lacks one or has another length."""
+    if any(not isinstance(r, list) or len(r) != width for r in rows):
+        return None
+    try:
+        return np.array(rows, np.float64)
+    except (TypeError, ValueError):
+        return None
+
+
+def _run_of(encoding: str) -> "_Run":
+    """How a stream's frames are compared: video encoded here (its encoding carries our options, "h264:crf=...")
+    by its units' bytes, video encoded elsewhere by decoding it, every other stream by its bytes."""
+    codec = encoding.partition(":")[0]
+    if codec in VIDEO:
+        return _Run(video=True) if codec == "h264" and ":" in encoding else _DecodedRun(codec)
+    return _Run()
 
 
 class _Run:
@@ -259,6 +303,42 @@ class _Run:
                           "at_s": round((self.first_ns - start) / 1e9, 3)}
 
 
+class _DecodedRun(_Run):
+    """The current run of repeated frames of a video stream encoded elsewhere, by decoding it (see the module's
+    docstring): a frame repeats the run's first when their luma differs by at most FROZEN_LEVEL on average. Frames
+    a decoder holds back come out with the times of the units in order. A unit that does not decode ends the run;
+    decoding starts again at the next keyframe."""
+    def __init__(self, fmt: str):
+        super().__init__()
+        self.fmt, self.decoder, self.times = fmt, None, []
+
+    def see(self, name, t, body, best, start):
+        from .video import VideoDecoder, luma
+        unit = _video_unit(body)
+        try:
+            if self.decoder is None:
+                if not is_keyframe(unit, self.fmt):
+                    return
+                self.decoder, self.times = VideoDecoder(self.fmt), []
+            self.times.append(t)
+            frames = self.decoder.send(unit)
+        except EpisodeError:   # a damaged unit, or no decoder for the format in this PyAV build
+            self.close(name, best, start)
+            self.decoder = self.prev = None
+            return
+        for frame in frames:
+            self._frame(name, self.times.pop(0), luma(frame)[::4, ::4].astype(np.int16), best, start)
+
+    def _frame(self, name, t, y, best, start):
+        if self.prev is not None and y.shape == self.prev.shape and \
+                float(np.abs(y - self.prev).mean()) <= FROZEN_LEVEL:
+            self.count += 1
+        else:
+            self.close(name, best, start)
+            self.first_ns, self.count, self.prev = t, 1, y
+        self.last_ns = t
+
+
 def _same(a: memoryview, b: memoryview) -> bool:
     """Byte equality without copying: lengths, then a sparse sample (different frames differ there at once), then
     every byte."""
@@ -289,6 +369,33 @@ def _payload(data) -> memoryview:
     if len(view) > 2 and view[0] == 0x0A and view[1] < 0x80:
         return view[2 + view[1]:]
     return view
+
+
+def _longest_still(values: np.ndarray, vector, t: np.ndarray, step_s: float, start: int) -> dict | None:
+    """The longest stretch of control steps in which the continuous action vector does not move (see the module's
+    docstring): each element within its tolerance of its value at the stretch's first step or, for a delta or
+    velocity vector, of 0."""
+    span = values.max(axis=0) - values.min(axis=0)
+    floor = np.array([IDLE_FLOOR.get(u, 0.0) for u in vector.units])
+    tol = np.maximum(IDLE_TOLERANCE * span, floor)
+    if vector.mode in ("delta", "velocity"):
+        return _longest((np.abs(values) <= tol).all(axis=1), t, step_s, start)
+    n, i, mask = len(values), 0, np.zeros(len(values), bool)
+    best = (0, 0)
+    while i < n:   # greedy: a stretch ends at the first step that leaves its first step's tolerance
+        j = i + 1
+        while j < n:
+            block = values[j:j + 256]
+            out = np.flatnonzero((np.abs(block - values[i]) > tol).any(axis=1))
+            if len(out):
+                j += int(out[0])
+                break
+            j += len(block)
+        if j - i > best[1]:
+            best = (i, j - i)
+        i = j
+    mask[best[0]:best[0] + best[1]] = True
+    return _longest(mask, t, step_s, start)
 
 
 def _longest(mask: np.ndarray, t: np.ndarray, step_s: float, start: int) -> dict | None:

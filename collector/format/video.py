@@ -95,6 +95,15 @@ class VideoDecoder:
         return frames[0].to_ndarray(format="rgb24") if convert else None
 
 
+def luma(frame) -> np.ndarray:
+    """A decoded frame's (av.VideoFrame) luma plane (H, W), 8 bits, without a colour conversion where it is 8-bit
+    already (comparing frames needs no more)."""
+    plane = frame.planes[0]
+    if frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuv444p", "nv12", "gray"):
+        return np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, :frame.width]
+    return frame.to_ndarray(format="gray")
+
+
 def decode_at(units: list[bytes], keyframes: list[bool], index: int) -> np.ndarray:
     """Frame `index` of a stream, decoded from the nearest keyframe at or before it (what a window read or a
     viewer scrub does)."""

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from collector import Dataset, load_task
+from collector import Dataset, load_task, parse_task
 from collector.cli.app import main
 from collector.format import quality
 from collector.format.catalog import Catalog
@@ -423,3 +423,93 @@ def test_quality_table_of_300_stored_episodes_takes_well_under_a_second(ds, pour
     print(f"quality_table, 300 episodes: {cold * 1000:.0f} ms cold, {warm * 1000:.0f} ms warm")
     assert len(table) == 300 and cold < 0.5 and warm < 0.5
     assert any("labels" in q.raised for q in table.values())   # the table did the real work
+
+
+# ---------------------------------------------------------------- any robot: continuous actions, imported video
+
+SO101 = "tests/data/specs/so101_pick.toml"
+ENCODERS = {"h265": ("libx265", {"x265-params": "bframes=0:log-level=error"}),      # what importers remux
+            "av1": ("libsvtav1", {"g": "2", "crf": "30", "preset": "10"}),          # lerobot's settings
+            "vp9": ("libvpx-vp9", {"g": "2"})}
+
+
+def encoded_elsewhere(codec, frames):
+    """Access units and keyframe flags of RGB frames encoded by another encoder (as an import keeps them)."""
+    from fractions import Fraction
+
+    import av
+    name, opts = ENCODERS[codec]
+    ctx = av.CodecContext.create(name, "w")
+    ctx.width, ctx.height, ctx.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+    ctx.time_base, ctx.framerate, ctx.options = Fraction(1, 30), Fraction(30), opts
+    packets = []
+    for i, img in enumerate(frames):
+        f = av.VideoFrame.from_ndarray(img, format="rgb24")
+        f.pts = i
+        packets += ctx.encode(f)
+    packets += ctx.encode(None)
+    return [(bytes(p), bool(p.is_keyframe)) for p in packets]
+
+
+def imported(ds, spec, eid, codec, frozen, seconds=4.0):
+    """A continuous-action episode whose /front camera holds video encoded elsewhere, frozen over `frozen` (s);
+    the rest of the time a live camera: the scene moves a little and every frame has sensor noise."""
+    from collector.format.codecs import PassThrough
+    rng = np.random.default_rng(1)
+    scene = rng.integers(0, 255, (8, 8, 3)).repeat(8, 0).repeat(8, 1).astype(np.int16)
+    n = int(seconds * 30)
+    frames = []
+    for k in range(n):
+        still = frozen[0] <= k / 30 < frozen[1]
+        img = scene if still else np.roll(scene, k // 10, 1) + rng.integers(-3, 4, scene.shape)
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+    units = encoded_elsewhere(codec, frames)
+    assert len(units) == n
+    path = ds.episodes_dir / f"{eid}.mcap"
+    w = EpisodeWriter(path, episode_meta(spec, {}, eid, "test", "imported", {"front": {"rate_hz": 30.0}}))
+    enc = PassThrough(codec, (64, 64), [k for k, (_, key) in enumerate(units) if key], n)
+    w.declare("front", enc)
+    w.name_vectors(spec)
+    for k, (unit, _) in enumerate(units):
+        ns = int(k * 1e9 / 30)
+        w.write("front", ns, enc.message(unit, ns, "front"), ns, "image")
+        w.write_json("action", ns, {"step": k, "values": [float(k)] * spec.action_vector.size})
+    w.close({"status": "imported", "steps": n})
+    return ds.register(path)
+
+
+@pytest.mark.parametrize("codec", sorted(ENCODERS))
+def test_frozen_frames_of_video_encoded_elsewhere(ds, codec):
+    spec = load_task(SO101)
+    row = imported(ds, spec, f"frozen-{codec}", codec, frozen=(1.0, 2.5))
+    live = imported(ds, spec, f"live-{codec}", codec, frozen=(9.0, 9.0))
+    flags = ensure_quality(ds, progress=False)
+    got = flags[row.id]["frozen"]["front"]
+    assert set(flags[row.id]["frozen"]) == {"front"} and 40 <= got["frames"] <= 46, got
+    assert got["at_s"] == pytest.approx(1.0, abs=0.07) and got["s"] == pytest.approx(1.45, abs=0.1)
+    assert "frozen" not in flags[live.id]                      # sensor noise is no freeze, whatever the sizes
+
+
+def test_idle_stretch_of_a_continuous_action_vector(ds):
+    spec = load_task(SO101)                                      # 6 joints (deg, gripper percent), 30 Hz
+    rng = np.random.default_rng(0)
+    t = np.arange(300) / 30.0
+    reach = 40 * np.sin(np.minimum(t, 2.0)[:, None] + np.arange(6))        # moves for 2 s, then holds
+    held = reach + rng.normal(0, 0.1, reach.shape)                          # servo noise while held
+    moving = held.copy()
+    moving[200:, 0] += np.linspace(0, 30, 100)                               # the pan joint moves again at 6.67 s
+    rates = {"front": 5.0, "wrist": 5.0}
+    idle = make_episode(ds, spec, held, episode_id="still", size=(32, 24), rates=rates)
+    brief = make_episode(ds, spec, moving, episode_id="brief", size=(32, 24), rates=rates)
+    flags = ensure_quality(ds, progress=False)
+    assert flags[idle.id]["idle"]["steps"] >= 235 and flags[idle.id]["idle"]["at_s"] <= 2.2, flags[idle.id]
+    assert "idle" not in flags[brief.id]                         # 4.7 s still: under IDLE_S
+    assert issues_of(ds)[idle.id] == [f"idle {flags[idle.id]['idle']['s']:.1f} s"]
+    # a velocity vector is idle where it is near 0, not where it stays the same
+    text = open(SO101).read().replace('mode = "position"', 'mode = "velocity"').replace('"deg"', '"deg/s"')
+    vspec = parse_task(text, "velocity.toml")
+    cruise = np.full((300, 6), 20.0)
+    cruise[100:] = rng.normal(0, 0.05, (200, 6))                            # stops at 3.33 s
+    row = make_episode(ds, vspec, cruise, episode_id="velocity", size=(32, 24), rates=rates)
+    got = ensure_quality(ds, progress=False)[row.id]["idle"]
+    assert got == {"s": pytest.approx(6.667, abs=0.01), "at_s": pytest.approx(3.333, abs=0.01), "steps": 200}
