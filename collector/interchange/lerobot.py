@@ -24,14 +24,23 @@ At any other rate (--fps 30) frames lie on a regular grid from the first action 
 (its action time plus one control period), and each frame carries the action in force (held for the step).
 A frame at time T shows, per sensor stream, the latest sample captured strictly before T (what the policy had seen
 when it chose the action; the preamble of every msbot model), or the stream's first sample when none precedes T.
-The pose is proprioception recorded with the action, so observation.state is the latest pose at or before T.
+The pose (or state) is proprioception recorded with the action, so observation.state is the latest one at or
+before T.
 `timestamp` is frame_index / fps as LeRobot requires; `source_time` keeps T on the recording's own clock (seconds
 since the episode's first message), which LeRobot would otherwise discard.
 
-Features.
+Features (a task of named actions, MS-Bot's):
   action               float32 [dx_m, dy_m, dz_m, dphi_rad]: the chosen action's move
   action.id            int64 the action's id in the task spec (names: info.json msbot.actions)
   observation.state    float32 [x_m, y_m, z_m, phi_rad]: the gripper pose
+A task whose actions are continuous vectors (any robot: joint positions, a gripper opening) has instead
+  action               float32 [D]: the step's action vector whole, named by the spec's [action] (no action.id)
+  observation.state    float32 [S]: the /state vector at or before T, named by the spec's [state] (absent
+                       without one)
+and info.json's msbot block describes both ("action", "state": names, units, gripper, mode). Every feature below
+is the same for both kinds.
+  observation.<stream> float32 [D]: a vector sensor of the spec (a wrench, joint efforts), its latest reading
+                       strictly before T, named by its [sensors.NAME] table
   observation.stage    int64 the stage label of the frame's step (names: msbot.stages)
   observation.audio    float32 [N]: the last N = audio_window_s * 16000 samples before T, resampled from the
                        microphone's rate to 16 kHz (polyphase), scaled to [-1, 1), zero-padded before the first
@@ -335,14 +344,27 @@ class _Layout:
     fps: int
     audio_n: int
     where: str = ""
+    vector_streams: tuple[str, ...] = ()   # the spec's vector sensors: observation.<stream>
+
+    @property
+    def named(self) -> bool:
+        """Named actions (action = the move, action.id, the pose as state), else the spec's action vector."""
+        return self.spec.discrete
+
+    @property
+    def state_stream(self) -> str | None:
+        return "pose" if self.named else "state" if self.spec.state is not None else None
+
+    def _shape(self, spec):
+        vectors = tuple(v and v.names for v in (spec.action_vector, spec.state))
+        return spec.name, spec.stages, [a.name for a in spec.actions], () if self.named else vectors
 
     def check(self, ep: Episode, where: str):
-        s = ep.spec
-        if (s.name, s.stages, [a.name for a in s.actions]) != \
-                (self.spec.name, self.spec.stages, [a.name for a in self.spec.actions]):
+        if self._shape(ep.spec) != self._shape(self.spec):
             raise UserError(f"{where}: task spec differs from the first episode's ({self.where}); "
                             "export one task at a time with --task")
-        for stream in [*self.video_streams, *([self.audio_stream] if self.audio_stream else []), "pose", "action"]:
+        for stream in [*self.video_streams, *([self.audio_stream] if self.audio_stream else []),
+                       *([self.state_stream] if self.state_stream else []), *self.vector_streams, "action"]:
             if stream not in ep.streams or ep.streams[stream].count == 0:
                 raise UserError(f"{where}: no /{stream} messages")
         for stream, kind in self.video_streams.items():
@@ -361,7 +383,9 @@ def _layout(ep: Episode, cfg: LeRobotExportConfig, where: str) -> _Layout:
     if missing:
         raise UserError(f"{where}: no /{missing[0]} stream although task {spec.name} records it")
     window = cfg.audio_window_s or 1.0 / spec.control_hz
-    return _Layout(spec, video, audio[0] if audio else None, fps, int(round(window * cfg.audio_rate)), where)
+    vectors = tuple(m for m in spec.modalities if ep.kind(m) == "vector")
+    return _Layout(spec, video, audio[0] if audio else None, fps, int(round(window * cfg.audio_rate)), where,
+                   vectors)
 
 
 def _task_text(spec, parameters: dict) -> str:
@@ -392,12 +416,21 @@ def _language_column(rows: list[dict], n: int):
     return pa.array([rows] * n, type=_language_type(pa.string())).cast(_language_type())
 
 
-def _data_schema(audio_n: int | None, language: bool = True):
+def _data_schema(audio_n: int | None, language: bool = True, layout: _Layout | None = None):
     import pyarrow as pa
     fields = [("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
-              ("index", pa.int64()), ("task_index", pa.int64()),
-              ("action", pa.list_(pa.float32(), 4)), ("action.id", pa.int64()),
-              ("observation.state", pa.list_(pa.float32(), 4)), ("observation.stage", pa.int64())]
+              ("index", pa.int64()), ("task_index", pa.int64())]
+    if layout is None or layout.named:
+        fields += [("action", pa.list_(pa.float32(), 4)), ("action.id", pa.int64()),
+                   ("observation.state", pa.list_(pa.float32(), 4))]
+    else:
+        spec = layout.spec
+        fields.append(("action", pa.list_(pa.float32(), spec.action_vector.size)))
+        if spec.state is not None:
+            fields.append(("observation.state", pa.list_(pa.float32(), spec.state.size)))
+    for m in layout.vector_streams if layout is not None else ():
+        fields.append((f"observation.{m}", pa.list_(pa.float32(), layout.spec.sensors[m].vector.size)))
+    fields.append(("observation.stage", pa.int64()))
     if audio_n:
         fields.append(("observation.audio", pa.list_(pa.float32(), audio_n)))
     fields.append(("source_time", pa.float64()))
@@ -428,7 +461,7 @@ def export_lerobot(ds: Dataset, out: str | Path, cfg: LeRobotExportConfig = LeRo
     try:
         videos = {m: VideoFile(tmp, f"observation.images.{m}", depth=kind == "depth", fps=fps, cfg=cfg)
                   for m, kind in layout.video_streams.items()}
-        data = DataFiles(tmp, _data_schema(layout.audio_n if layout.audio_stream else None, cfg.language),
+        data = DataFiles(tmp, _data_schema(layout.audio_n if layout.audio_stream else None, cfg.language, layout),
                          cfg.data_file_mb)
         tasks: dict[str, dict] = {}
         episodes, stats = [], {}
@@ -485,11 +518,23 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     T = frame_times(t_act, spec.control_hz, fps)
     n = len(T)
     step = np.maximum(np.searchsorted(t_act, T, side="right") - 1, 0)
-    ids = np.array([a.message["action"] for a in actions], np.int64)[step]
-    moves = np.array([spec.action(int(i)).move() for i in ids], np.float32).reshape(n, 4)
     stage = labels[step]
-    pose_i = sample_index(ep.times("pose"), T, strict=False)
-    pose = np.stack(list(values_at(ep, "pose", pose_i))).astype(np.float32)
+    if layout.named:
+        ids = np.array([a.message["action"] for a in actions], np.int64)[step]
+        moves = np.array([spec.action(int(i)).move() for i in ids], np.float32).reshape(n, 4)
+        pose_i = sample_index(ep.times("pose"), T, strict=False)
+        pose = np.stack(list(values_at(ep, "pose", pose_i))).astype(np.float32)
+        motion = {"action": moves, "action.id": ids, "observation.state": pose}
+    else:
+        motion = {"action": _vector(ep.action_values(), spec.action_vector, f"{where} /action")[step]}
+        if spec.state is not None:
+            t_state, states = ep.vectors("state")
+            motion["observation.state"] = _vector(states, spec.state, f"{where} /state")[
+                sample_index(t_state, T, strict=False)]
+    for m in layout.vector_streams:   # a sensor: its latest reading before the frame time
+        t_m, values = ep.vectors(m)
+        motion[f"observation.{m}"] = _vector(values, spec.sensors[m].vector, f"{where} /{m}")[
+            sample_index(t_m, T, strict=True)]
     stats = {}
 
     for m, video in videos.items():
@@ -509,7 +554,7 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     cols = {"timestamp": np.arange(n, dtype=np.float32) / np.float32(fps),
             "frame_index": np.arange(n, dtype=np.int64), "episode_index": np.full(n, e_index, np.int64),
             "index": index0 + np.arange(n, dtype=np.int64), "task_index": np.full(n, task_index, np.int64),
-            "action": moves, "action.id": ids, "observation.state": pose, "observation.stage": stage}
+            **motion, "observation.stage": stage}
     if layout.audio_stream:
         signal, t0 = audio_track(ep.read(layout.audio_stream), cfg.audio_rate)
         cols["observation.audio"] = audio_windows(signal, t0, cfg.audio_rate, T, layout.audio_n)
@@ -534,6 +579,14 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
         for name, value in _feature_stats(k, st).items():
             row[f"stats/{k}/{name}"] = value
     return row, stats, table
+
+
+def _vector(values: np.ndarray, vec, where: str) -> np.ndarray:
+    """A vector stream's values as float32, checked against the spec's element count."""
+    if values.shape[1] != vec.size:
+        raise UserError(f"{where}: vectors of {values.shape[1]} values; the task spec names {vec.size} "
+                        f"({', '.join(vec.names)})")
+    return values.astype(np.float32)
 
 
 def _feature_stats(key: str, st: RunningStats) -> dict:
@@ -562,11 +615,19 @@ def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, sp
                 "frame_index": {"dtype": "int64", "shape": [1], "names": None},
                 "episode_index": {"dtype": "int64", "shape": [1], "names": None},
                 "index": {"dtype": "int64", "shape": [1], "names": None},
-                "task_index": {"dtype": "int64", "shape": [1], "names": None},
-                "action": {"dtype": "float32", "shape": [4], "names": ACTION_NAMES},
-                "action.id": {"dtype": "int64", "shape": [1], "names": None},
-                "observation.state": {"dtype": "float32", "shape": [4], "names": STATE_NAMES},
-                "observation.stage": {"dtype": "int64", "shape": [1], "names": None}}
+                "task_index": {"dtype": "int64", "shape": [1], "names": None}}
+    if layout.named:
+        features.update({"action": {"dtype": "float32", "shape": [4], "names": ACTION_NAMES},
+                         "action.id": {"dtype": "int64", "shape": [1], "names": None},
+                         "observation.state": {"dtype": "float32", "shape": [4], "names": STATE_NAMES}})
+    else:
+        for key, vec in (("action", spec.action_vector), ("observation.state", spec.state)):
+            if vec is not None:
+                features[key] = {"dtype": "float32", "shape": [vec.size], "names": list(vec.names)}
+    for m in layout.vector_streams:
+        vec = spec.sensors[m].vector
+        features[f"observation.{m}"] = {"dtype": "float32", "shape": [vec.size], "names": list(vec.names)}
+    features["observation.stage"] = {"dtype": "int64", "shape": [1], "names": None}
     if layout.audio_stream:
         features["observation.audio"] = {"dtype": "float32", "shape": [layout.audio_n], "names": None}
     features["source_time"] = {"dtype": "float64", "shape": [1], "names": None}
@@ -590,7 +651,8 @@ def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, sp
                          "split": list(cfg.split) if cfg.split else None, "seed": cfg.seed},
             "frames": ("one per control step at the action time" if fps == spec.control_hz else
                        f"{fps} per second from the first action; the action held for its step") +
-                      "; sensors: latest sample strictly before the frame time; pose: at or before",
+                      "; sensors: latest sample strictly before the frame time; " +
+                      ("pose" if layout.named else "state") + ": at or before",
             "audio": ({"stream": layout.audio_stream, "sample_rate": cfg.audio_rate, "window": layout.audio_n,
                        "scale": "int16 / 32768", "samples": "the last `window` before the frame time"}
                       if layout.audio_stream else None),
@@ -599,6 +661,14 @@ def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, sp
             "source_time": "seconds since the source episode's first message",
         },
     }
+    if layout.vector_streams:
+        info["msbot"]["vectors"] = {m: {"names": list(spec.sensors[m].vector.names),
+                                        "units": list(spec.sensors[m].vector.units)} for m in layout.vector_streams}
+    if not layout.named:   # what the action and state vectors hold (LeRobot's features name the elements only)
+        info["msbot"].update({key: None if vec is None else {
+            "names": list(vec.names), "units": list(vec.units), "gripper": vec.gripper,
+            **({"mode": vec.mode} if key == "action" else {})} for key, vec in
+            (("action", spec.action_vector), ("state", spec.state))})
     # tasks: pandas reads the "task" column back as the index, as LeRobot expects
     names = sorted(tasks, key=lambda t: tasks[t]["task_index"])
     table = pa.table({"task_index": pa.array([tasks[t]["task_index"] for t in names], pa.int64()),

@@ -156,3 +156,42 @@ def test_missing_path_and_bad_dataset(tmp_path):
     (tmp_path / "plain").mkdir()
     r = run_msbot("info", tmp_path / "plain")
     assert r.returncode == 2 and "not a dataset" in r.stderr
+
+
+def test_info_describes_a_joint_space_robot(tmp_path, capsys):
+    """Any robot's episode: its action and state vectors (sizes, names, units), cameras by any name with their
+    encodings and frame sizes, a vector sensor; the dataset listing names each task's robot once."""
+    from pathlib import Path
+
+    from collector import Dataset, parse_task
+    from collector.cli.app import main
+    from collector.record.synthetic import make_episode
+    text = Path("tests/data/specs/so101_pick.toml").read_text().replace(
+        'modalities = ["front", "wrist"]', 'modalities = ["front", "wrist", "wrench"]') + \
+        '\n[sensors.wrench]\nkind = "vector"\nnames = ["fx", "fy", "fz"]\nunits = "N"\n'
+    spec = parse_task(text, "so101_wrench.toml")
+    with Dataset(tmp_path / "ds", create=True) as ds:
+        row = make_episode(ds, spec, np.zeros((12, 6)), size=(32, 24), encodings={"front": "h264"},
+                           episode_id="arm-0")
+        path = ds.path_of(row)
+    assert main(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    joints = list(spec.action_vector.names)
+    assert info["streams"]["action"]["size"] == 6 and info["streams"]["action"]["names"] == joints
+    assert info["streams"]["wrench"]["size"] == 3 and info["streams"]["wrench"]["names"] == ["fx", "fy", "fz"]
+    assert info["action"] == {"kind": "vector", "size": 6, "names": joints, "units": ["deg"] * 5 + ["percent"],
+                              "gripper": "gripper.pos", "mode": "position"}
+    assert info["state"]["size"] == 6 and info["state"]["names"] == joints
+    assert info["cameras"]["front"]["encoding"].startswith("h264") and info["cameras"]["wrist"]["encoding"].startswith("jpeg")
+    assert info["cameras"]["front"]["size"] == [32, 24] == info["cameras"]["wrist"]["size"]
+    assert main(["info", str(path)]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "action: a vector of 6 (position): shoulder_pan.pos," in out and "gripper.pos [percent]" in out
+    assert "cameras: front (image, h264" in out and "wrist (image, jpeg:quality=90, 32x24)" in out
+    assert "wrench: a vector of 3: fx, fy, fz" in out
+    assert main(["info", str(tmp_path / "ds"), "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    assert listing["tasks"]["so101_pick"]["action"]["names"] == joints
+    assert listing["episodes"][0]["streams"]["state"]["names"] == joints
+    assert main(["info", str(tmp_path / "ds")]) == 0
+    assert "task so101_pick: action: a vector of 6" in " ".join(capsys.readouterr().out.split())

@@ -54,3 +54,41 @@ def msbot():
 def run_msbot(argv) -> int:
     from collector.cli import main
     return main([str(a) for a in argv])
+
+
+ARM_SPEC = "tests/data/specs/so101_pick.toml"
+
+
+def _arm_spec():
+    """The SO-101 spec with a depth camera and a wrench sensor besides its two cameras: a robot of any shape."""
+    from pathlib import Path
+
+    from collector import parse_task
+    text = Path(ARM_SPEC).read_text().replace('modalities = ["front", "wrist"]',
+                                              'modalities = ["front", "wrist", "gripper_depth", "wrench"]')
+    text += ('\n[sensors.gripper_depth]\nkind = "depth"\n\n[sensors.wrench]\nkind = "vector"\n'
+             'names = ["fx", "fy", "fz"]\nunits = "N"\n')
+    return parse_task(text, "so101_depth_wrench.toml")
+
+
+@pytest.fixture(scope="session")
+def arm_spec():
+    return _arm_spec()
+
+
+@pytest.fixture(scope="session")
+def arm_ds(tmp_path_factory):
+    """Three episodes of a joint-space arm (continuous action and state vectors, cameras by their own names), rule
+    labels on each; every other one in the default encodings."""
+    import numpy as np
+    spec = _arm_spec()
+    ds = Dataset(tmp_path_factory.mktemp("arm") / "ds", create=True)
+    rng = np.random.default_rng(0)
+    for j, n in enumerate([30, 36, 24]):
+        actions = np.cumsum(rng.normal(0, 2, (n, 6)), axis=0)
+        encodings = {"front": "h264", "wrist": "h264:crf=30", "gripper_depth": "delta"} if j % 2 else None
+        row = make_episode(ds, spec, actions, states=actions - 1.5, episode_id=f"arm-{j:02d}", seed=j,
+                           size=(32, 24), encodings=encodings)
+        ds.catalog.add_revision(row.id, rule_like(n, spec.num_stages, shift=1), "rule", "rules")
+    ds.close()
+    return ds.root

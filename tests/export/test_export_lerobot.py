@@ -256,3 +256,53 @@ def test_depth_video_is_what_lerobot_dequantises_exactly(peg5):
             first = next(c.decode(s))
             assert first.pts == pts
             assert np.array_equal(first.to_ndarray(format="gray12le"), frames[pts * s.time_base])
+
+
+# ---------------------------------------------------------------- any robot: continuous action and state vectors
+
+def test_lerobot_of_a_joint_space_robot(msbot, arm_ds, arm_spec, tmp_path):
+    """At the control rate (30 Hz here) one frame per step: the action vector whole, the state, a vector sensor and
+    every camera by its own name (depth lossless), named by the spec; stage and subtask rows as for any task."""
+    spec = arm_spec
+    out = export(msbot, arm_ds, tmp_path / "arm", "--split", "2/1")
+    info, data, episodes, _, stats = read(out)
+    f = info["features"]
+    assert info["fps"] == 30 and "action.id" not in f and "action.id" not in data
+    assert f["action"] == {"dtype": "float32", "shape": [6], "names": list(spec.action_vector.names)}
+    assert f["observation.state"] == {"dtype": "float32", "shape": [6], "names": list(spec.state.names)}
+    assert f["observation.wrench"] == {"dtype": "float32", "shape": [3], "names": ["fx", "fy", "fz"]}
+    keys = ["observation.images.front", "observation.images.wrist", "observation.images.gripper_depth"]
+    assert [k for k in f if k.startswith("observation.images.")] == keys
+    assert f["observation.images.gripper_depth"]["info"]["video.is_depth_map"]
+    m = info["msbot"]
+    assert m["action"] == {"names": list(spec.action_vector.names), "units": ["deg"] * 5 + ["percent"],
+                           "gripper": "gripper.pos", "mode": "position"}
+    assert m["state"]["names"] == list(spec.state.names) and m["vectors"]["wrench"]["units"] == ["N"] * 3
+    assert stats["action"]["count"] == [len(data["index"])] and len(stats["observation.state"]["mean"]) == 6
+    with Dataset(arm_ds) as ds:
+        for e in episodes:
+            rows = slice(e["dataset_from_index"], e["dataset_to_index"])
+            rev = ds.catalog.current(e["msbot/source_episode"], PREFER)
+            with ds.open(e["msbot/source_episode"]) as ep:
+                T = ep.times("action").astype(np.int64)
+                assert e["length"] == len(T) == len(rev.labels)                     # one frame per step
+                assert np.array_equal(np.array(data["action"][rows], np.float32),
+                                      ep.action_values().astype(np.float32))
+                assert np.array_equal(np.array(data["observation.state"][rows], np.float32),
+                                      ep.vectors("state")[1].astype(np.float32))   # recorded with each step
+                wrench = ep.read("wrench")
+                assert np.allclose(data["observation.wrench"][rows], [before(wrench, t).value for t in T], atol=1e-6)
+                assert data["observation.stage"][rows] == rev.labels
+                first = [k for k in range(len(rev.labels)) if k == 0 or rev.labels[k] != rev.labels[k - 1]]
+                assert [r["content"] for r in data["language_persistent"][rows][0]] == \
+                    [spec.stages[rev.labels[k]] for k in first]
+                for k in keys:
+                    frames = decode(out / info["video_path"].format(video_key=k, chunk_index=0, file_index=0))
+                    t0 = Fraction(e[f"videos/{k}/from_timestamp"]).limit_denominator(10**6)
+                    samples = ep.read(k.removeprefix("observation.images."))
+                    for j, t in enumerate(T):
+                        got, src = frames[t0 + Fraction(j, 30)], before(samples, t).value
+                        if src.ndim == 2:
+                            assert np.array_equal(got, src), (k, j)
+                        else:
+                            assert np.abs(got.astype(int) - src).mean() < 4, (k, j)

@@ -67,3 +67,20 @@ def test_rrd_of_an_exported_copy_shows_its_stage_labels(msbot, pouring_ds, tmp_p
     assert msbot(["export", "rrd", path, rrd]) == 0          # the file alone, no catalog
     lines = RrdReader(rrd).store().summary().splitlines()
     assert any(line.startswith(f"/labels/{rev.source} ") and "StateChange:state" in line for line in lines), lines
+
+
+def test_mcap_copies_of_a_joint_space_robot(msbot, arm_ds, tmp_path):
+    """Continuous actions, a state vector, cameras by their own names: copied whole, the labels as /stage."""
+    out = tmp_path / "arm"
+    assert msbot(["export", "mcap", arm_ds, out, "--labels", "rule", "--split", "2/1"]) == 0
+    with Dataset(arm_ds) as src, Dataset(out) as dst:
+        rows = src.catalog.episodes()
+        assert sorted(e.id for e in dst.catalog.episodes()) == sorted(e.id for e in rows)
+        for e in rows:
+            with Episode(src.path_of(e)) as a, dst.open(e.id) as b:
+                assert [m.message["stage"] for m in b.read("stage")] == src.catalog.current(e.id, ("rule",)).labels
+                assert set(b.streams) == set(a.streams) | {"stage"}
+                assert np.array_equal(b.action_values(), a.action_values()) and b.names("action") == a.names("action")
+                assert np.array_equal(b.vectors("state")[1], a.vectors("state")[1])
+                assert np.array_equal(b.read("gripper_depth")[-1].value, a.read("gripper_depth")[-1].value)
+                assert b.spec.action_vector == a.spec.action_vector
