@@ -21,6 +21,25 @@ Continuous actions (--moves): the measured move of each step (an imported datase
 factorised the same way: translation length and signed rotation at full weight, the translation's direction
 down-weighted by --within-weight.
 
+Continuous action vectors (any robot: a spec whose [action] is a vector, the default there, no flag needed): the
+vector of each step, and the /state vector where the episode has one, cut by a Gaussian within-segment cost (the
+squared error about each segment's mean) on per-step features:
+  direction  the direction of motion of the joints (every element but the gripper): each element's velocity (the
+             step's difference of the values smoothed over `smooth_s`; a delta or velocity vector's values
+             themselves) in units of its own noise (the robust spread of what the smoothing takes off), as a vector
+             v, taken as v / sqrt(|v|^2 + c^2) with c = `still` per element: a unit vector while the arm moves, 0
+             while it is still. Its length does not count, so one move is one segment however its speed rises and
+             falls (a velocity itself splits a bell-shaped move into its acceleration and its deceleration).
+  gripper    the gripper element's velocity, z-scored within the episode (closing < 0 < opening), where the spec
+             names a `gripper`: grasping and releasing are events of their own.
+  state      the state's direction of motion, the same way, at `state_weight` (what the robot did, beside what it
+             was told).
+As with named actions, the still steps before the first movement and after the last belong to the first and the last
+stage and are not cut. Measured on synthetic 6-joint pick-and-place demonstrations (collector.record.synthetic
+.pick_and_place: reach, grasp, transport, release, with minimum-jerk moves, tremor and noise; bench/label_arm.py),
+91 % of the frames against the truth; the gripper's opening as a level (tried: it opens during the reach as well as
+at the release) and plain z-scored velocities (tried: they split moves at their peak speed) did worse.
+
 Optional sensor features (--sensors): per-step audio RMS and mean frame-to-frame change of each image/depth
 stream, z-scored per episode, added as a Gaussian cost (within-segment squared error) with a small weight. On
 simulated demonstrations they add nothing (same accuracy at weight 0.1), so they are off by default.
@@ -32,7 +51,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from collector import Episode
+from collector import Episode, EpisodeError
 from collector.format.stages import labels_from_boundaries
 
 from .store import label_each, load_target, select_rows
@@ -50,6 +69,15 @@ class ChangepointConfig:
     min_size: int = 2              # shortest stage, in steps
     max_points: int = 400          # longer episodes are cut on a coarser grid (the search is quadratic)
     moves: bool = False            # segment the measured moves (continuous actions) instead of the named actions
+    smooth_s: float = 0.5          # continuous vectors: moving average before the velocities, seconds
+    direction_weight: float = 9.0  # continuous vectors: the joints' direction of motion
+    gripper_weight: float = 1.0    # continuous vectors: the gripper's velocity (z-scored)
+    state_weight: float = 1.0      # continuous vectors: the state's direction of motion, where there is a state
+    still: float = 4.0             # continuous vectors: speed (noise units per element) below which nothing moves
+
+    @property
+    def vector_author(self) -> str:
+        return "changepoint:dp-vectors" + ("+sensors" if self.sensors else "")
 
     @property
     def author(self) -> str:
@@ -152,14 +180,19 @@ def segment_costs(actions, spec, cfg: ChangepointConfig, grid: np.ndarray, senso
         for g in np.unique(kind):                                              # NLL(action | kind)
             cost += cfg.within_weight * _nll(counts[..., kind == g], cfg.prior)
     if sensors is not None and sensors.shape[1]:
-        s1 = np.vstack([np.zeros((1, sensors.shape[1])), np.cumsum(sensors, 0)])[grid]
-        s2 = np.vstack([np.zeros((1, sensors.shape[1])), np.cumsum(sensors ** 2, 0)])[grid]
-        n = (grid[None, :] - grid[:, None]).astype(float)
-        d1, d2 = s1[None] - s1[:, None], s2[None] - s2[:, None]
-        sq = (d2 - d1 ** 2 / np.maximum(n, 1)[..., None]).sum(-1)               # within-segment squared error
-        cost += cfg.sensor_weight * 0.5 * sq
+        cost += cfg.sensor_weight * gaussian_costs(sensors, grid)
     length = grid[None, :] - grid[:, None]
     return np.where(length >= cfg.min_size, cost, np.inf)
+
+
+def gaussian_costs(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """cost[a, b]: half the squared error of features x (n, F) about their mean over steps grid[a]..grid[b]-1 (the
+    negative log-likelihood of a Gaussian of unit variance around the segment's mean, less a constant)."""
+    s1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, 0)])[grid]
+    s2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x ** 2, 0)])[grid]
+    n = (grid[None, :] - grid[:, None]).astype(float)
+    d1, d2 = s1[None] - s1[:, None], s2[None] - s2[:, None]
+    return 0.5 * (d2 - d1 ** 2 / np.maximum(n, 1)[..., None]).sum(-1)
 
 
 def optimal_partition(cost: np.ndarray, num_segments: int) -> list[int]:
@@ -186,14 +219,102 @@ def segment(actions, spec, cfg: ChangepointConfig = ChangepointConfig(), sensors
     n, s = len(a), spec.num_stages
     moving = np.flatnonzero(motion_kinds(spec)[a] != 0)
     lo, hi = (int(moving[0]), int(moving[-1]) + 1) if len(moving) >= s else (0, n)
+    return cut(n, s, lo, hi, lambda grid, c: segment_costs(a[lo:hi], spec, c, grid,
+                                                           None if sensors is None else sensors[lo:hi]), cfg)
+
+
+# ---------------------------------------------------------------- continuous action vectors
+
+def _smooth(x: np.ndarray, w: int) -> np.ndarray:
+    """A centred moving average over w steps of each column (the ends padded with their values)."""
+    if w <= 1 or len(x) == 0:
+        return x
+    pad = np.pad(x, ((w // 2, w - 1 - w // 2), (0, 0)), mode="edge")
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(pad, axis=0)])
+    return (c[w:] - c[:-w]) / w
+
+
+def velocity(values: np.ndarray, mode: str, w: int) -> np.ndarray:
+    """Each element's smoothed velocity per step in units of its own noise: the difference of the values (a delta or
+    velocity vector: the values), averaged over w steps, divided by the robust spread of what the averaging takes
+    off (scaled to the average's own noise)."""
+    raw = values if mode in ("delta", "velocity") else np.vstack([np.zeros((1, values.shape[1])),
+                                                                   np.diff(values, axis=0)])
+    v = _smooth(raw, w)
+    r = raw - v
+    noise = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0) / np.sqrt(w)
+    return v / np.maximum(noise, 1e-9)
+
+
+def direction(v: np.ndarray, still: float) -> tuple[np.ndarray, np.ndarray]:
+    """v / sqrt(|v|^2 + c^2), c = still * sqrt(elements): a unit vector while moving, shrinking to 0 when still;
+    and whether each step moves (|v| > c)."""
+    c = still * np.sqrt(max(v.shape[1], 1))
+    speed = np.linalg.norm(v, axis=1)
+    return v / np.sqrt(speed ** 2 + c ** 2)[:, None], speed > c
+
+
+def vector_features(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()
+                    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Per control step: the features (n, F) of a continuous action vector (and the state, where recorded), whether
+    anything moves, and the features' names (see the module's docstring)."""
+    vec = spec.action_vector
+    values = ep.action_values()
+    if values.shape[1] != vec.size:
+        raise EpisodeError(f"{ep.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
+                           f"names {vec.size}")
+    w = max(1, int(round(cfg.smooth_s * spec.control_hz)))
+    grip = vec.index(vec.gripper) if vec.gripper else None
+    joints = [k for k in range(vec.size) if k != grip]
+    v = velocity(values, vec.mode, w)
+    cols, names = [], []
+    moving = np.zeros(len(values), bool)
+    if joints:
+        u, moving = direction(v[:, joints], cfg.still)
+        cols.append(cfg.direction_weight ** 0.5 * u)
+        names.append("direction")
+    if grip is not None:
+        cols.append(cfg.gripper_weight ** 0.5 * zscore(v[:, [grip]]))
+        moving = moving | (np.abs(v[:, grip]) > cfg.still)
+        names.append("gripper")
+    if spec.state is not None and "state" in ep.streams and ep.streams["state"].count and cfg.state_weight > 0:
+        t_state, states = ep.vectors("state")
+        at = np.maximum(np.searchsorted(t_state, ep.times("action").astype(np.int64), side="right") - 1, 0)
+        sg = spec.state.index(spec.state.gripper) if spec.state.gripper else None
+        keep = [k for k in range(states.shape[1]) if k != sg]
+        if keep:
+            u, _ = direction(velocity(states[at][:, keep], "position", w), cfg.still)
+            cols.append(cfg.state_weight ** 0.5 * u)
+            names.append("state direction")
+    feats = np.hstack(cols) if cols else np.zeros((len(values), 0))
+    return feats, moving, names
+
+
+def segment_vectors(features: np.ndarray, moving: np.ndarray, num_stages: int,
+                    cfg: ChangepointConfig = ChangepointConfig()) -> list[int]:
+    """S-1 boundaries cutting the span from the first moving step to the last by the Gaussian cost."""
+    n = len(features)
+    idx = np.flatnonzero(moving)
+    lo, hi = (int(idx[0]), int(idx[-1]) + 1) if len(idx) >= num_stages else (0, n)
+    x = features[lo:hi]
+
+    def costs(grid, c):
+        length = grid[None, :] - grid[:, None]
+        return np.where(length >= c.min_size, gaussian_costs(x, grid), np.inf)
+    return cut(n, num_stages, lo, hi, costs, cfg)
+
+
+def cut(n: int, num_stages: int, lo: int, hi: int, cost_of, cfg: ChangepointConfig) -> list[int]:
+    """S-1 boundaries of n steps, cutting only the span lo..hi (the first stage takes the steps before it, the last
+    the steps after it); cost_of(grid, cfg) gives the segment costs of the span on a grid of step offsets."""
+    s = num_stages
     if hi - lo < s:   # fewer steps than stages: one step each, the rest empty at the end
         return [min(i + 1, n) for i in range(s - 1)]
     if hi - lo < s * cfg.min_size:
         cfg = replace(cfg, min_size=1)
     jump = max(1, -(-(hi - lo) // cfg.max_points))
     grid = np.unique(np.r_[np.arange(0, hi - lo, jump), hi - lo])
-    cost = segment_costs(a[lo:hi], spec, cfg, grid, None if sensors is None else sensors[lo:hi])
-    return [lo + int(grid[c]) for c in optimal_partition(cost, s)]
+    return [lo + int(grid[c]) for c in optimal_partition(cost_of(grid, cfg), s)]
 
 
 def step_moves(ep: Episode, spec, within_weight: float = 0.1) -> np.ndarray:
@@ -206,7 +327,26 @@ def step_moves(ep: Episode, spec, within_weight: float = 0.1) -> np.ndarray:
     return np.column_stack([np.linalg.norm(m[:, :3], axis=1), m[:, 3], within_weight ** 0.5 * m[:, :3]])
 
 
+def vector_labels(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()):
+    """Labels of an episode whose actions are continuous vectors, and the revision's info."""
+    feats, moving, names = vector_features(ep, spec, cfg)
+    if cfg.sensors:
+        extra, sens_names = sensor_features(ep, spec)
+        if extra.shape[1] and len(extra) == len(feats):
+            feats, names = np.hstack([feats, cfg.sensor_weight ** 0.5 * zscore(extra)]), names + sens_names
+    bounds = segment_vectors(feats, moving, spec.num_stages, cfg)
+    info = {"method": "optimal partition, Gaussian cost on the action vector's direction of motion"
+                      + (" and the gripper's velocity" if spec.action_vector.gripper else ""),
+            "features": names, "boundaries": bounds, "smooth_s": cfg.smooth_s, "still": cfg.still,
+            "direction_weight": cfg.direction_weight, "gripper_weight": cfg.gripper_weight,
+            "state_weight": cfg.state_weight if "state direction" in names else 0.0,
+            "sensor_weight": cfg.sensor_weight if cfg.sensors else 0.0, "min_size": cfg.min_size}
+    return labels_from_boundaries(bounds, len(feats)), info
+
+
 def changepoint_labels(ep: Episode, spec, actions, cfg: ChangepointConfig = ChangepointConfig()):
+    if not spec.discrete:
+        return vector_labels(ep, spec, cfg)
     names, sens = (["moves"], step_moves(ep, spec, cfg.within_weight)) if cfg.moves else (["actions"], None)
     if cfg.sensors:
         feats, sens_names = sensor_features(ep, spec)
@@ -232,5 +372,5 @@ def label_dataset(ds, cfg: ChangepointConfig = ChangepointConfig(), episodes=Non
         target = load_target(ds, row, spec_override)
         with Episode(ds.path_of(row)) as ep:
             labels, info = changepoint_labels(ep, target.spec, target.actions, cfg)
-        return labels, cfg.author, info
+        return labels, cfg.author if target.spec.discrete else cfg.vector_author, info
     return label_each(ds, rows, label_one, "changepoint", {"episodes": len(rows)}, on_progress)

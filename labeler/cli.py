@@ -45,8 +45,9 @@ def register(sub):
     q.add_argument("--sensors", action="store_true", help="add per-step sensor features (audio RMS, frame change) "
                                                           "to the actions")
     q.add_argument("--within-weight", type=float, default=0.1,
-                   help="weight of the action within its kind of motion (hold/translate/rotate+/rotate-) next to the "
-                        "kind itself; 1 = plain categorical cost (default 0.1)")
+                   help="named actions: weight of the action within its kind of motion (hold/translate/rotate+/"
+                        "rotate-) next to the kind itself; 1 = plain categorical cost (default 0.1). A task whose "
+                        "actions are continuous vectors is cut by their direction of motion and the gripper's")
     q.add_argument("--sensor-weight", type=float, default=0.1, help="weight of the sensor features (default 0.1)")
     q.add_argument("--moves", action="store_true", help="segment each step's measured move (continuous actions, "
                                                        "e.g. an imported LeRobot dataset) instead of the named actions")
@@ -112,8 +113,10 @@ def _count(ds, episodes) -> int:
 
 
 def cmd_rules(args):
-    from .rules import label_dataset
+    from .rules import check_rules, label_dataset
+    from .store import select_rows
     with _open(args.dataset) as ds:
+        check_rules(ds, select_rows(ds, args.episode), args.rules, args.task)   # before the bar: one line
         bar, tick = _bar(_count(ds, args.episode), "rule labels")
         with bar:
             s = label_dataset(ds, args.rules, args.episode, args.task, on_progress=tick)
@@ -160,7 +163,10 @@ def cmd_llm(args):
                     rules=args.rules, price=_price(args.price))
     bcfg = BackendConfig(args.backend, args.model, args.base_url, args.timeout, response_format=args.response_format)
     with _open(args.dataset) as ds:
-        n = _count(ds, args.episode)
+        from .store import check_specs, needs_named_actions, select_rows
+        rows = select_rows(ds, args.episode)
+        check_specs(ds, rows, lambda spec: needs_named_actions(spec, "LLM labelling"))   # before a model loads
+        n = len(rows)
         backend = make_backend(bcfg)
         bar, tick = _bar(n, f"llm labels ({backend.name})")
 
@@ -209,13 +215,14 @@ def cmd_prompt(args):
 
     from .llm import ExamplePicker, example_from_file
     from .prompt import build_prompt
-    from .store import Target, load_target
+    from .store import Target, load_target, needs_named_actions
     path = Path(args.episode)
     if path.is_dir():
         if not args.episode_id:
             raise UserError(f"{path}: a dataset; give the episode id after it")
         ds = Dataset(path)
         target = load_target(ds, ds.catalog.episode(args.episode_id))
+        needs_named_actions(target.spec, "an LLM prompt")
     else:
         if not path.is_file():
             raise UserError(f"{path}: no such episode file or dataset directory")
@@ -224,6 +231,7 @@ def cmd_prompt(args):
         home = path.resolve().parent.parent
         ds = Dataset(home) if path.resolve().parent.name == "episodes" and (home / "catalog.sqlite").exists() else None
         with Episode(path) as ep:
+            needs_named_actions(ep.spec, "an LLM prompt")
             eid = ep.meta.get("episode_id") or path.stem
             target = Target(_row_for(ds, eid, ep), ep.spec, ep.actions())
     try:

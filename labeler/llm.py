@@ -31,7 +31,7 @@ from .prompt import (
     retry_messages,
 )
 from .rules import rule_labels
-from .store import Target, load_target, select_rows, store
+from .store import Target, load_target, needs_named_actions, select_rows, store
 
 CACHE_DIR = "labels/llm-cache"
 
@@ -213,6 +213,8 @@ def label_dataset(ds, backend_cfg: BackendConfig, cfg: LLMConfig = LLMConfig(), 
     rows = select_rows(ds, episodes)
     picker = ExamplePicker(ds, example, cfg.rules)
     targets = [load_target(ds, r) for r in rows]
+    for t in targets:
+        needs_named_actions(t.spec, "LLM labelling")
     jobs = [(t, picker(t)) for t in targets]   # examples are picked here, in this thread (catalog reads)
     cache = ReplyCache(ds.root / CACHE_DIR if cfg.use_cache else None)
     summary = {"episodes": len(jobs), "stored": 0, "unchanged": 0, "fallback": [], "prompt_tokens": 0,

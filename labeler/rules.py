@@ -13,7 +13,7 @@ import numpy as np
 
 from collector.format.stages import labels_from_boundaries, rule_boundaries
 
-from .store import label_each, load_target, select_rows
+from .store import check_specs, label_each, load_target, needs_named_actions, select_rows
 
 
 @dataclass
@@ -40,10 +40,19 @@ def rule_labels(spec, actions, rules: str | None = None) -> RuleResult:
                       spec.rule_set(rules).name)
 
 
+def check_rules(ds, rows, rules: str | None = None, spec_override: str | None = None):
+    """Every spec of the rows has named actions and the rule set: else one line (a SpecError), nothing labelled."""
+    def usable(spec):
+        needs_named_actions(spec, "rule labelling")
+        spec.rule_set(rules)
+    check_specs(ds, rows, usable, spec_override)
+
+
 def label_dataset(ds, rules: str | None = None, episodes=None, spec_override: str | None = None,
                   on_progress=None) -> dict:
     """Rule-label every episode (or the given ones); store each result as a `rule` revision. Returns a summary."""
     rows = select_rows(ds, episodes)
+    check_rules(ds, rows, rules, spec_override)
     summary = {"episodes": len(rows), "missing": []}
 
     def label_one(row):

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collector import Dataset, Episode, EpisodeError, UserError, load_task
+from collector import Dataset, Episode, EpisodeError, SpecError, UserError, load_task
 from collector.format.catalog import EpisodeRow, Revision
 
 BATCH = 200   # episodes whose revisions are stored in one commit (one journal fsync)
@@ -13,10 +13,11 @@ BATCH = 200   # episodes whose revisions are stored in one commit (one journal f
 
 @dataclass
 class Target:
-    """One episode to label: its catalog row, the spec to label it with and its action ids."""
+    """One episode to label: its catalog row, the spec to label it with and its action ids (None where the spec's
+    actions are continuous vectors)."""
     row: EpisodeRow
     spec: object
-    actions: np.ndarray
+    actions: np.ndarray | None
 
 
 def select_rows(ds: Dataset, episodes=None, task: str | None = None) -> list[EpisodeRow]:
@@ -34,10 +35,39 @@ def load_target(ds: Dataset, row: EpisodeRow, spec_override: str | None = None) 
     """The episode's actions and the spec it was recorded with (stored in the file), unless overridden."""
     with Episode(ds.path_of(row)) as ep:   # no catalog query: safe from worker threads
         spec = load_task(spec_override) if spec_override else ep.spec
-        actions = ep.actions()
+        actions = ep.actions() if spec.discrete else None
     if spec.num_stages != row.num_stages:
         raise UserError(f"spec {spec.name}: {spec.num_stages} stages, but episode {row.id} has {row.num_stages}")
     return Target(row, spec, actions)
+
+
+def check_specs(ds: Dataset, rows: list[EpisodeRow], check, spec_override: str | None = None):
+    """check(spec) on the spec of each of the rows (each distinct one once), before anything is labelled: a spec the
+    labeller cannot read stops the run in one line with nothing written. A file that cannot be read is left to the
+    run, which reports it."""
+    if spec_override:
+        check(load_task(spec_override))
+        return
+    seen = set()
+    for row in rows:
+        try:
+            with Episode(ds.path_of(row)) as ep:
+                text = ep.meta.get("spec")
+                if text in seen:
+                    continue
+                spec = ep.spec
+        except EpisodeError:
+            continue
+        seen.add(text)
+        check(spec)
+
+
+def needs_named_actions(spec, what: str):
+    """A SpecError naming the spec's file unless its actions are named (what rules and prompts are written in)."""
+    if not spec.discrete:
+        names = ", ".join(spec.action_vector.names) if spec.action_vector else ""
+        raise SpecError(f"{spec.path}: {what} needs named actions for now: task {spec.name}'s actions are "
+                        f"continuous vectors ({names}); label it with 'msbot label changepoint'")
 
 
 def store(ds: Dataset, episode_id: str, labels, source: str, author: str, info: dict) -> Revision | None:

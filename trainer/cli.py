@@ -98,6 +98,21 @@ def cmd_trainset_build(args):
     return 0
 
 
+def _not_a_dataset(path: str):
+    """A dataset given where a training set belongs: refused in one line (a task of continuous actions by why it
+    cannot train at all)."""
+    from pathlib import Path
+
+    from collector import Dataset, UserError
+
+    from .trainset import check_trainable
+    if (Path(path) / "catalog.sqlite").is_file() and not (Path(path) / "manifest.json").exists():
+        with Dataset(path) as ds:
+            check_trainable(ds)
+        raise UserError(f"{path}: a dataset, not a training set; build one first with "
+                        f"'msbot trainset build {path} OUT'")
+
+
 def cmd_train(args):
     from collector import UserError
 
@@ -119,6 +134,7 @@ def cmd_train(args):
         from pathlib import Path
         if not Path(args.pretrained).is_file():
             raise UserError(f"--pretrained {args.pretrained}: no such file")
+    _not_a_dataset(args.trainset)
     cfg = make_config(args.method, args.ablate, args.config, train__epochs=args.epochs,
                       train__batch_size=args.batch_size, train__lr=args.lr, train__device=args.device,
                       train__seed=args.seed, train__threads=args.threads, train__max_batches=args.max_batches,

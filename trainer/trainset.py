@@ -304,6 +304,29 @@ class BuildOptions:
     frames: int | None = None            # T; None: the task spec's `frames`, else pre.frames (the paper's 6)
 
 
+def needs_named_actions(spec):
+    """MS-Bot and its baselines choose among a task's named actions: a task of continuous action vectors is refused
+    in one line."""
+    if not spec.discrete:
+        names = ", ".join(spec.action_vector.names) if spec.action_vector else ""
+        raise UserError(f"msbot train needs named discrete actions: task {spec.name}'s actions are continuous "
+                        f"vectors ({names})")
+
+
+def check_trainable(ds: Dataset, task: str | None = None):
+    """needs_named_actions for each task of the dataset (or the one chosen): one episode file of each is read."""
+    firsts = {}
+    for row in ds.catalog.episodes(task=task):
+        firsts.setdefault(row.task, row)
+    for row in firsts.values():
+        try:
+            with ds.open(row.id) as ep:
+                spec = ep.spec
+        except UserError:
+            continue   # an unreadable file is reported where it is read
+        needs_named_actions(spec)
+
+
 def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None) -> dict:
     """Preprocess the curated episodes of a dataset into a training set directory; returns the manifest."""
     opts = opts or BuildOptions()
@@ -317,6 +340,7 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
         raise UserError(f"{out}: already exists; choose a new output directory")
     ds = Dataset(dataset)
     try:
+        check_trainable(ds, opts.task)
         chosen = [s for s in ds.select(only_accepted=opts.only_accepted, prefer=opts.labels, task=opts.task,
                                        split=opts.split, seed=opts.seed) if s.episode.n_steps > 0]
         if not chosen:
@@ -499,6 +523,7 @@ class TrainSet:
         self.pre = Preprocess(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()})
         self.info = TaskInfo(**self.manifest["info"])
         self.spec = parse_task(self.manifest["spec"], f"{mf}#spec")
+        needs_named_actions(self.spec)
         self.a = {}
         for name in self.manifest["arrays"]:
             try:

@@ -153,3 +153,66 @@ def make_episode(ds, spec, actions, truth=None, params=None, size=(160, 120), ra
             writer.write_vector(name, ns, np.sin(i / 7 + np.arange(vec.size)))
     writer.close({"steps": n})
     return ds.register(path)
+
+
+PICK_PLACE_STAGES = ("reach", "grasp", "transport", "release")
+
+
+def pick_and_place(seed: int = 0, control_hz: float = 30.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A scripted pick and place by a 6-joint arm in joint space (tests/data/specs/so101_pick.toml: five joints in
+    degrees, the gripper's opening in percent) whose stages are known: (actions (n, 6), states (n, 6), truth (n,)).
+
+    Reach: from a still start to above the object, the gripper opening on the way; grasp: down to it, the gripper
+    closing; transport: up, over and down to the box in one sweep; release: the gripper opening and the arm backing
+    off, then still. Every move follows a minimum-jerk profile with its own random duration and target (the arm
+    pauses only where the task does: before and after closing or opening the gripper), the commands carry an
+    operator's slow tremor and sensor noise, and the state follows the commands two steps late."""
+    rng = np.random.default_rng(seed)
+    home = np.array([0.0, -90.0, 90.0, 60.0, 0.0, 5.0]) + rng.normal(0, [4, 3, 3, 3, 4, 1])
+    above = home + np.array([rng.uniform(-60, -20), rng.uniform(25, 45), rng.uniform(-45, -25),
+                             rng.uniform(-15, 5), rng.uniform(-30, 30), 0.0])
+    opened = rng.uniform(55, 90)
+    down = above + np.array([0.0, rng.uniform(6, 12), rng.uniform(-10, -4), rng.uniform(2, 8), 0.0, 0.0])
+    box = above + np.array([rng.uniform(50, 90), rng.uniform(-8, 4), rng.uniform(0, 12), rng.uniform(-10, 10),
+                            rng.uniform(-20, 20), 0.0])
+    lift = np.array([0.0, -rng.uniform(10, 20), rng.uniform(5, 12), 0.0, 0.0, 0.0])   # the sweep's arc
+    path, truth = [home], [0]
+
+    def move(to, seconds, stage, grip=None, grip_until=1.0, arc=None):
+        start = path[-1]
+        steps = max(2, int(round(seconds * control_hz)))
+        tau = np.arange(1, steps + 1) / steps
+        goal = np.array(to, np.float64)
+        goal[5] = start[5] if grip is None else grip
+        for x in tau:
+            q = start + _min_jerk(x) * (goal - start)
+            q[5] = start[5] + _min_jerk(min(x / grip_until, 1.0)) * (goal[5] - start[5])
+            if arc is not None:
+                q = q + np.sin(np.pi * _min_jerk(x)) * arc
+            path.append(q)
+            truth.append(stage)
+
+    move(home, rng.uniform(0.2, 0.8), 0)                                     # still before the task
+    move(above, rng.uniform(1.5, 3.0), 0, grip=opened, grip_until=rng.uniform(0.3, 0.7))
+    move(down, rng.uniform(0.5, 1.0), 1)
+    move(down, rng.uniform(0.1, 0.3), 1)
+    move(down, rng.uniform(0.4, 0.8), 1, grip=rng.uniform(5, 20))
+    move(down, rng.uniform(0.1, 0.4), 1)
+    move(box, rng.uniform(2.0, 3.5), 2, arc=lift)
+    move(box, rng.uniform(0.0, 0.3), 3)
+    move(box, rng.uniform(0.3, 0.6), 3, grip=opened)
+    move(box + np.array([0, -10.0, 8.0, 0, 0, 0]), rng.uniform(0.5, 1.0), 3)
+    move(path[-1], rng.uniform(0.2, 0.8), 3)                                 # still after it
+    clean = np.array(path)
+    n = len(clean)
+    walk = np.cumsum(rng.normal(0, 0.15, (n, 6)), axis=0)   # the tremor: a random walk less its 1 s average
+    kernel = np.ones(int(control_hz)) / int(control_hz)
+    tremor = np.column_stack([walk[:, j] - np.convolve(walk[:, j], kernel, "same") for j in range(6)])
+    actions = clean + tremor + rng.normal(0, 0.2, (n, 6))
+    actions[:, 5] = np.clip(actions[:, 5], 0, 100)
+    states = np.vstack([actions[:1], actions[:1], actions[:-2]]) + rng.normal(0, 0.2, (n, 6))
+    return actions, states, np.array(truth, np.int64)
+
+
+def _min_jerk(x: float) -> float:
+    return 10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5
