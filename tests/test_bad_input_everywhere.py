@@ -76,3 +76,47 @@ def test_bad_encoding_is_one_line_before_anything_is_recorded(tmp_path, enc, nee
     r = run("collect", tmp_path / "ds", "--encode", enc, "--max-seconds", "2")
     check(r, needle)
     assert not list((tmp_path / "ds").glob("episodes/*.mcap*"))
+
+
+# ---------------------------------------------------------------- a robot without named actions
+
+@pytest.fixture(scope="module")
+def arm(tmp_path_factory):
+    """A dataset of a joint-space arm (continuous action and state vectors, no rules), with truth labels."""
+    import numpy as np
+
+    from collector import Dataset, load_task
+    from collector.record.synthetic import make_episode
+    spec = load_task("tests/data/specs/so101_pick.toml")
+    root = tmp_path_factory.mktemp("arm") / "ds"
+    with Dataset(root, create=True) as ds:
+        for j in range(2):
+            make_episode(ds, spec, np.cumsum(np.ones((40, 6)), axis=0), truth=[k // 10 for k in range(40)],
+                         episode_id=f"arm-{j}", size=(16, 12), rates={"front": 5.0, "wrist": 5.0})
+    return root
+
+
+ARM_REFUSALS = [
+    (["label", "rules", "{ds}"], "rule labelling needs named actions for now"),
+    (["label", "llm", "{ds}", "--backend", "openai", "--model", "m", "--base-url", "http://127.0.0.1:9/v1"],
+     "LLM labelling needs named actions for now"),
+    (["label", "prompt", "{ds}", "arm-0"], "an LLM prompt needs named actions for now"),
+    (["label", "prompt", "{ds}/episodes/arm-0.mcap"], "an LLM prompt needs named actions for now"),
+    (["trainset", "build", "{ds}", "{ds}-ts"], "msbot train needs named discrete actions: task so101_pick's "
+                                               "actions are continuous vectors (shoulder_pan.pos"),
+    (["train", "{ds}", "{ds}-run"], "msbot train needs named discrete actions"),
+]
+
+
+@pytest.mark.parametrize("cmd, needle", ARM_REFUSALS, ids=["rules", "llm", "prompt-dataset", "prompt-file", "trainset",
+                                                           "train"])
+def test_what_needs_named_actions_refuses_a_continuous_task(arm, cmd, needle):
+    from collector import Dataset
+    with Dataset(arm) as ds:
+        before = [(r.id, len(ds.catalog.revisions(r.id))) for r in ds.catalog.episodes()]
+    r = run(*[a.format(ds=arm) for a in cmd])
+    check(r, needle)
+    with Dataset(arm) as ds:                                  # nothing written
+        assert [(r.id, len(ds.catalog.revisions(r.id))) for r in ds.catalog.episodes()] == before
+    assert not any(p.name.startswith(("ds-", "ds.")) for p in arm.parent.iterdir())
+    assert not (arm / "labels" / "llm-cache").exists()

@@ -115,11 +115,6 @@ def _not_a_dataset(path: str):
 
 def cmd_train(args):
     from collector import UserError
-
-    from .cli_eval import decoding_from_args
-    from .config import make_config
-    from .evaluate import EvalConfig
-    from .train import train
     for name in ("epochs", "batch_size", "threads", "max_batches"):
         v = getattr(args, name)
         if v is not None and v < 1:
@@ -134,7 +129,12 @@ def cmd_train(args):
         from pathlib import Path
         if not Path(args.pretrained).is_file():
             raise UserError(f"--pretrained {args.pretrained}: no such file")
-    _not_a_dataset(args.trainset)
+    _not_a_dataset(args.trainset)   # before torch loads: a mistake is answered at once
+
+    from .cli_eval import decoding_from_args
+    from .config import make_config
+    from .evaluate import EvalConfig
+    from .train import train
     cfg = make_config(args.method, args.ablate, args.config, train__epochs=args.epochs,
                       train__batch_size=args.batch_size, train__lr=args.lr, train__device=args.device,
                       train__seed=args.seed, train__threads=args.threads, train__max_batches=args.max_batches,
