@@ -36,9 +36,11 @@ squared error about each segment's mean) on per-step features:
              was told).
 As with named actions, the still steps before the first movement and after the last belong to the first and the last
 stage and are not cut. Measured on synthetic 6-joint pick-and-place demonstrations (collector.record.synthetic
-.pick_and_place: reach, grasp, transport, release, with minimum-jerk moves, tremor and noise; bench/label_arm.py),
-91 % of the frames against the truth; the gripper's opening as a level (tried: it opens during the reach as well as
-at the release) and plain z-scored velocities (tried: they split moves at their peak speed) did worse.
+.pick_and_place: reach, grasp, transport, release, with minimum-jerk moves, tremor and noise; bench/label_arm.py):
+92.2 % of the frames against the truth on 20 episodes (and on 20 others), F1@25 100; most of the error is the
+reach's end, whose last approach continues the reach's direction. Tried and worse: z-scored velocities (55-76 %:
+they split each move at its peak speed), the gripper's opening as a level (it opens during the reach as well as at
+the release), each segment's own variance in the Gaussian (82-87 %).
 
 Optional sensor features (--sensors): per-step audio RMS and mean frame-to-frame change of each image/depth
 stream, z-scored per episode, added as a Gaussian cost (within-segment squared error) with a small weight. On
