@@ -411,10 +411,7 @@ def test_chain_info_changepoint_export(full, tmp_path, msbot, capsys):
     assert msbot("label", "changepoint", ds) == 0
     with Dataset(ds) as d:
         made = d.catalog.revisions("take", source="changepoint")
-    if not made:
-        pytest.xfail("msbot label changepoint does not yet segment continuous action vectors (it skips them as "
-                     "'continuous vectors, not named actions'): the continuous-vector change-point labeller")
-    assert len(made[-1].labels) == 10
+    assert made and len(made[-1].labels) == 10
 
 
 # ---------------------------------------------------------------- the public bags in tests/data

@@ -253,9 +253,10 @@ def cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])   # utime + stime
 
 
-def kill_when_busy(find_pid, signals, timeout_s: float = 180.0) -> dict:
+def kill_when_busy(find_pid, signals, armed: threading.Event | None = None, timeout_s: float = 180.0) -> dict:
     """In a thread: wait for a model worker that is computing (its CPU time rises while it loads or holds a
     request; an idle one waits on its pipe), and send it the next of `signals`; each worker is killed at most once.
+    With `armed`, only while it is set, and each kill clears it (the caller arms it for the episode it means).
     Returns a dict whose 'pids' lists the workers killed, in order."""
     done = {"pids": []}
     signals = list(signals)
@@ -265,12 +266,14 @@ def kill_when_busy(find_pid, signals, timeout_s: float = 180.0) -> dict:
         while signals and time.monotonic() < end:
             pid = find_pid()
             try:
-                if pid and pid not in done["pids"]:
+                if pid and pid not in done["pids"] and (armed is None or armed.is_set()):
                     t0 = cpu_ticks(pid)
                     time.sleep(0.05)
-                    if cpu_ticks(pid) - t0 >= 2:   # two ticks (20 ms of CPU) in 50 ms: decoding
-                        os.kill(pid, signals.pop(0))
+                    if cpu_ticks(pid) - t0 >= 2 and (armed is None or armed.is_set()):   # 20 ms of CPU in 50
+                        os.kill(pid, signals.pop(0))                                         # ms: decoding
                         done["pids"].append(pid)
+                        if armed is not None:
+                            armed.clear()
                     continue
             except (OSError, ValueError):
                 pass
@@ -294,13 +297,18 @@ def test_local_model_crashes_are_one_episode_fallback_each_and_the_worker_restar
     episodes = [f"pour-{k}" for k in range(5)]
     backend = make_backend(BackendConfig("local"))
     landed = []
-    # one job: the episodes are asked in order; the watcher starts once the first (which loads the model) has landed
-    killed = {}
+    # one job: the episodes are asked in order; the watcher is armed for the second, third and fourth episode as the
+    # one before lands (so a quick answer never passes a signal on to the next episode)
+    killed, armed = {}, threading.Event()
 
     def on_progress(row, out):
         landed.append((row.id, out))
         if len(landed) == 1:
-            killed.update(watcher=kill_when_busy(lambda: backend.worker.pid, CRASHES))
+            killed.update(watcher=kill_when_busy(lambda: backend.worker.pid, CRASHES, armed))
+        if len(landed) <= 3:
+            armed.set()
+        else:
+            armed.clear()
     try:
         s = label_dataset(labelled, BackendConfig("local"), LLMConfig(jobs=1, retries=0, use_cache=False),
                           episodes=episodes, backend=backend, on_progress=on_progress)
