@@ -19,6 +19,10 @@ Per episode file, computed once and stored in the catalog (`Catalog.set_quality`
                                            of its range over the episode (at least IDLE_FLOOR of its unit) from
                                            where the stretch began -- for a delta or velocity vector, in which
                                            every element stays that close to 0
+  missing      {stream: {frames, of}}      a stream the task's spec names that the episode lacks, or lacks frames
+                                           of: an import without a video the source had not (`--skip-missing-video`),
+                                           a take whose index lists frames its folder does not hold; `of` is how
+                                           many the source listed (0: the whole stream); such a stream is no stall
   unreadable   "message"                   the file is missing or cannot be read (retried when the file changes)
 
 Stored with them: "version" (flags of an older version are computed again) and, for unreadable files, "file"
@@ -59,7 +63,7 @@ from .codecs import VIDEO, is_keyframe
 from .episode import Episode
 from .stages import boundaries_from_labels
 
-VERSION = 2   # 2: idle for continuous action vectors, frozen frames of video encoded elsewhere
+VERSION = 3   # 2: idle for continuous action vectors, frozen frames of video encoded elsewhere; 3: missing
 STALL_PERIODS, STALL_S = 3.0, 0.5   # a gap longer than max(3 periods, 0.5 s) is a stall
 FROZEN_S, FROZEN_FRAMES = 1.0, 5    # identical consecutive frames for this long (and at least this many)
 IDLE_S = 5.0                        # the longest idle stretch raised
@@ -74,6 +78,7 @@ STORE_EVERY = 200                   # ensure_quality stores this many episodes p
 FLAGS = {
     "unreadable": "the episode file is missing or cannot be read",
     "interrupted": "the recording was interrupted (Ctrl-C or a failure) and kept as far as it got",
+    "missing": "a stream of the task, or frames of it, the episode lacks (an import from an incomplete source)",
     "recovered": "salvaged by msbot recover from a file whose writer died",
     "stall": f"a stream had no frame for longer than max({STALL_PERIODS:g} periods, {STALL_S:g} s)",
     "frozen": f"an image or depth stream repeated the identical frame for {FROZEN_S:g} s or more",
@@ -117,6 +122,8 @@ def compute_flags(episode: Episode, spec=None) -> dict:
     sensors = meta.get("sensors") if isinstance(meta.get("sensors"), dict) else {}
     dropped: dict[str, int] = {}
     stalls: dict[str, dict] = {}
+    missing = _missing(episode, spec)
+    steps = episode.times("action").astype(np.int64) if "action" in streams and streams["action"].count else None
 
     def stall(name, seconds, at_ns, n=1):
         if seconds <= 0:
@@ -132,7 +139,7 @@ def compute_flags(episode: Episode, spec=None) -> dict:
 
     for name in sorted(set(streams) | set(sensors)):
         period = _period_ns(name, streams.get(name), sensors.get(name), control_hz)
-        if period is None:
+        if period is None or name in missing:   # said as missing, not as a stall
             continue
         limit = max(STALL_PERIODS * period, STALL_S * 1e9)
         if name not in streams or streams[name].count == 0:   # a configured sensor that never delivered
@@ -141,6 +148,8 @@ def compute_flags(episode: Episode, spec=None) -> dict:
             continue
         t = episode.times(name).astype(np.int64)
         gaps = np.diff(np.concatenate([[start], t, [end]]))
+        if steps is not None and len(t) == len(steps) and t[0] == steps[0]:
+            gaps[0] = 0   # a stream of the control steps: frames before the first step are a source's pre-roll
         at = np.concatenate([[start], t])
         edge = np.zeros(len(gaps), bool)
         edge[[0, -1]] = True
@@ -170,12 +179,30 @@ def compute_flags(episode: Episode, spec=None) -> dict:
     if stalls:
         flags["stall"] = dict(sorted(stalls.items()))
 
+    if missing:
+        flags["missing"] = missing
     frozen, idle = _one_pass(episode, spec, control_hz)
     if frozen:
         flags["frozen"] = frozen
     if idle and idle["s"] >= IDLE_S:
         flags["idle"] = idle
     return flags
+
+
+def _missing(episode: Episode, spec) -> dict:
+    """The spec's streams the episode lacks (whole, or frames an importer's source listed but did not hold)."""
+    meta, out = episode.meta, {}
+    sensors = meta.get("sensors") if isinstance(meta.get("sensors"), dict) else {}
+    imported = episode.recording.get("status") == "imported"   # (a recording runs the sensors asked for; one that
+    for name in spec.modalities if imported else ():               # never delivered is a stall, not missing)
+        if name not in sensors and (name not in episode.streams or episode.streams[name].count == 0):
+            out[name] = {"frames": 0, "of": 0}
+    for name in meta.get("lacking_streams") or ():
+        out.setdefault(str(name), {"frames": 0, "of": 0})
+    for name, m in (meta.get("missing") or {}).items() if isinstance(meta.get("missing"), dict) else ():
+        if isinstance(m, dict) and _int(m.get("missing")) + _int(m.get("unreadable")) > 0:
+            out[str(name)] = {"frames": _int(m.get("missing")) + _int(m.get("unreadable")), "of": _int(m.get("listed"))}
+    return dict(sorted(out.items()))
 
 
 def _int(v) -> int:
@@ -559,6 +586,8 @@ def issues(flags: dict) -> list[str]:
     if flags.get("recovered"):
         n = _int(flags["recovered"].get("damaged_chunks")) if isinstance(flags["recovered"], dict) else 0
         out.append("recovered" + (f" ({n} damaged chunk{'s' * (n != 1)} skipped)" if n else ""))
+    for name, m in (flags.get("missing") or {}).items():
+        out.append(f"no {name}" if not m.get("of") else f"{name} lacks {m['frames']} of {m['of']} frames")
     for name, s in (flags.get("stall") or {}).items():
         out.append(f"stall {s['s']:.1f} s in {name}" + (f" ({s['n']} stalls)" if s.get("n", 1) > 1 else ""))
     for name, f in (flags.get("frozen") or {}).items():
@@ -586,6 +615,8 @@ def score(flags: dict) -> float:
         s += 20
     if flags.get("recovered"):
         s += 15
+    for v in (flags.get("missing") or {}).values():
+        s += 12 if not v.get("of") else 4 + min(8 * v["frames"] / max(v["of"], 1), 8)
     for v in (flags.get("stall") or {}).values():
         s += 10 + min(float(v["s"]), 20)
     for v in (flags.get("frozen") or {}).values():

@@ -670,7 +670,8 @@ def _write_continuous(run, source, spec, layout, ep, eid, cols, cfg):
     where = f"{ep.data} episode {ep.index}"
     labels = _labels(cols, spec, where)
     task = next(iter(ep.tasks), "") or source.tasks.get(int((cols.get("task_index") or [0])[0]), "")
-    sensors = {s: {"rate_hz": source.fps, "from": f"lerobot {layout.cameras[s][0]}"} for s in layout.cameras}
+    sensors = {s: {"rate_hz": source.fps, "from": f"lerobot {layout.cameras[s][0]}"} for s in layout.cameras
+               if s in videos or s in image_cols}
     record = labels_record(labels, "human", f"lerobot:{source.name}", spec.stages,
                            {"imported_from": str(source.root), "lerobot_episode": ep.index}) if labels else None
     with run.episode(eid, spec.resolve_params({}), sensors, expected=n * (len(videos) + len(image_cols) + 2),

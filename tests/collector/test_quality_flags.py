@@ -1,7 +1,9 @@
 """Quality flags (issue 17): real episodes in which each flag is induced, stored once in the catalog (journaled,
 restored by rebuild), joined with the dataset-relative flags, and shown worst first by `msbot info`."""
 import json
+import shutil
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +20,8 @@ from collector.record.devices.synthetic import SyntheticRobot
 from collector.record.recorder import Session, Take
 from collector.record.scripted import record_scripted
 from collector.record.synthetic import make_episode
+
+ROOT = Path(__file__).resolve().parents[2]
 
 POUR_SENSORS = {"rgb": ("image", 30.0), "tactile": ("image", 15.0), "audio": ("audio", 5.0)}
 
@@ -513,3 +517,26 @@ def test_idle_stretch_of_a_continuous_action_vector(ds):
     row = make_episode(ds, vspec, cruise, episode_id="velocity", size=(32, 24), rates=rates)
     got = ensure_quality(ds, progress=False)[row.id]["idle"]
     assert got == {"s": pytest.approx(6.667, abs=0.01), "at_s": pytest.approx(3.333, abs=0.01), "steps": 200}
+
+
+def test_streams_an_import_lacks_are_missing_not_stalls(tmp_path):
+    """An episode without a camera its spec names (an import with --skip-missing-video) and a take whose index
+    lists frames its folder lacks (the MS-Bot code's sample ships frame 0 only) say what is missing."""
+    src = tmp_path / "src"
+    shutil.copytree(ROOT / "tests/data/lerobot-v21-lerobot-0.3.3-so101", src)
+    (src / "videos/chunk-000/observation.images.wrist/episode_000001.mp4").unlink()
+    assert main(["import", "lerobot", str(src), str(tmp_path / "lr"), "--skip-missing-video"]) == 0
+    with Dataset(tmp_path / "lr") as d:
+        flags = ensure_quality(d, progress=False)
+        assert flags["src-000001"]["missing"] == {"wrist": {"frames": 0, "of": 0}}
+        assert "wrist" not in flags["src-000001"].get("stall", {}) and "missing" not in flags["src-000000"]
+        assert "no wrist" in quality_table(d)["src-000001"].issues
+    take = tmp_path / "take"
+    assert main(["import", "msbot-code", str(ROOT / "tests/data/msbot-code/data/pour/120-40-1"), str(take)]) == 0
+    with Dataset(take) as d:
+        flags = ensure_quality(d, progress=False)["msbot-pour-120-40-1"]
+        assert flags["missing"] == {"audio": {"frames": 0, "of": 0}, "rgb": {"frames": 2257, "of": 2258},
+                                    "tactile": {"frames": 1221, "of": 1222}}
+        assert not flags.get("stall")   # nor is the code's pre-roll before the first step a stall of the steps
+        assert quality_table(d)["msbot-pour-120-40-1"].issues[:3] == [
+            "no audio", "rgb lacks 2257 of 2258 frames", "tactile lacks 1221 of 1222 frames"]
