@@ -354,7 +354,7 @@ def test_real_takes_through_info_labels_and_export(synthetic, tmp_path, capsys):
     (row,) = json.loads(capsys.readouterr().out)["episodes"]
     assert set(row["label_sources"]) >= {"rule", "changepoint"}
     issues = row["quality"]["issues"]
-    assert "stall 75.3 s in rgb" in issues and "stall 75.3 s in audio" in issues    # what the take lacks
+    assert issues[:3] == ["no audio", "rgb lacks 2257 of 2258 frames", "tactile lacks 1221 of 1222 frames"]
     assert msbot("export", "lerobot", pour, tmp_path / "pour-lr", "--split", "1/0") == 2
     assert "no /audio stream although task pouring records it" in error_line(capsys)
     # a whole take (the synthetic ones have audio) exports
