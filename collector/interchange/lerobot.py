@@ -372,18 +372,41 @@ class _Layout:
                 raise UserError(f"{where}: /{stream} holds {ep.kind(stream)} messages, the first episode's {kind}")
 
 
-def _layout(ep: Episode, cfg: LeRobotExportConfig, where: str) -> _Layout:
+def _absent_everywhere(ds: Dataset, chosen) -> set[str]:
+    """The task's streams that none of the chosen episodes holds (an import whose source had none: the MS-Bot code
+    ships a take without its audio): the export leaves them out. A stream only some episodes hold is one line, since
+    every LeRobot episode has the same features."""
+    have: dict[str, list[str]] = {}
+    spec = None
+    for s in chosen:
+        with ds.open(s.episode.id) as ep:
+            spec = spec or ep.spec
+            for m in spec.modalities:
+                if m in ep.streams and ep.streams[m].count:
+                    have.setdefault(m, []).append(s.episode.id)
+    partial = [m for m in spec.modalities if 0 < len(have.get(m, [])) < len(chosen)]
+    if partial:
+        m = partial[0]
+        lacking = next(s.episode.id for s in chosen if s.episode.id not in have[m])
+        raise UserError(f"{ds.root}: /{m} is in {len(have[m])} of {len(chosen)} episodes (not in {lacking}); every "
+                        "LeRobot episode has the same features: reject the episodes without it "
+                        "(msbot review DATASET EPISODE rejected) or export them apart")
+    return {m for m in spec.modalities if m not in have}
+
+
+def _layout(ep: Episode, cfg: LeRobotExportConfig, where: str, absent=frozenset()) -> _Layout:
     spec = ep.spec
     fps = cfg.fps or int(round(spec.control_hz))
     if fps <= 0:
         raise UserError(f"--fps {fps}: must be positive")
-    video = {m: ep.kind(m) for m in spec.modalities if m in ep.streams and ep.kind(m) in ("image", "depth")}
-    audio = [m for m in spec.modalities if m in ep.streams and ep.kind(m) == "audio"]
-    missing = [m for m in spec.modalities if m not in ep.streams]
+    video = {m: ep.kind(m) for m in spec.modalities if m in ep.streams and ep.kind(m) in ("image", "depth")
+             and m not in absent}
+    audio = [m for m in spec.modalities if m in ep.streams and ep.kind(m) == "audio" and m not in absent]
+    missing = [m for m in spec.modalities if m not in ep.streams and m not in absent]
     if missing:
         raise UserError(f"{where}: no /{missing[0]} stream although task {spec.name} records it")
     window = cfg.audio_window_s or 1.0 / spec.control_hz
-    vectors = tuple(m for m in spec.modalities if ep.kind(m) == "vector")
+    vectors = tuple(m for m in spec.modalities if m not in absent and ep.kind(m) == "vector")
     return _Layout(spec, video, audio[0] if audio else None, fps, int(round(window * cfg.audio_rate)), where,
                    vectors)
 
@@ -453,8 +476,9 @@ def export_lerobot(ds: Dataset, out: str | Path, cfg: LeRobotExportConfig = LeRo
         raise UserError(f"--vcodec {cfg.vcodec!r}: choose one of {', '.join(VIDEO_CODECS)}")
     chosen = select(ds, cfg)
     chosen = [s for s in chosen if s.split == "train"] + [s for s in chosen if s.split != "train"]
+    absent = _absent_everywhere(ds, chosen)
     with ds.open(chosen[0].episode.id) as ep:
-        layout = _layout(ep, cfg, str(ds.path_of(chosen[0].episode)))
+        layout = _layout(ep, cfg, str(ds.path_of(chosen[0].episode)), absent)
         robots = {ep.meta.get("robot") or "unknown"}
     spec, fps = layout.spec, layout.fps
     out, tmp = prepare_output(out)

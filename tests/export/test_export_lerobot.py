@@ -306,3 +306,27 @@ def test_lerobot_of_a_joint_space_robot(msbot, arm_ds, arm_spec, tmp_path):
                             assert np.array_equal(got, src), (k, j)
                         else:
                             assert np.abs(got.astype(int) - src).mean() < 4, (k, j)
+
+
+def test_a_stream_no_episode_holds_is_left_out_one_some_hold_is_one_line(msbot, tmp_path, capsys):
+    """Imports may lack a stream of their task (the MS-Bot code's sample take has no audio.wav): a stream none of
+    the exported episodes holds is left out; one that only some hold is one line (LeRobot's features are fixed)."""
+    from pathlib import Path
+
+    from collector import load_task
+    from collector.record.synthetic import make_episode
+    spec = load_task(Path(__file__).resolve().parents[1] / "data" / "specs" / "so101_pick.toml")
+    moves = np.linspace(0, 1, 40)[:, None] * np.arange(1, 7)
+    for name, gone in (("none", (("wrist",), ("wrist",))), ("some", (("wrist",), ()))):
+        with Dataset(tmp_path / name, create=True) as ds:
+            for k, leave in enumerate(gone):
+                row = make_episode(ds, spec, moves + k, episode_id=f"{name}-{k}", leave_out=leave)
+                ds.catalog.add_revision(row.id, [0] * 10 + [1] * 10 + [2] * 10 + [3] * 10, "human", "ann")
+    assert msbot(["export", "lerobot", tmp_path / "none", tmp_path / "out", "--split", "1/0"]) == 0
+    info = json.loads((tmp_path / "out/meta/info.json").read_text())
+    assert "observation.images.front" in info["features"] and "observation.images.wrist" not in info["features"]
+    capsys.readouterr()
+    assert msbot(["export", "lerobot", tmp_path / "some", tmp_path / "out2", "--split", "1/0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "/wrist is in 1 of 2 episodes (not in some-0)" in err
+    assert not (tmp_path / "out2").exists()
