@@ -150,6 +150,26 @@ def record_arm(root: Path, n: int) -> Path:
     return root
 
 
+DATA = ROOT / "tests" / "data"
+IMPORTED = {   # the public samples of tests/data, as `--tasks imported` brings them in: (command, source, --fps)
+    "lerobot-so101-real": ("lerobot", DATA / "lerobot-v30-so101-nimicurtis-ros2conv", None),
+    "lerobot-v21": ("lerobot", DATA / "lerobot-v21-lerobot-0.3.3-so101", None),
+    "rosbag2-mcap": ("rosbag", DATA / "mcap-ros2-kalanos-tiny-synthetic" / "mcap_tiny.mcap", None),
+    "rosbag1-fetch": ("rosbag", DATA / "rosbag1-fetch-calibration-jointstate" / "calibration_poses.bag", 1),
+    "rosbag2-db3": ("rosbag", DATA / "rosbag2-deepen-grade-synthetic-db3", None),
+    "msbot-code-pour": ("msbot-code", DATA / "msbot-code" / "data" / "pour", None),
+    "msbot-code-peg": ("msbot-code", DATA / "msbot-code" / "data" / "peg", None),
+}
+
+
+def record_imported(root: Path, name: str) -> Path:
+    """Other people's data: imported with its starting spec or map, labelled by change points."""
+    command, src, _ = IMPORTED[name]
+    assert msbot(["import", command, str(src), str(root)]) == 0
+    assert msbot(["label", "changepoint", str(root)]) == 0
+    return root
+
+
 def expected_vectors(root: Path, out: Path) -> dict:
     """The arm's action, state and wrench per exported frame (the export's own frame-to-step mapping is what
     tests/export checks against the source; here lerobot must give back what the parquet holds)."""
@@ -194,23 +214,32 @@ def load_task_rate(root: Path) -> float:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--tasks", default="pouring,peg_insertion,arm",
-                    help="comma-separated: pouring, peg_insertion (simulated), arm (a synthetic joint-space robot)")
+    ap.add_argument("--tasks", default="pouring,peg_insertion,arm,imported",
+                    help="comma-separated: pouring, peg_insertion (simulated), arm (a synthetic joint-space robot), "
+                         "imported (each public sample of tests/data, imported and labelled by change points), or "
+                         "one of the samples by name")
     ap.add_argument("--venv", type=Path, default=Path.home() / ".cache" / "msbot" / "lerobot-venv")
     args = ap.parse_args()
     py = lerobot_venv(args.venv)
     version = subprocess.run([str(py), "-c", "import lerobot; print(lerobot.__version__)"], capture_output=True,
                              text=True).stdout.strip()
     viz = py.with_name("lerobot-dataset-viz")
-    failures = runs = 0
+    failures = viz_failures = runs = 0
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    tasks = [x for t in tasks for x in (IMPORTED if t == "imported" else [t])]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         check = tmp / "check.py"
         check.write_text(CHECK)
         for task in tasks:
-            src = record_arm(tmp / task, args.episodes) if task == "arm" else record(tmp / task, task, args.episodes)
-            for fps in ((30, 15) if task == "arm" else (5, 30)):
+            if task in IMPORTED:
+                src = record_imported(tmp / task, task)
+                rates = (IMPORTED[task][2] or int(round(load_task_rate(src))),)
+            else:
+                src = record_arm(tmp / task, args.episodes) if task == "arm" else record(tmp / task, task,
+                                                                                          args.episodes)
+                rates = (30, 15) if task == "arm" else (5, 30)
+            for fps in rates:
                 runs += 1
                 out = tmp / f"{task}-{fps}"
                 assert msbot(["export", "lerobot", str(src), str(out), "--fps", str(fps), "--split", "1/0"]) == 0
@@ -245,10 +274,12 @@ def main():
                                    capture_output=True, text=True)
                 rrds = list((tmp / "viz").glob("*.rrd")) if v.returncode == 0 else []
                 decoded = ", ".join(f"{k.rsplit('.', 1)[-1]} {n}" for k, n in res["decoded"].items())
-                ok = (res["depth_exact"] in (True, None) and res["stage_ok"] and res["subtasks_ok"] and rrds
+                ok = (res["depth_exact"] in (True, None) and res["stage_ok"] and res["subtasks_ok"]
                       and res["features_ok"] in (True, None) and res["vectors_ok"] in (True, None)
                       and all(n == res["frames"] for n in res["decoded"].values()))
                 failures += not ok
+                viz_failures += not rrds
+                ok = ok and rrds
                 print(f"{task} @ {fps} fps: {'ok' if ok else 'FAILED'} - lerobot {res['lerobot']} loaded "
                       f"{res['frames']} frames; decoded {decoded} "
                       f"(tolerance 1e-4 s); depth exact mm: {res['depth_exact']}; stages match: {res['stage_ok']}; "
@@ -259,8 +290,9 @@ def main():
                       f"{rrds[0].name if rrds else 'FAILED ' + (v.stderr.strip().splitlines() or ['?'])[-1]} "
                       f"({took:.0f} s)")
                 shutil.rmtree(tmp / "viz", ignore_errors=True)
-    print(f"lerobot {version}: {runs - failures} of {runs} exports pass")
-    sys.exit(1 if failures else 0)
+    print(f"lerobot {version}: LeRobotDataset loads {runs - failures} of {runs} exports as exported; "
+          f"lerobot-dataset-viz draws {runs - viz_failures} of {runs}")
+    sys.exit(1 if failures or viz_failures else 0)
 
 
 if __name__ == "__main__":

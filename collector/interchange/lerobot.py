@@ -397,6 +397,9 @@ def _absent_everywhere(ds: Dataset, chosen) -> set[str]:
 def _layout(ep: Episode, cfg: LeRobotExportConfig, where: str, absent=frozenset()) -> _Layout:
     spec = ep.spec
     fps = cfg.fps or int(round(spec.control_hz))
+    if cfg.fps is None and fps < 1:
+        raise UserError(f"task {spec.name} steps at {spec.control_hz:.3g} Hz, below LeRobot's whole frames per "
+                        "second: give --fps (frames then hold the step in force)")
     if fps <= 0:
         raise UserError(f"--fps {fps}: must be positive")
     video = {m: ep.kind(m) for m in spec.modalities if m in ep.streams and ep.kind(m) in ("image", "depth")
@@ -448,11 +451,11 @@ def _data_schema(audio_n: int | None, language: bool = True, layout: _Layout | N
                    ("observation.state", pa.list_(pa.float32(), 4))]
     else:
         spec = layout.spec
-        fields.append(("action", pa.list_(pa.float32(), spec.action_vector.size)))
+        fields.append(("action", _vector_type(spec.action_vector.size)))
         if spec.state is not None:
-            fields.append(("observation.state", pa.list_(pa.float32(), spec.state.size)))
+            fields.append(("observation.state", _vector_type(spec.state.size)))
     for m in layout.vector_streams if layout is not None else ():
-        fields.append((f"observation.{m}", pa.list_(pa.float32(), layout.spec.sensors[m].vector.size)))
+        fields.append((f"observation.{m}", _vector_type(layout.spec.sensors[m].vector.size)))
     fields.append(("observation.stage", pa.int64()))
     if audio_n:
         fields.append(("observation.audio", pa.list_(pa.float32(), audio_n)))
@@ -460,6 +463,13 @@ def _data_schema(audio_n: int | None, language: bool = True, layout: _Layout | N
     if language:
         fields.append(("language_persistent", _language_type()))
     return pa.schema(fields)
+
+
+def _vector_type(size: int):
+    """A vector feature's column: a fixed-size list, or for one element a plain value (lerobot reads a feature of
+    shape [1] as a scalar column, and refuses a list there)."""
+    import pyarrow as pa
+    return pa.float32() if size == 1 else pa.list_(pa.float32(), size)
 
 
 def _fixed(a: np.ndarray, dtype):
@@ -585,7 +595,8 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     cols["source_time"] = (T - ep.start_ns) / 1e9
     for k, v in cols.items():
         stats.setdefault(k, RunningStats()).add(v.reshape(n, -1) if v.ndim == 1 else v)
-    arrays = {k: (_fixed(v, v.dtype) if v.ndim == 2 else pa.array(v)) for k, v in cols.items()}
+    arrays = {k: (_fixed(v, v.dtype) if v.ndim == 2 and v.shape[1] > 1 else pa.array(v.reshape(n)))
+              for k, v in cols.items()}
     if cfg.language:
         arrays["language_persistent"] = _language_column(_subtask_rows(stage, spec.stages, fps), n)
     table = pa.table(arrays)

@@ -686,12 +686,12 @@ def _write_continuous(run, source, spec, layout, ep, eid, cols, cfg):
         state = cols.get(layout.state) if spec.state is not None else None
         for k in range(n):
             ns = int(t_ns[k])
-            if state is not None:
-                w.write_vector("state", ns, state[k])
+            if state is not None:   # (a feature of one element is a plain column: atleast_1d)
+                w.write_vector("state", ns, np.atleast_1d(state[k]))
             for s, key in layout.vectors.items():
                 if cols.get(key) is not None:
-                    w.write_vector(s, ns, cols[key][k])
-            w.write_json("action", ns, {"step": k, "values": [float(x) for x in action[k]]})
+                    w.write_vector(s, ns, np.atleast_1d(cols[key][k]))
+            w.write_json("action", ns, {"step": k, "values": np.atleast_1d(action[k]).astype(float).tolist()})
         run.tick(2 * n)
 
 
