@@ -102,8 +102,10 @@ class ImportRun:
     def path(self, episode_id: str) -> Path:
         return self.ds.episodes_dir / f"{episode_id}.mcap"
 
-    def done(self, episode_id: str) -> bool:
-        """Whether an earlier run imported this episode (registering a file it finished but did not register)."""
+    def done(self, episode_id: str, source: str | Path | None = None) -> bool:
+        """Whether an earlier run imported this episode (registering a file it finished but did not register). An
+        episode of that name imported from another `source` (two datasets of one folder name) or with another spec
+        is one line: never skipped as if it were done."""
         path = self.path(episode_id)
         if episode_id not in self._known and not path.exists():
             return False
@@ -111,9 +113,13 @@ class ImportRun:
             raise UserError(f"{self.ds.root}: episode {episode_id} is in the catalog but its file {path} is gone")
         with Episode(path) as ep:
             same = spec_digest(ep.spec) == spec_digest(self.spec) or ep.spec.source == self.spec.source
+            origin = ep.meta.get("imported_from")
         if not same:
             raise UserError(f"{path}: already imported with another task spec; import into a new dataset to use "
                             f"{self.spec.path}")
+        if source is not None and origin and Path(origin).resolve() != Path(source).resolve():
+            raise UserError(f"{path}: episode {episode_id} was imported from {origin}, not {source}; import this "
+                            "one into another dataset")
         if episode_id not in self._known:
             self.ds.register(path)
             self._known.add(episode_id)
@@ -139,6 +145,8 @@ class ImportRun:
         if partial.exists() and being_written(partial):
             raise UserError(f"{partial}: another import is writing this episode right now")
         self._bar.reset(self._messages, total=expected, status=episode_id)
+        if "imported_from" in meta:   # absolute: a rerun from another folder is still the same source
+            meta["imported_from"] = str(Path(meta["imported_from"]).resolve())
         writer = EpisodeWriter(staged, episode_meta(self.spec, parameters, episode_id, self.operator, self.robot,
                                                     sensors, **meta))
         try:

@@ -588,7 +588,7 @@ def import_lerobot(src: str | Path, dataset: str | Path, cfg: LeRobotImportConfi
         run.report.notes += layout.notes
         for ep in source.episodes:
             eid = f"{task_name(source.name)}-{ep.index:06d}"
-            if run.done(eid):
+            if run.done(eid, source.root):
                 continue
             cols = source.rows(ep, [*STANDARD, "source_time", layout.action, layout.state, *layout.vectors.values(),
                                     "language_persistent", "subtask_index"])
@@ -723,7 +723,7 @@ def _import_named(source: LeRobotSource, spec: TaskSpec, dataset, cfg: LeRobotIm
                                     "subtask_index", (spec.continuous_actions or _NO).feature])
             meta_row = ep.extra
             eid = meta_row.get("msbot/source_episode") or f"{task_name(source.name)}-{ep.index:06d}"
-            if run.done(eid):
+            if run.done(eid, source.root):
                 continue
             _write_named(run, source, spec, layout, ep, eid, cols, meta_row, stride, audio_rate, cfg)
     return run.report

@@ -524,7 +524,7 @@ def import_msbot_code(src: str | Path, dataset: str | Path,
             if fs.name not in spec.modalities and fs.description:
                 run.report.notes.append(f"/{fs.name} (not a modality of {spec.name}): {fs.description}")
         for take in parsed:
-            if run.done(take.episode_id):
+            if run.done(take.episode_id, take.path):
                 continue
             _write_take(run, spec, source, take, encodings)
     return run.report

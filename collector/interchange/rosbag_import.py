@@ -359,7 +359,7 @@ def import_rosbag(paths, dataset, cfg: RosbagImportConfig = RosbagImportConfig()
                        cfg.robot) as run:
             for bp in plans:
                 for e in bp.episodes:
-                    if not run.done(e.episode_id):
+                    if not run.done(e.episode_id, bp.mapping.bag.path):
                         _write(run, bp, e, spec)
                 bp.mapping.bag.close()
             for bp in plans:

@@ -355,8 +355,9 @@ def test_real_takes_through_info_labels_and_export(synthetic, tmp_path, capsys):
     assert set(row["label_sources"]) >= {"rule", "changepoint"}
     issues = row["quality"]["issues"]
     assert issues[:3] == ["no audio", "rgb lacks 2257 of 2258 frames", "tactile lacks 1221 of 1222 frames"]
-    assert msbot("export", "lerobot", pour, tmp_path / "pour-lr", "--split", "1/0") == 2
-    assert "no /audio stream although task pouring records it" in error_line(capsys)
+    assert msbot("export", "lerobot", pour, tmp_path / "pour-lr", "--split", "1/0") == 0   # without its audio
+    features = json.loads((tmp_path / "pour-lr" / "meta" / "info.json").read_text())["features"]
+    assert "observation.images.rgb" in features and "observation.audio" not in features
     # a whole take (the synthetic ones have audio) exports
     _, synth, _, _ = synthetic
     assert msbot("label", "rules", synth, "--rules", "code") == 0

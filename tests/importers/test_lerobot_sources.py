@@ -24,6 +24,7 @@ NOVIDEO = DATA / "lerobot-v30-so101-techin517-novideo"        # lerobot-record, 
 V21 = DATA / "lerobot-v21-lerobot-0.3.3-so101"                # lerobot 0.3.3: v2.1, AV1, a file per episode
 V30_H264 = DATA / "lerobot-v30-lerobot-0.7.1-so101"           # lerobot 0.7.1: h264, irregular keyframes
 V20 = DATA / "lerobot-v20-kalanos-tiny-synthetic"             # v2.0, h264, no action feature
+SPEC = DATA / "specs" / "so101_pick.toml"
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -276,3 +277,15 @@ def test_bad_sources_are_one_line(tmp_path, capsys):
         assert len(d.catalog.episodes()) == 2
     assert msbot("import", "lerobot", V21) == 2
     assert "give the msbot dataset directory" in capsys.readouterr().err
+
+
+def test_two_sources_of_one_name_are_never_taken_for_each_other(tmp_path, capsys):
+    """Two datasets in folders of the same name give episodes of the same names: the second is refused in one line,
+    not skipped as if an earlier run had imported it."""
+    for k, sample in enumerate((V21, V30_H264)):
+        shutil.copytree(sample, tmp_path / str(k) / "so101")
+    assert msbot("import", "lerobot", tmp_path / "0" / "so101", tmp_path / "ds", "--task", SPEC) == 0
+    capsys.readouterr()
+    assert msbot("import", "lerobot", tmp_path / "1" / "so101", tmp_path / "ds", "--task", SPEC) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "was imported from" in err and "into another dataset" in err
