@@ -5,13 +5,13 @@ does. The npm packages (pinned) are installed once into ~/.cache/msbot/foxglove-
 
     .venv/bin/python bench/foxglove_check.py [EPISODE.mcap ...]
 
-Passes when every message of every channel decodes, every video message is one Annex B h264 access unit, and the
-keyframes (an SPS first) come once a second (every msbot.gop frames).
+Passes when every message of every channel decodes, every video message is one access unit of its format (Annex B
+for h264 and h265; imported episodes also hold AV1 and VP9), and the keyframes the JavaScript finds (a parameter set
+first; AV1's sequence header) are the ones msbot's reader finds.
 """
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from collector import Dataset, Episode, load_task  # noqa: E402
+from collector.format.codecs import VIDEO, is_keyframe  # noqa: E402
 from collector.record.scripted import record_scripted  # noqa: E402
 
 PACKAGES = ["@mcap/core@2.2.2", "protobufjs@8.8.1", "@foxglove/wasm-zstd@1.0.1"]
@@ -48,13 +49,15 @@ def check(path: Path, mods: Path) -> bool:
     ok = True
     with Episode(path) as ep:
         encodings = {n: ep.encoding(n) for n in ep.streams}
-        gops = {n: ep.gop(n) for n in ep.streams}
+        videos = [n for n in ep.streams if encodings[n].partition(":")[0] in VIDEO]
+        keys = {n: sum(is_keyframe(s.message.data, encodings[n].partition(":")[0]) for s in ep.read(n))
+                for n in videos}   # our own reading of each message's headers, to hold the JavaScript's against
     for line in out.stdout.splitlines():
         s = json.loads(line)
         name = s["topic"].lstrip("/")
         good = s["decoded"] == s["messages"] > 0
         if s["schema"] == "foxglove.CompressedVideo":
-            good &= s["format"] == "h264" and s["annexB"] and s["keyframes"] == math.ceil(s["messages"] / gops[name])
+            good &= s["format"] in VIDEO and s["annexB"] and s["keyframes"] == keys[name] > 0
         ok &= good
         print(f"  {s['topic']:9s} {s['schema']:26s} {encodings.get(name) or '-':22s} {s['decoded']}/{s['messages']} "
               f"decoded" + (f", {s['keyframes']} keyframes" if s["keyframes"] else "") + ("" if good else "  FAILED"))

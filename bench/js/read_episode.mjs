@@ -32,6 +32,18 @@ for (const [id, ch] of reader.channelsById) {
     types.set(id, protobuf.Root.fromDescriptor(set).lookupType(schema.name));
   }
 }
+// An IDR (h264) or IRAP (h265) access unit that carries its sequence parameter set before the first slice, as
+// Foxglove needs to start decoding there.
+function keyframeWithParameters(d, format) {
+  let sps = false;
+  for (let i = 0; i + 3 < d.length; i++) {
+    if (d[i] !== 0 || d[i + 1] !== 0 || d[i + 2] !== 1) continue;
+    const t = format === "h264" ? d[i + 3] & 0x1f : (d[i + 3] >> 1) & 0x3f;
+    if (format === "h264" ? t === 7 : t === 33) sps = true;
+    if (format === "h264" ? t >= 1 && t <= 5 : t < 32) return sps && (format === "h264" ? t === 5 : t >= 16 && t <= 23);
+  }
+  return false;
+}
 const stats = new Map();
 for await (const m of reader.readMessages()) {
   const ch = reader.channelsById.get(m.channelId);
@@ -45,8 +57,17 @@ for await (const m of reader.readMessages()) {
   if (schema?.name === "foxglove.CompressedVideo") {
     s.format = msg.format;
     const d = msg.data;
-    s.annexB = (s.annexB ?? true) && d[0] === 0 && d[1] === 0 && d[2] === 0 && d[3] === 1;
-    if ((d[4] & 0x1f) === 7) s.keyframes += 1;   // an SPS leads every keyframe's access unit
+    if (msg.format === "h264" || msg.format === "h265") {
+      s.annexB = (s.annexB ?? true) && d[0] === 0 && d[1] === 0 && d[2] === 0 && d[3] === 1;
+      if (keyframeWithParameters(d, msg.format)) s.keyframes += 1;
+    } else if (msg.format === "av1") {
+      s.annexB = true;   // low-overhead OBUs; a keyframe's temporal unit opens with its sequence header
+      if (((d[0] >> 3) & 0xf) === 1) s.keyframes += 1;
+    } else if (msg.format === "vp9") {
+      s.annexB = true;   // an uncompressed header: frame marker, profile, show_existing_frame, frame_type 0 = key
+      const profile = ((d[0] >> 5) & 1) | (((d[0] >> 4) & 1) << 1), at = profile === 3 ? 3 : 4;
+      if ((d[0] >> 6) === 2 && !((d[0] >> at) & 1) && !((d[0] >> (at - 1)) & 1)) s.keyframes += 1;
+    }
   }
   if (schema?.name === "msbot.CompressedDepth") { s.format = msg.format; s.size = `${msg.width}x${msg.height}`; }
   stats.set(ch.topic, s);
