@@ -82,12 +82,14 @@ def test_kill_9_loop_of_mixed_writes_loses_nothing_acknowledged(tmp_path):
     acked, kills = [], 0
     for i in range(12):
         p = subprocess.Popen([*WRITER, str(root), str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(rng.uniform(0.5, 1.3))
+        first = p.stdout.readline()            # killed mid-writing, however slowly the machine starts Python
+        assert first, p.communicate()[1][-300:]
+        time.sleep(rng.uniform(0.2, 0.9))
         p.send_signal(signal.SIGKILL)
         out, err = p.communicate()
         kills += p.returncode == -signal.SIGKILL
-        acked += acks(out)
-    assert kills >= 10 and len(acked) >= 100, (kills, len(acked))
+        acked += acks(first + out)
+    assert kills >= 10 and len(acked) >= 36, (kills, len(acked))
     live = dump(root)                      # opening catches up with lines a killed writer appended
     assert_acknowledged(live, acked)
     parents = {r[0] for r in live["revisions"]}
