@@ -54,6 +54,7 @@ import cv2
 import numpy as np
 
 from collector import Episode, EpisodeError
+from collector.format.primitives import direction, velocity
 from collector.format.stages import labels_from_boundaries
 
 from .store import label_each, load_target, select_rows
@@ -226,35 +227,6 @@ def segment(actions, spec, cfg: ChangepointConfig = ChangepointConfig(), sensors
 
 
 # ---------------------------------------------------------------- continuous action vectors
-
-def _smooth(x: np.ndarray, w: int) -> np.ndarray:
-    """A centred moving average over w steps of each column (the ends padded with their values)."""
-    if w <= 1 or len(x) == 0:
-        return x
-    pad = np.pad(x, ((w // 2, w - 1 - w // 2), (0, 0)), mode="edge")
-    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(pad, axis=0)])
-    return (c[w:] - c[:-w]) / w
-
-
-def velocity(values: np.ndarray, mode: str, w: int) -> np.ndarray:
-    """Each element's smoothed velocity per step in units of its own noise: the difference of the values (a delta or
-    velocity vector: the values), averaged over w steps, divided by the robust spread of what the averaging takes
-    off (scaled to the average's own noise)."""
-    raw = values if mode in ("delta", "velocity") else np.vstack([np.zeros((1, values.shape[1])),
-                                                                   np.diff(values, axis=0)])
-    v = _smooth(raw, w)
-    r = raw - v
-    noise = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0) / np.sqrt(w)
-    return v / np.maximum(noise, 1e-9)
-
-
-def direction(v: np.ndarray, still: float) -> tuple[np.ndarray, np.ndarray]:
-    """v / sqrt(|v|^2 + c^2), c = still * sqrt(elements): a unit vector while moving, shrinking to 0 when still;
-    and whether each step moves (|v| > c)."""
-    c = still * np.sqrt(max(v.shape[1], 1))
-    speed = np.linalg.norm(v, axis=1)
-    return v / np.sqrt(speed ** 2 + c ** 2)[:, None], speed > c
-
 
 def vector_features(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()
                     ) -> tuple[np.ndarray, np.ndarray, list[str]]:

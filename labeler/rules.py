@@ -1,7 +1,8 @@
 """The rule labeler: stage boundaries from the task spec's rule set (collector.format.stages.rule_boundaries).
 
-Boundary k is the first step of stage k+1: the first (or last) step at or after boundary k-1 whose action is one of
-the rule's actions, plus its offset. With `trim_leading_holds = N`, the leading hold steps with index <= N are
+Boundary k is the first step of stage k+1: the first (or last) step at or after boundary k-1 whose motion primitive
+(collector.format.primitives: a named action, or for an action vector what moves and which way) is one of the
+rule's, plus its offset. With `trim_leading_holds = N`, the leading hold steps with index <= N are
 dropped before the rules search (the official code's cleanup); they keep stage 0 in the stored labels so that a
 revision always has one label per step.
 """
@@ -13,7 +14,7 @@ import numpy as np
 
 from collector.format.stages import labels_from_boundaries, rule_boundaries
 
-from .store import check_specs, label_each, load_target, needs_named_actions, select_rows
+from .store import check_specs, label_each, load_target, select_rows
 
 
 @dataclass
@@ -34,18 +35,16 @@ class RuleResult:
         return out
 
 
-def rule_labels(spec, actions, rules: str | None = None) -> RuleResult:
-    bounds, missing, trimmed = rule_boundaries(spec, actions, rules)
-    return RuleResult(labels_from_boundaries(bounds, len(actions)), bounds, missing, trimmed,
-                      spec.rule_set(rules).name)
+def rule_labels(spec, primitives, rules: str | None = None) -> RuleResult:
+    """Rule labels of a primitive sequence (a Primitives, or its ids: for named actions the action ids)."""
+    bounds, missing, trimmed = rule_boundaries(spec, primitives, rules)
+    n = len(getattr(primitives, "ids", primitives))
+    return RuleResult(labels_from_boundaries(bounds, n), bounds, missing, trimmed, spec.rule_set(rules).name)
 
 
 def check_rules(ds, rows, rules: str | None = None, spec_override: str | None = None):
-    """Every spec of the rows has named actions and the rule set: else one line (a SpecError), nothing labelled."""
-    def usable(spec):
-        needs_named_actions(spec, "rule labelling")
-        spec.rule_set(rules)
-    check_specs(ds, rows, usable, spec_override)
+    """Every spec of the rows has the rule set: else one line (a SpecError), nothing labelled."""
+    check_specs(ds, rows, lambda spec: spec.rule_set(rules), spec_override)
 
 
 def label_dataset(ds, rules: str | None = None, episodes=None, spec_override: str | None = None,
@@ -57,7 +56,7 @@ def label_dataset(ds, rules: str | None = None, episodes=None, spec_override: st
 
     def label_one(row):
         target = load_target(ds, row, spec_override)
-        result = rule_labels(target.spec, target.actions, rules)
+        result = rule_labels(target.spec, target.primitives, rules)
         if result.missing:
             summary["missing"].append({"episode": row.id, "stages": result.missing})
         return result.labels, f"rules:{result.rules}", result.info()

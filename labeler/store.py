@@ -7,17 +7,19 @@ import numpy as np
 
 from collector import Dataset, Episode, EpisodeError, SpecError, UserError, load_task
 from collector.format.catalog import EpisodeRow, Revision
+from collector.format.primitives import Primitives, episode_primitives
 
 BATCH = 200   # episodes whose revisions are stored in one commit (one journal fsync)
 
 
 @dataclass
 class Target:
-    """One episode to label: its catalog row, the spec to label it with and its action ids (None where the spec's
-    actions are continuous vectors)."""
+    """One episode to label: its catalog row, the spec to label it with, its action ids (None where the spec's
+    actions are continuous vectors) and its motion primitives (for named actions: the actions themselves)."""
     row: EpisodeRow
     spec: object
     actions: np.ndarray | None
+    primitives: Primitives | None = None
 
 
 def select_rows(ds: Dataset, episodes=None, task: str | None = None) -> list[EpisodeRow]:
@@ -32,13 +34,14 @@ def select_rows(ds: Dataset, episodes=None, task: str | None = None) -> list[Epi
 
 
 def load_target(ds: Dataset, row: EpisodeRow, spec_override: str | None = None) -> Target:
-    """The episode's actions and the spec it was recorded with (stored in the file), unless overridden."""
+    """The episode's actions and primitives and the spec it was recorded with (stored in the file), unless
+    overridden."""
     with Episode(ds.path_of(row)) as ep:   # no catalog query: safe from worker threads
         spec = load_task(spec_override) if spec_override else ep.spec
-        actions = ep.actions() if spec.discrete else None
+        prims = episode_primitives(spec, ep)
     if spec.num_stages != row.num_stages:
         raise UserError(f"spec {spec.name}: {spec.num_stages} stages, but episode {row.id} has {row.num_stages}")
-    return Target(row, spec, actions)
+    return Target(row, spec, prims.ids if spec.discrete else None, prims)
 
 
 def check_specs(ds: Dataset, rows: list[EpisodeRow], check, spec_override: str | None = None):

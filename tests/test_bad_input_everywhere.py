@@ -97,7 +97,8 @@ def arm(tmp_path_factory):
 
 
 ARM_REFUSALS = [
-    (["label", "rules", "{ds}"], "rule labelling needs named actions for now"),
+    (["label", "rules", "{ds}"], "task so101_pick has no rule sets; label it by change points or an LLM, or add "
+                                 "a [rules.NAME] table"),
     (["label", "llm", "{ds}", "--backend", "openai", "--model", "m", "--base-url", "http://127.0.0.1:9/v1"],
      "LLM labelling needs named actions for now"),
     (["label", "prompt", "{ds}", "arm-0"], "an LLM prompt needs named actions for now"),

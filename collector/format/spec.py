@@ -3,8 +3,9 @@
 A spec names the task's stages in order, its sensors, its parameters and the text that describes it to an LLM, and
 what a control step's action is: named discrete actions (with key bindings and Cartesian steps, MS-Bot's keyboard
 teleoperation), a continuous vector (`[action]`: joint positions, a gripper opening, end-effector moves; any robot),
-or both. `[state]` names the robot's proprioception vector the same way. Rule sets place stage boundaries in a
-discrete action sequence; a spec without rules is valid. Nothing else in the toolkit knows a task by name: a new task
+or both. `[state]` names the robot's proprioception vector the same way. Rule sets place stage boundaries in the
+sequence of motion primitives (collector.format.primitives: the named actions themselves, or for a vector what moves
+and which way, the gripper closing or opening); a spec without rules is valid. Nothing else in the toolkit knows a task by name: a new task
 is a new spec file, and every importer writes a starting one from its source's own metadata (`spec_text`).
 """
 from __future__ import annotations
@@ -13,11 +14,13 @@ import json
 import re
 import tomllib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import SpecError
+from .primitives import STILL, Vocabulary, short_name, vocabulary
 
 TASKS_DIR = Path(__file__).parent.parent / "tasks"
 MODALITIES = ("rgb", "depth", "tactile", "audio")          # the paper's sensors: their kind goes without saying
@@ -63,9 +66,12 @@ class Action:
 @dataclass(frozen=True)
 class Boundary:
     enters: str           # the stage that starts at this boundary
-    at: str               # "first" or "last" occurrence of one of `actions` after the previous boundary
-    actions: tuple[str, ...]
+    at: str               # "first" or "last" occurrence of one of `primitives` after the previous boundary
+    actions: tuple[str, ...]      # the named actions it looks for, as written (a spec of named actions)
     offset: int = 0       # steps added to the found index (the code's "after the last +phi" is offset 1)
+    primitives: tuple[str, ...] = ()   # the primitives it looks for: `actions`, or what `primitives` patterns match
+    after: tuple[str, ...] = ()        # search only after the first run of these primitives (none: no such wait)
+    patterns: tuple[str, ...] = ()     # the `primitives` patterns as written
 
 
 @dataclass(frozen=True)
@@ -101,11 +107,21 @@ class ContinuousActions:
 class Vector:
     """A continuous vector of a control step or a sensor reading: each element's name and unit. `gripper` names
     the element that is the gripper's opening (closing, opening and holding are primitives a labeller reads);
-    `mode` says what an action vector's values command (positions to go to, as LeRobot's joint-space arms record)."""
+    `mode` says what an action vector's values command (positions to go to, as LeRobot's joint-space arms record).
+    `grippers` lists every gripper element where there are several (a dual arm; `gripper` is the first); `groups`
+    (an action vector's) names the parts of the robot whose motion is one primitive, {name: elements}; `pose` the
+    three elements that are the end effector's x, y, z where their names do not say so."""
     names: tuple[str, ...]
     units: tuple[str, ...]
     gripper: str | None = None
     mode: str = "position"
+    grippers: tuple[str, ...] = ()
+    groups: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    pose: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if self.gripper and not self.grippers:
+            object.__setattr__(self, "grippers", (self.gripper,))
 
     @property
     def size(self) -> int:
@@ -154,8 +170,14 @@ class TaskSpec:
 
     @property
     def discrete(self) -> bool:
-        """Whether a control step is one of named actions (what MS-Bot trains on and rules read)."""
+        """Whether a control step is one of named actions (what MS-Bot trains on)."""
         return bool(self.actions)
+
+    @cached_property
+    def vocabulary(self) -> Vocabulary:
+        """The names (and descriptions) of the task's motion primitives: its named actions, or what its action
+        vector's parts and gripper do (collector.format.primitives)."""
+        return vocabulary(self.actions, self.action_vector, self.state)
 
     def kind(self, stream: str) -> str:
         return self.sensors[stream].kind
@@ -335,9 +357,8 @@ class _Parser:
             self.fail("frames", f"must be between 1 and {MAX_FRAMES}, got {frames}")
         params = {k: self.parameter(k, v) for k, v in self.get(d, "parameters", dict, "", {}).items()}
         rules_doc = self.get(d, "rules", dict, "", {})
-        if rules_doc and not actions:
-            self.fail("rules", "rule sets read named actions; this spec has none (add [[actions]])")
-        rules = {k: self.rule_set(k, v, stages, actions) for k, v in rules_doc.items()}
+        voc = vocabulary(actions, action_vector, state)
+        rules = {k: self.rule_set(k, v, stages, actions, voc) for k, v in rules_doc.items()}
         default_rules = self.get(d, "default_rules", str, "", next(iter(rules), ""))
         if rules and default_rules not in rules:
             self.fail("default_rules", f"{default_rules!r} is not a rule set (have {', '.join(rules)})")
@@ -395,7 +416,8 @@ class _Parser:
     def vector(self, t, where: str, action: bool = False) -> Vector:
         if not isinstance(t, dict):
             self.fail(where, "must be a table")
-        allowed = ("names", "units", "gripper", "mode") if action else ("names", "units", "gripper")
+        allowed = ("names", "units", "gripper", "mode", "groups", "pose") if action else \
+            ("names", "units", "gripper", "pose")
         for key in t:
             if key not in allowed:
                 self.fail(f"{where}.{key}", f"unknown field (known: {', '.join(sorted(allowed))})")
@@ -412,13 +434,58 @@ class _Parser:
         for i, u in enumerate(units):
             if u not in UNITS:
                 self.fail(f"{where}.units[{i}]", f"{u!r} is not a unit ({', '.join(UNITS)})")
-        gripper = self.get(t, "gripper", str, where, None)
-        if gripper is not None and gripper not in names:
-            self.fail(f"{where}.gripper", f"{gripper!r} is not one of its names")
+        grippers = t.get("gripper", [])
+        grippers = [grippers] if isinstance(grippers, str) else grippers
+        if not isinstance(grippers, list) or not all(isinstance(g, str) for g in grippers):
+            self.fail(f"{where}.gripper", "must be an element name, or a list of them (one per gripper)")
+        for g in grippers:
+            if g not in names:
+                self.fail(f"{where}.gripper", f"{g!r} is not one of its names")
+        if len(set(grippers)) != len(grippers):
+            self.fail(f"{where}.gripper", "names an element twice")
         mode = self.get(t, "mode", str, where, "position")
         if mode not in VECTOR_MODES:
             self.fail(f"{where}.mode", f"{mode!r} is not one of {', '.join(VECTOR_MODES)}")
-        return Vector(tuple(names), tuple(units), gripper, mode)
+        pose = self.get(t, "pose", list, where, None)
+        if pose is not None:
+            if len(pose) != 3 or not all(p in names for p in pose) or len(set(pose)) != 3:
+                self.fail(f"{where}.pose", f"must name the end effector's x, y and z: three of {', '.join(names)}")
+            if set(pose) & set(grippers):
+                self.fail(f"{where}.pose", "a gripper element is not the end effector's position")
+        groups = self.groups(t.get("groups"), f"{where}.groups", names, grippers) if "groups" in t else ()
+        return Vector(tuple(names), tuple(units), grippers[0] if grippers else None, mode, tuple(grippers), groups,
+                      tuple(pose) if pose else None)
+
+    def groups(self, table, where: str, names: list, grippers: list) -> tuple:
+        """{group: [elements]}: every element but the grippers in exactly one group (by its name, or by its name
+        without a `.pos` suffix)."""
+        if not isinstance(table, dict) or not table:
+            self.fail(where, "must be a table of groups, e.g. { arm = [\"shoulder_pan\", ...], wrist = [...] }")
+        by_short = {short_name(n): n for n in names}
+        out, owner = [], {}
+        for gname, elements in table.items():
+            gw = f"{where}.{gname}"
+            if not STREAM_NAME.match(gname) or gname in (STILL, "gripper"):
+                self.fail(gw, f"{gname!r} is not a group name (lower-case letters, digits and _; not "
+                              f"{STILL!r} or 'gripper')")
+            if not isinstance(elements, list) or not elements or not all(isinstance(e, str) for e in elements):
+                self.fail(gw, "must list the group's elements")
+            full = []
+            for e in elements:
+                n = e if e in names else by_short.get(e)
+                if n is None:
+                    self.fail(gw, f"{e!r} is not one of the vector's names ({', '.join(names)})")
+                if n in grippers:
+                    self.fail(gw, f"{e!r} is the gripper; its closing and opening are primitives of their own")
+                if n in owner:
+                    self.fail(gw, f"{e!r} is already in group {owner[n]!r}")
+                owner[n] = gname
+                full.append(n)
+            out.append((gname, tuple(full)))
+        left = [n for n in names if n not in owner and n not in grippers]
+        if left:
+            self.fail(where, f"{left[0]!r} is in no group (every element but the gripper belongs to one)")
+        return tuple(out)
 
     def continuous(self, c) -> ContinuousActions | None:
         if c is None:
@@ -499,7 +566,7 @@ class _Parser:
         return Parameter(name, values, default, self.get(p, "condition", bool, where, False),
                          self.get(p, "description", str, where, ""))
 
-    def rule_set(self, name: str, r, stages, actions) -> RuleSet:
+    def rule_set(self, name: str, r, stages, actions, voc: Vocabulary) -> RuleSet:
         where = f"rules.{name}"
         if not isinstance(r, dict):
             self.fail(where, "must be a table")
@@ -513,19 +580,51 @@ class _Parser:
             bw = f"{where}.boundaries[{i}]"
             if not isinstance(b, dict):
                 self.fail(bw, "must be a table")
+            for key in b:
+                if key not in ("enters", "at", "actions", "primitives", "after", "offset"):
+                    self.fail(f"{bw}.{key}", "unknown field (known: actions, after, at, enters, offset, primitives)")
             enters = self.get(b, "enters", str, bw)
             if enters != stages[i + 1]:
                 self.fail(f"{bw}.enters", f"expected stage {stages[i + 1]!r} (stages are in order)")
             at = self.get(b, "at", str, bw, "first")
             if at not in ("first", "last"):
                 self.fail(f"{bw}.at", "must be 'first' or 'last'")
-            acts = tuple(self.get(b, "actions", list, bw))
-            for a in acts:
-                if a not in names:
-                    self.fail(f"{bw}.actions", f"unknown action {a!r} (known: {', '.join(sorted(names))})")
-            out.append(Boundary(enters, at, acts, self.get(b, "offset", int, bw, 0)))
+            if ("actions" in b) == ("primitives" in b):
+                self.fail(bw, "needs one of 'actions' (named actions) or 'primitives' (motion primitives, "
+                              "patterns like \"gripper close\" or \"arm *\")")
+            acts, patterns = (), ()
+            if "actions" in b:
+                if not actions:
+                    self.fail(f"{bw}.actions", "this task has no named actions (its actions are vectors); write "
+                                               "'primitives' (see `msbot label primitives`)")
+                acts = tuple(self.get(b, "actions", list, bw))
+                for a in acts:
+                    if a not in names:
+                        self.fail(f"{bw}.actions", f"unknown action {a!r} (known: {', '.join(sorted(names))})")
+                prims = acts
+            else:
+                patterns = tuple(self.get(b, "primitives", list, bw))
+                prims = self.primitive_patterns(patterns, f"{bw}.primitives", voc)
+            after = self.primitive_patterns(tuple(self.get(b, "after", list, bw)), f"{bw}.after", voc) \
+                if "after" in b else ()
+            out.append(Boundary(enters, at, acts, self.get(b, "offset", int, bw, 0), prims, after, patterns))
         trim = self.get(r, "trim_leading_holds", int, where, 0)
         return RuleSet(name, tuple(out), trim)
+
+    def primitive_patterns(self, patterns: tuple, where: str, voc: Vocabulary) -> tuple[str, ...]:
+        """The primitive names the patterns match, in vocabulary order; a pattern matching none fails."""
+        if not patterns:
+            self.fail(where, "must list at least one primitive")
+        found = set()
+        for p in patterns:
+            if not isinstance(p, str):
+                self.fail(where, f"{p!r} is not a primitive name or pattern")
+            hit = voc.match(p)
+            if not hit:
+                self.fail(where, f"unknown primitive {p!r} (known: {', '.join(voc.names)}; a group's name or a "
+                                 "glob like \"arm *\" matches several)")
+            found.update(hit)
+        return tuple(n for n in voc.names if n in found)
 
 
 # ---------------------------------------------------------------- starting specs (what importers write)
@@ -547,9 +646,13 @@ def _vector_lines(v: Vector, action: bool = False, sensor: bool = False) -> list
     units = v.units[0] if len(set(v.units)) == 1 else list(v.units)
     lines = [f"names = {_toml(v.names)}", f"units = {_toml(units)}"]
     if v.gripper and not sensor:
-        lines.append(f"gripper = {_toml(v.gripper)}")
+        lines.append(f"gripper = {_toml(v.grippers[0] if len(v.grippers) == 1 else list(v.grippers))}")
     if action:
         lines.append(f"mode = {_toml(v.mode)}")
+    if v.pose and not sensor:
+        lines.append(f"pose = {_toml(list(v.pose))}")
+    if v.groups and action:
+        lines.append("groups = { " + ", ".join(f"{g} = {_toml(list(e))}" for g, e in v.groups) + " }")
     return lines
 
 
