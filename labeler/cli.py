@@ -1,4 +1,4 @@
-"""The `msbot label ...` subcommands: rules, llm, changepoint, prompt, eval, agreement."""
+"""The `msbot label ...` subcommands: rules, llm, changepoint, primitives, prompt, eval, agreement."""
 from __future__ import annotations
 
 import json
@@ -53,6 +53,14 @@ def register(sub):
                                                        "e.g. an imported LeRobot dataset) instead of the named actions")
     _common(q)
     q.set_defaults(func=cmd_changepoint)
+
+    q = lsub.add_parser("primitives", help="print one episode's motion primitives, run-length compressed (what "
+                                           "rules are written over)")
+    q.add_argument("episode", help="an episode .mcap file, or a dataset directory followed by an episode id")
+    q.add_argument("episode_id", nargs="?", help="episode id when the first argument is a dataset")
+    q.add_argument("--task", help="read it with this spec (name or .toml) instead of the one stored in the episode")
+    q.add_argument("--json", action="store_true", help="print the vocabulary, the per-step ids and the runs as JSON")
+    q.set_defaults(func=cmd_primitives)
 
     q = lsub.add_parser("prompt", help="print the exact LLM prompt for one episode")
     q.add_argument("episode", help="an episode .mcap file, or a dataset directory followed by an episode id")
@@ -207,6 +215,48 @@ def cmd_changepoint(args):
             s = label_dataset(ds, cfg, args.episode, args.task, on_progress=tick)
     print(f"change-point labels: {s['episodes']} episodes, {s['stored']} new revisions, {s['unchanged']} unchanged")
     _unreadable(s)
+    return 0
+
+
+def _episode_file(path: Path, episode_id: str | None) -> Path:
+    """The .mcap file an `EPISODE [EPISODE_ID]` pair names: a file, or a dataset directory and an episode id."""
+    if path.is_dir():
+        if not episode_id:
+            raise UserError(f"{path}: a dataset; give the episode id after it")
+        from collector import Dataset
+        with Dataset(path) as ds:
+            return ds.path_of(ds.catalog.episode(episode_id))
+    if not path.is_file():
+        raise UserError(f"{path}: no such episode file or dataset directory")
+    if episode_id:
+        raise UserError(f"{path}: an episode file takes no episode id")
+    return path
+
+
+def cmd_primitives(args):
+    import numpy as np
+
+    from collector import Episode, load_task
+    from collector.format.primitives import episode_primitives
+    path = _episode_file(Path(args.episode), args.episode_id)
+    with Episode(path) as ep:
+        spec = load_task(args.task) if args.task else ep.spec
+        prims = episode_primitives(spec, ep)
+        times = ep.times("action").astype(np.int64)
+        eid = ep.meta.get("episode_id") or path.stem
+    t0 = int(times[0]) if len(times) else 0
+    runs = [{"primitive": name, "start": start, "steps": k, "t_s": round((int(times[start]) - t0) / 1e9, 3)}
+            for name, start, k in prims.runs()]
+    if args.json:
+        print(json.dumps({"episode": eid, "task": spec.name, "steps": len(prims), "control_hz": spec.control_hz,
+                          "names": list(prims.names), "descriptions": list(prims.descriptions),
+                          "ids": prims.ids.tolist(), "runs": runs}, indent=1))
+        return 0
+    print(f"episode {eid} (task {spec.name}): {len(prims)} steps at {spec.control_hz:g} Hz, {len(runs)} runs")
+    width = max((len(r["primitive"]) for r in runs), default=0)
+    for r in runs:
+        print(f"  {r['t_s']:8.2f} s  step {r['start']:>5}  {r['primitive']:<{width}}  *{r['steps']}")
+    print(prims.text())
     return 0
 
 

@@ -18,8 +18,9 @@ Per step, speeds are in units of each element's own noise (`velocity`), so one t
 degrees, positions in metres and a gripper in percent. A gripper moving is the step's primitive before any group
 (grasping and releasing are the events a task's stages turn on); else the fastest moving group, named by its fastest
 element and that element's sign. Hysteresis keeps the primitive while it still holds at `release` times the
-threshold (and reaches back to where its speed rose above that level), and another element or group takes over only
-when `switch` times faster; runs shorter than `min_run_s` join their neighbour. So noise and a move's rising and falling speed give one run per move.
+threshold (and reaches back to where its speed rose above that level), a group slowing to a `valley` between two
+peaks pauses there (two moves, each from rest to rest, that follow without a stop), another element or group takes
+over only when `switch` times faster, and runs shorter than `min_run_s` join their neighbour (a stop stays). So noise and a move's rising and falling speed give one run per move.
 """
 from __future__ import annotations
 
@@ -96,6 +97,7 @@ class PrimitiveConfig:
     still: float = 2.5         # speed (noise units per element, RMS over a group) above which it moves
     release: float = 0.6       # a move spans the steps above this fraction of `still` around its passing it
     switch: float = 1.5        # another element or group takes over only when this many times faster
+    valley: float = 0.3        # a group slowing below this fraction of the peaks on both sides stops between moves
     min_run_s: float = 0.2     # shorter runs join a neighbour
 
 
@@ -263,7 +265,7 @@ def vector_primitives(spec, actions: np.ndarray, states: np.ndarray | None = Non
         minus = [voc.id(f"{g.name} {lab}-") for lab in g.labels]
         groups.append((plus, minus, v, np.linalg.norm(v, axis=1) / (cfg.still * np.sqrt(len(g.elements)))))
     ids = _choose(n, grip, groups, voc.id(STILL), cfg)
-    ids = _join_short_runs(ids, max(1, int(round(cfg.min_run_s * spec.control_hz))))
+    ids = _join_short_runs(ids, max(1, int(round(cfg.min_run_s * spec.control_hz))), voc.id(STILL))
     return Primitives(ids, voc.names, voc.descriptions)
 
 
@@ -282,6 +284,21 @@ def hysteresis(x: np.ndarray, high: float, low: float) -> np.ndarray:
     return out
 
 
+def valleys(speed: np.ndarray, moving: np.ndarray, fraction: float) -> np.ndarray:
+    """Where a moving stretch slows below `fraction` of the lower of its peaks before and after: two moves that follow
+    each other without a stop (each starts and ends at rest) are two runs, with a pause between them."""
+    out = np.zeros(len(speed), bool)
+    m = moving.astype(np.int8)
+    starts = np.flatnonzero(np.diff(np.r_[0, m]) == 1)
+    ends = np.flatnonzero(np.diff(np.r_[m, 0]) == -1) + 1
+    for s, e in zip(starts, ends):
+        x = speed[s:e]
+        before = np.maximum.accumulate(x)
+        after = np.maximum.accumulate(x[::-1])[::-1]
+        out[s:e] = x < fraction * np.minimum(before, after)
+    return out
+
+
 def _choose(n, grip, groups, still_id, cfg: PrimitiveConfig) -> np.ndarray:
     """Per step, the primitive: a moving gripper first, then the fastest moving group's fastest element (each kept
     until another is `switch` times faster)."""
@@ -290,7 +307,10 @@ def _choose(n, grip, groups, still_id, cfg: PrimitiveConfig) -> np.ndarray:
     closing = [hysteresis(-s, 1.0, lo).tolist() for *_, s in grip]
     opening = [hysteresis(s, 1.0, lo).tolist() for *_, s in grip]
     g_speed = [np.abs(s).tolist() for *_, s in grip]
-    moving = [hysteresis(s, 1.0, lo).tolist() for *_, s in groups]
+    moving = []
+    for *_, s in groups:
+        m = hysteresis(s, 1.0, lo)
+        moving.append((m & ~valleys(s, m, cfg.valley)).tolist())
     speeds = [s.tolist() for *_, s in groups]
     absv = [np.abs(v).tolist() for _, _, v, _ in groups]
     pos = [(v > 0).tolist() for _, _, v, _ in groups]
@@ -321,17 +341,20 @@ def _choose(n, grip, groups, still_id, cfg: PrimitiveConfig) -> np.ndarray:
     return out
 
 
-def _join_short_runs(ids: np.ndarray, min_len: int) -> np.ndarray:
+def _join_short_runs(ids: np.ndarray, min_len: int, keep: int) -> np.ndarray:
     """Runs shorter than min_len steps join a neighbour (the one on both sides when they agree, else the longer),
-    shortest first, so a flicker inside a move disappears and a real event stays."""
+    shortest first, so a flicker between two elements or a blip above the noise disappears. Runs of `keep` (still)
+    stay however short: every speed fell back to the noise there, and a stop between two moves is what tells them
+    apart."""
     if min_len <= 1 or len(ids) == 0:
         return ids
     starts = np.r_[0, np.flatnonzero(np.diff(ids)) + 1].tolist()
     runs = [[int(ids[s]), e - s] for s, e in zip(starts, starts[1:] + [len(ids)])]
     while len(runs) > 1:
-        k = min(range(len(runs)), key=lambda i: runs[i][1])
-        if runs[k][1] >= min_len:
+        short = [i for i in range(len(runs)) if runs[i][0] != keep and runs[i][1] < min_len]
+        if not short:
             break
+        k = min(short, key=lambda i: runs[i][1])
         left = runs[k - 1] if k > 0 else None
         right = runs[k + 1] if k + 1 < len(runs) else None
         if left and right and left[0] == right[0]:
