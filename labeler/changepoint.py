@@ -54,7 +54,7 @@ import cv2
 import numpy as np
 
 from collector import Episode, EpisodeError
-from collector.format.primitives import direction, velocity
+from collector.format.primitives import direction, short_name, state_at_steps, velocity
 from collector.format.stages import labels_from_boundaries
 
 from .store import label_each, load_target, select_rows
@@ -74,9 +74,10 @@ class ChangepointConfig:
     moves: bool = False            # segment the measured moves (continuous actions) instead of the named actions
     smooth_s: float = 0.5          # continuous vectors: moving average before the velocities, seconds
     direction_weight: float = 9.0  # continuous vectors: the joints' direction of motion
-    gripper_weight: float = 1.0    # continuous vectors: the gripper's velocity (z-scored)
+    gripper_weight: float = 1.0    # continuous vectors: each gripper's closing and opening (z-scored velocity)
     state_weight: float = 1.0      # continuous vectors: the state's direction of motion, where there is a state
     still: float = 4.0             # continuous vectors: speed (noise units per element) below which nothing moves
+    stop_weight: float = 100.0     # continuous vectors: what a boundary costs while everything moves (0 at a stop)
 
     @property
     def vector_author(self) -> str:
@@ -229,52 +230,71 @@ def segment(actions, spec, cfg: ChangepointConfig = ChangepointConfig(), sensors
 # ---------------------------------------------------------------- continuous action vectors
 
 def vector_features(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()
-                    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+                    ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
     """Per control step: the features (n, F) of a continuous action vector (and the state, where recorded), whether
-    anything moves, and the features' names (see the module's docstring)."""
+    anything moves, the features' names and the speed (0 still .. 1 moving; see the module's docstring)."""
     vec = spec.action_vector
     values = ep.action_values()
     if values.shape[1] != vec.size:
         raise EpisodeError(f"{ep.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
                            f"names {vec.size}")
+    states = state_at_steps(ep) if spec.state is not None and cfg.state_weight > 0 else None
+    return features_of_vectors(spec, values, states, cfg)
+
+
+def features_of_vectors(spec, values: np.ndarray, states: np.ndarray | None = None,
+                        cfg: ChangepointConfig = ChangepointConfig()
+                        ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
+    """vector_features of action vectors (n, D) and the state at each step (n, D') or None."""
+    vec = spec.action_vector
     w = max(1, int(round(cfg.smooth_s * spec.control_hz)))
-    grip = vec.index(vec.gripper) if vec.gripper else None
-    joints = [k for k in range(vec.size) if k != grip]
+    grips = [vec.index(g) for g in vec.grippers]
+    joints = tuple(n for n in vec.names if n not in vec.grippers)
+    groups = vec.groups or ((("", joints),) if joints else ())
     v = velocity(values, vec.mode, w)
     cols, names = [], []
     moving = np.zeros(len(values), bool)
-    if joints:
-        u, moving = direction(v[:, joints], cfg.still)
+    for g, elements in groups:   # each part of the robot its own direction: one arm's move is not the other's
+        u, m = direction(v[:, [vec.index(e) for e in elements]], cfg.still)
         cols.append(cfg.direction_weight ** 0.5 * u)
-        names.append("direction")
-    if grip is not None:
-        cols.append(cfg.gripper_weight ** 0.5 * zscore(v[:, [grip]]))
-        moving = moving | (np.abs(v[:, grip]) > cfg.still)
-        names.append("gripper")
-    if spec.state is not None and "state" in ep.streams and ep.streams["state"].count and cfg.state_weight > 0:
-        t_state, states = ep.vectors("state")
-        at = np.maximum(np.searchsorted(t_state, ep.times("action").astype(np.int64), side="right") - 1, 0)
-        sg = spec.state.index(spec.state.gripper) if spec.state.gripper else None
-        keep = [k for k in range(states.shape[1]) if k != sg]
-        if keep:
-            u, _ = direction(velocity(states[at][:, keep], "position", w), cfg.still)
+        moving |= m
+        names.append(f"{g} direction" if vec.groups else "direction")
+    for g, k in zip(vec.grippers, grips):   # closing and opening: two events, each a feature of its own
+        z = zscore(v[:, [k]])[:, 0]
+        cols.append(cfg.gripper_weight ** 0.5 * np.column_stack([np.maximum(-z, 0), np.maximum(z, 0)]))
+        moving = moving | (np.abs(v[:, k]) > cfg.still)
+        word = "gripper" if len(grips) == 1 else short_name(g)
+        names += [f"{word} close", f"{word} open"]
+    if states is not None and cfg.state_weight > 0:
+        st = spec.state
+        parts = [(g, e) for g, e in groups if all(x in st.names for x in e)] if vec.groups else []
+        if len(parts) != len(groups) or not parts:   # the state's own elements, as one part
+            parts = [("", tuple(n for n in st.names if n not in st.grippers))] if len(st.names) > len(st.grippers) \
+                else []
+        for g, elements in parts:
+            u, _ = direction(velocity(states[:, [st.index(e) for e in elements]], "position", w), cfg.still)
             cols.append(cfg.state_weight ** 0.5 * u)
-            names.append("state direction")
+            names.append(f"{g} state direction" if g else "state direction")
     feats = np.hstack(cols) if cols else np.zeros((len(values), 0))
-    return feats, moving, names
+    speed = np.minimum(np.linalg.norm(v, axis=1) / (cfg.still * np.sqrt(max(vec.size, 1))), 1.0)
+    return feats, moving, names, speed
 
 
 def segment_vectors(features: np.ndarray, moving: np.ndarray, num_stages: int,
-                    cfg: ChangepointConfig = ChangepointConfig()) -> list[int]:
-    """S-1 boundaries cutting the span from the first moving step to the last by the Gaussian cost."""
+                    cfg: ChangepointConfig = ChangepointConfig(), speed: np.ndarray | None = None) -> list[int]:
+    """S-1 boundaries cutting the span from the first moving step to the last by the Gaussian cost, each boundary
+    costing `stop_weight` times the speed (0..1) at its step where `speed` is given."""
     n = len(features)
     idx = np.flatnonzero(moving)
     lo, hi = (int(idx[0]), int(idx[-1]) + 1) if len(idx) >= num_stages else (0, n)
     x = features[lo:hi]
+    at = np.r_[speed[lo:hi], 0.0] * cfg.stop_weight if speed is not None else np.zeros(hi - lo + 1)
 
     def costs(grid, c):
         length = grid[None, :] - grid[:, None]
-        return np.where(length >= c.min_size, gaussian_costs(x, grid), np.inf)
+        boundary = at[grid]
+        boundary[-1] = 0.0          # the last stage ends with the span, not at a boundary
+        return np.where(length >= c.min_size, gaussian_costs(x, grid) + boundary[None, :], np.inf)
     return cut(n, num_stages, lo, hi, costs, cfg)
 
 
@@ -303,16 +323,18 @@ def step_moves(ep: Episode, spec, within_weight: float = 0.1) -> np.ndarray:
 
 def vector_labels(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()):
     """Labels of an episode whose actions are continuous vectors, and the revision's info."""
-    feats, moving, names = vector_features(ep, spec, cfg)
+    feats, moving, names, speed = vector_features(ep, spec, cfg)
     if cfg.sensors:
         extra, sens_names = sensor_features(ep, spec)
         if extra.shape[1] and len(extra) == len(feats):
             feats, names = np.hstack([feats, cfg.sensor_weight ** 0.5 * zscore(extra)]), names + sens_names
-    bounds = segment_vectors(feats, moving, spec.num_stages, cfg)
+    bounds = segment_vectors(feats, moving, spec.num_stages, cfg, speed)
     info = {"method": "optimal partition, Gaussian cost on the action vector's direction of motion"
-                      + (" and the gripper's velocity" if spec.action_vector.gripper else ""),
+                      + (" and the gripper's closing and opening" if spec.action_vector.grippers else "")
+                      + ", boundaries costing the speed at them",
             "features": names, "boundaries": bounds, "smooth_s": cfg.smooth_s, "still": cfg.still,
             "direction_weight": cfg.direction_weight, "gripper_weight": cfg.gripper_weight,
+            "stop_weight": cfg.stop_weight,
             "state_weight": cfg.state_weight if "state direction" in names else 0.0,
             "sensor_weight": cfg.sensor_weight if cfg.sensors else 0.0, "min_size": cfg.min_size}
     return labels_from_boundaries(bounds, len(feats)), info

@@ -126,11 +126,16 @@ def _grippers(vec) -> tuple[str, ...]:
     return tuple(getattr(vec, "grippers", ()) or ((vec.gripper,) if vec.gripper else ()))
 
 
-def _labels(vec, elements, pose) -> tuple[str, ...]:
+def _labels(vec, elements, pose, group: str = "") -> tuple[str, ...]:
+    """What a group's primitives call its elements: x, y, z for a pose, else the short names, less the group's own
+    name in front (`left_elbow_flex` of group `left` is `elbow_flex`) where that keeps them apart."""
     axis = dict(zip(pose or (), "xyz"))
     shorts = [short_name(e) for e in vec.names]
-    unique = len(set(shorts)) == len(shorts)
-    return tuple(axis.get(e) or (short_name(e) if unique else e) for e in elements)
+    names = dict(zip(vec.names, shorts if len(set(shorts)) == len(shorts) else vec.names))
+    out = [axis.get(e) or names[e] for e in elements]
+    bare = [x[len(group) + 1:] if group and x.startswith(group) and x[len(group):len(group) + 1] in "_." and
+            len(x) > len(group) + 1 else x for x in out]
+    return tuple(bare if len(set(bare)) == len(bare) else out)
 
 
 def vocabulary(actions=(), action_vector=None, state=None) -> Vocabulary:
@@ -152,7 +157,7 @@ def vocabulary(actions=(), action_vector=None, state=None) -> Vocabulary:
         pose = pose_elements(vec)
         declared = getattr(vec, "groups", ())
         if declared:
-            groups = [Group(name, tuple(els), _labels(vec, els, pose)) for name, els in declared]
+            groups = [Group(name, tuple(els), _labels(vec, els, pose, name)) for name, els in declared]
         elif pose:
             groups = [Group("ee", free, _labels(vec, free, pose))]
         elif pose_elements(state):

@@ -119,8 +119,10 @@ class Vector:
     groups: tuple[tuple[str, tuple[str, ...]], ...] = ()
     pose: tuple[str, ...] | None = None
 
-    def __post_init__(self):
-        if self.gripper and not self.grippers:
+    def __post_init__(self):   # `gripper` decides: none means none, another one replaces the list
+        if not self.gripper:
+            object.__setattr__(self, "grippers", ())
+        elif self.gripper not in self.grippers:
             object.__setattr__(self, "grippers", (self.gripper,))
 
     @property

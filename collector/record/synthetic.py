@@ -208,26 +208,49 @@ def encode_video(frames, fmt: str, rate_hz: float, gop_s: float = 1.0) -> tuple[
 
 
 PICK_PLACE_STAGES = ("reach", "grasp", "transport", "release")
+# the first five joints of an arm as the SO-101's (shoulder pan and lift, elbow, wrist flex and roll); more joints
+# move like a wrist's
+ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
 
 
-def pick_and_place(seed: int = 0, control_hz: float = 30.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A scripted pick and place by a 6-joint arm in joint space (tests/data/specs/so101_pick.toml: five joints in
-    degrees, the gripper's opening in percent) whose stages are known: (actions (n, 6), states (n, 6), truth (n,)).
+def pick_and_place(seed: int = 0, control_hz: float = 30.0, joints: int = 5, arms: int = 1
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A scripted pick and place in joint space whose stages are known: (actions (n, D), states (n, D), truth (n,)).
+    By default a 6-joint arm (tests/data/specs/so101_pick.toml: five joints in degrees, the gripper's opening in
+    percent); `joints` per arm and `arms` side by side give other robots (pick_and_place_spec writes their specs):
+    each arm's elements are its joints, then its gripper, and the arms pick and place at once, each its own object.
 
     Reach: from a still start to above the object, the gripper opening on the way; grasp: down to it, the gripper
     closing; transport: up, over and down to the box in one sweep; release: the gripper opening and the arm backing
     off, then still. Every move follows a minimum-jerk profile with its own random duration and target (the arm
     pauses only where the task does: before and after closing or opening the gripper), the commands carry an
     operator's slow tremor and sensor noise, and the state follows the commands two steps late."""
+    if joints < 1 or arms < 1:
+        raise ValueError("an arm needs a joint, and a robot an arm")
     rng = np.random.default_rng(seed)
-    home = np.array([0.0, -90.0, 90.0, 60.0, 0.0, 5.0]) + rng.normal(0, [4, 3, 3, 3, 4, 1])
-    above = home + np.array([rng.uniform(-60, -20), rng.uniform(25, 45), rng.uniform(-45, -25),
-                             rng.uniform(-15, 5), rng.uniform(-30, 30), 0.0])
-    opened = rng.uniform(55, 90)
-    down = above + np.array([0.0, rng.uniform(6, 12), rng.uniform(-10, -4), rng.uniform(2, 8), 0.0, 0.0])
-    box = above + np.array([rng.uniform(50, 90), rng.uniform(-8, 4), rng.uniform(0, 12), rng.uniform(-10, 10),
-                            rng.uniform(-20, 20), 0.0])
-    lift = np.array([0.0, -rng.uniform(10, 20), rng.uniform(5, 12), 0.0, 0.0, 0.0])   # the sweep's arc
+    extra = joints - min(joints, 5)
+
+    def per_joint(first5, more):   # the SO-101's five, cut or extended like a wrist joint
+        return list(first5[:joints]) + [more] * extra
+
+    width = joints + 1
+    grips = [a * width + joints for a in range(arms)]
+    home, above, down, box, lift, opened = [], [], [], [], [], []
+    for _ in range(arms):
+        h = np.r_[per_joint([0.0, -90.0, 90.0, 60.0, 0.0], 0.0), 5.0] + \
+            rng.normal(0, per_joint([4, 3, 3, 3, 4], 3) + [1])
+        a = h + np.r_[[rng.uniform(lo, hi) for lo, hi in per_joint([(-60, -20), (25, 45), (-45, -25), (-15, 5),
+                                                                     (-30, 30)], (-20, 20))], 0.0]
+        o = rng.uniform(55, 90)
+        d = a + np.r_[[rng.uniform(lo, hi) if hi else 0.0 for lo, hi in per_joint([(0, 0), (6, 12), (-10, -4),
+                                                                                   (2, 8), (0, 0)], (0, 0))], 0.0]
+        b = a + np.r_[[rng.uniform(lo, hi) for lo, hi in per_joint([(50, 90), (-8, 4), (0, 12), (-10, 10),
+                                                                    (-20, 20)], (-10, 10))], 0.0]
+        lf = np.r_[[-rng.uniform(10, 20) if k == 1 else rng.uniform(5, 12) if k == 2 else 0.0
+                    for k in range(joints)] if joints > 1 else [0.0], 0.0][:width]   # the sweep's arc
+        home.append(h), above.append(a), opened.append(o), down.append(d), box.append(b), lift.append(lf)
+    home, above, down, box, lift = (np.concatenate(x) for x in (home, above, down, box, lift))
+    opened = np.array(opened)
     path, truth = [home], [0]
 
     def move(to, seconds, stage, grip=None, grip_until=1.0, arc=None):
@@ -235,35 +258,83 @@ def pick_and_place(seed: int = 0, control_hz: float = 30.0) -> tuple[np.ndarray,
         steps = max(2, int(round(seconds * control_hz)))
         tau = np.arange(1, steps + 1) / steps
         goal = np.array(to, np.float64)
-        goal[5] = start[5] if grip is None else grip
+        goal[grips] = start[grips] if grip is None else grip
         for x in tau:
             q = start + _min_jerk(x) * (goal - start)
-            q[5] = start[5] + _min_jerk(min(x / grip_until, 1.0)) * (goal[5] - start[5])
+            q[grips] = start[grips] + _min_jerk(min(x / grip_until, 1.0)) * (goal[grips] - start[grips])
             if arc is not None:
                 q = q + np.sin(np.pi * _min_jerk(x)) * arc
             path.append(q)
             truth.append(stage)
 
+    def closed():
+        return rng.uniform(5, 20) if arms == 1 else rng.uniform(5, 20, arms)
+    back = np.concatenate([np.r_[per_joint([0, -10.0, 8.0, 0, 0], 0.0), 0.0] for _ in range(arms)])
     move(home, rng.uniform(0.2, 0.8), 0)                                     # still before the task
     move(above, rng.uniform(1.5, 3.0), 0, grip=opened, grip_until=rng.uniform(0.3, 0.7))
     move(down, rng.uniform(0.5, 1.0), 1)
     move(down, rng.uniform(0.1, 0.3), 1)
-    move(down, rng.uniform(0.4, 0.8), 1, grip=rng.uniform(5, 20))
+    move(down, rng.uniform(0.4, 0.8), 1, grip=closed())
     move(down, rng.uniform(0.1, 0.4), 1)
     move(box, rng.uniform(2.0, 3.5), 2, arc=lift)
     move(box, rng.uniform(0.0, 0.3), 3)
     move(box, rng.uniform(0.3, 0.6), 3, grip=opened)
-    move(box + np.array([0, -10.0, 8.0, 0, 0, 0]), rng.uniform(0.5, 1.0), 3)
+    move(box + back, rng.uniform(0.5, 1.0), 3)
     move(path[-1], rng.uniform(0.2, 0.8), 3)                                 # still after it
     clean = np.array(path)
-    n = len(clean)
-    walk = np.cumsum(rng.normal(0, 0.15, (n, 6)), axis=0)   # the tremor: a random walk less its 1 s average
+    n, dims = clean.shape
+    walk = np.cumsum(rng.normal(0, 0.15, (n, dims)), axis=0)   # the tremor: a random walk less its 1 s average
     kernel = np.ones(int(control_hz)) / int(control_hz)
-    tremor = np.column_stack([walk[:, j] - np.convolve(walk[:, j], kernel, "same") for j in range(6)])
-    actions = clean + tremor + rng.normal(0, 0.2, (n, 6))
-    actions[:, 5] = np.clip(actions[:, 5], 0, 100)
-    states = np.vstack([actions[:1], actions[:1], actions[:-2]]) + rng.normal(0, 0.2, (n, 6))
+    tremor = np.column_stack([walk[:, j] - np.convolve(walk[:, j], kernel, "same") for j in range(dims)])
+    actions = clean + tremor + rng.normal(0, 0.2, (n, dims))
+    actions[:, grips] = np.clip(actions[:, grips], 0, 100)
+    states = np.vstack([actions[:1], actions[:1], actions[:-2]]) + rng.normal(0, 0.2, (n, dims))
     return actions, states, np.array(truth, np.int64)
+
+
+def pick_and_place_spec(joints: int = 5, arms: int = 1, control_hz: float = 30.0) -> str:
+    """The spec (TOML) of pick_and_place's robot with this many joints per arm and arms: joint positions in degrees
+    and each gripper's opening in percent, action and state, no cameras; its rules over the motion primitives are
+    tests/data/specs/so101_pick.toml's, per arm group where there are two."""
+    from ..format.spec import _toml
+    names = [f"joint_{k + 1}" if k >= 5 else ARM_JOINTS[k] for k in range(joints)]
+    sides = ("left", "right") if arms == 2 else tuple(f"arm{a + 1}" for a in range(arms)) if arms > 1 else ("",)
+    elements, grippers, groups = [], [], {}
+    for side in sides:
+        prefix = f"{side}_" if side else ""
+        groups[side or "arm"] = [prefix + n for n in names]
+        elements += groups[side or "arm"] + [f"{prefix}gripper"]
+        grippers.append(f"{prefix}gripper")
+    units = _toml(["percent" if e in grippers else "deg" for e in elements])
+    grip = _toml(grippers[0] if arms == 1 else grippers)
+    parts = " + ".join(sides) if arms > 1 else "arm"
+    group_line = "groups = { " + ", ".join(f"{g} = {_toml(e)}" for g, e in groups.items()) + " }\n" if arms > 1 else ""
+    moving = _toml(list(groups))
+    return f"""name = "pick_{arms}x{joints + 1}"
+control_hz = {float(control_hz)!r}
+stages = ["reach", "grasp", "transport", "release"]
+description = \"\"\"
+A robot of {arms} arm(s) with {joints} joints and a gripper each ({parts}) picks an object and places it in a box.
+\"\"\"
+
+[action]
+names = {_toml(elements)}
+units = {units}
+gripper = {grip}
+mode = "position"
+{group_line}
+[state]
+names = {_toml(elements)}
+units = {units}
+gripper = {grip}
+
+[rules.pick]
+boundaries = [
+  {{ enters = "grasp", after = {moving}, primitives = ["still"] }},
+  {{ enters = "transport", after = ["* close"], primitives = {_toml(["still"] + list(groups))} }},
+  {{ enters = "release", primitives = ["* open"] }},
+]
+"""
 
 
 def _min_jerk(x: float) -> float:

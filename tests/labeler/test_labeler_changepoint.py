@@ -79,7 +79,8 @@ def test_changepoint_is_the_default_for_continuous_actions(tmp_path):
     assert r["episodes"] == 4 and r["accuracy"] >= 0.88 and r["worst_boundary_error"] <= 30, r
     rev = ds.catalog.newest("pick-0", "changepoint")
     assert rev.author == "changepoint:dp-vectors"
-    assert rev.info["features"] == ["direction", "gripper", "state direction"] and len(rev.info["boundaries"]) == 3
+    assert rev.info["features"] == ["direction", "gripper close", "gripper open", "state direction"]
+    assert len(rev.info["boundaries"]) == 3
     # without a state, and without a named gripper, it still cuts (the joints' direction alone)
     plain = replace(spec, state=None, action_vector=replace(spec.action_vector, gripper=None))
     with Episode(ds.path_of(ds.catalog.episode("pick-1"))) as ep:
