@@ -23,24 +23,32 @@ down-weighted by --within-weight.
 
 Continuous action vectors (any robot: a spec whose [action] is a vector, the default there, no flag needed): the
 vector of each step, and the /state vector where the episode has one, cut by a Gaussian within-segment cost (the
-squared error about each segment's mean) on per-step features:
-  direction  the direction of motion of the joints (every element but the gripper): each element's velocity (the
-             step's difference of the values smoothed over `smooth_s`; a delta or velocity vector's values
-             themselves) in units of its own noise (the robust spread of what the smoothing takes off), as a vector
-             v, taken as v / sqrt(|v|^2 + c^2) with c = `still` per element: a unit vector while the arm moves, 0
-             while it is still. Its length does not count, so one move is one segment however its speed rises and
-             falls (a velocity itself splits a bell-shaped move into its acceleration and its deceleration).
-  gripper    the gripper element's velocity, z-scored within the episode (closing < 0 < opening), where the spec
-             names a `gripper`: grasping and releasing are events of their own.
-  state      the state's direction of motion, the same way, at `state_weight` (what the robot did, beside what it
-             was told).
-As with named actions, the still steps before the first movement and after the last belong to the first and the last
-stage and are not cut. Measured on synthetic 6-joint pick-and-place demonstrations (collector.record.synthetic
-.pick_and_place: reach, grasp, transport, release, with minimum-jerk moves, tremor and noise; bench/label_arm.py):
-92.2 % of the frames against the truth on 20 episodes (and on 20 others), F1@25 100; most of the error is the
-reach's end, whose last approach continues the reach's direction. Tried and worse: z-scored velocities (55-76 %:
-they split each move at its peak speed), the gripper's opening as a level (it opens during the reach as well as at
-the release), each segment's own variance in the Gaussian (82-87 %).
+squared error about each segment's mean) on per-step features, for any number of joints, arms and grippers:
+  direction  the direction of motion of each part of the robot (the spec's [action] groups, else every element but
+             the grippers as one): each element's velocity (collector.format.primitives.velocity: the step's
+             difference of the values smoothed over `smooth_s`, a delta or velocity vector's values themselves, in
+             units of its own noise), as a vector v, taken as v / sqrt(|v|^2 + c^2) with c = `still` per element: a
+             unit vector while the part moves, 0 while it is still. Its length does not count, so one move is one
+             segment however its speed rises and falls (a velocity itself splits a bell-shaped move into its
+             acceleration and its deceleration). One direction per group keeps one arm's move from blurring into the
+             other's: two arms side by side are two parts.
+  gripper    each gripper's closing and opening, two features of their own (the negative and the positive part of
+             its velocity, z-scored within the episode): grasping and releasing are events, not a level.
+  state      the state's direction of motion (per group where the state has the groups' elements), at
+             `state_weight` (what the robot did, beside what it was told).
+A boundary also costs `stop_weight` times the robot's speed at it (0 where everything is still, 1 from the `still`
+threshold up): demonstrations change stage where the arm stops between moves, and where it never stops every cut
+costs the same. As with named actions, the still steps before the first movement and after the last belong to the
+first and the last stage and are not cut. Measured on synthetic pick-and-place demonstrations
+(collector.record.synthetic.pick_and_place: reach, grasp, transport, release, with minimum-jerk moves, tremor and
+noise; bench/label_arm.py, 20 episodes from seed 0 / from seed 20): a 6-element SO-101 arm 94.7 / 93.5 % of the
+frames against the truth (92.2 / 90.2 before the stop cost and the split gripper), 8 elements (7 joints) 94.4 / 93.6
+(92.8 / 92.1), two arms of 14 elements 95.0 / 93.8 (88.1 / 88.6 with one direction for both arms and one gripper);
+F1@25 100. Most of the error is the reach's end, whose last approach continues the reach's direction. Tried and
+worse: z-scored velocities (55-76 %: they split each move at its peak speed), the gripper's opening as a level (it
+opens during the reach as well as at the release), each segment's own variance in the Gaussian (82-87 %), the
+primitives (collector.format.primitives) one-hot as features (90-92 %), a stop cost of 300 or more (cuts forced into
+the wrong stop).
 
 Optional sensor features (--sensors): per-step audio RMS and mean frame-to-frame change of each image/depth
 stream, z-scored per episode, added as a Gaussian cost (within-segment squared error) with a small weight. On

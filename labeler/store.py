@@ -70,7 +70,8 @@ def needs_named_actions(spec, what: str):
     if not spec.discrete:
         names = ", ".join(spec.action_vector.names) if spec.action_vector else ""
         raise SpecError(f"{spec.path}: {what} needs named actions for now: task {spec.name}'s actions are "
-                        f"continuous vectors ({names}); label it with 'msbot label changepoint'")
+                        f"continuous vectors ({names}); label it with 'msbot label changepoint', or by rules over its "
+                        "motion primitives ('msbot label primitives' prints them)")
 
 
 def store(ds: Dataset, episode_id: str, labels, source: str, author: str, info: dict) -> Revision | None:

@@ -82,7 +82,7 @@ def test_bad_encoding_is_one_line_before_anything_is_recorded(tmp_path, enc, nee
 
 @pytest.fixture(scope="module")
 def arm(tmp_path_factory):
-    """A dataset of a joint-space arm (continuous action and state vectors, no rules), with truth labels."""
+    """A dataset of a joint-space arm (continuous action and state vectors), with truth labels."""
     import numpy as np
 
     from collector import Dataset, load_task
@@ -97,8 +97,6 @@ def arm(tmp_path_factory):
 
 
 ARM_REFUSALS = [
-    (["label", "rules", "{ds}"], "task so101_pick has no rule sets; label it by change points or an LLM, or add "
-                                 "a [rules.NAME] table"),
     (["label", "llm", "{ds}", "--backend", "openai", "--model", "m", "--base-url", "http://127.0.0.1:9/v1"],
      "LLM labelling needs named actions for now"),
     (["label", "prompt", "{ds}", "arm-0"], "an LLM prompt needs named actions for now"),
@@ -109,8 +107,7 @@ ARM_REFUSALS = [
 ]
 
 
-@pytest.mark.parametrize("cmd, needle", ARM_REFUSALS, ids=["rules", "llm", "prompt-dataset", "prompt-file", "trainset",
-                                                           "train"])
+@pytest.mark.parametrize("cmd, needle", ARM_REFUSALS, ids=["llm", "prompt-dataset", "prompt-file", "trainset", "train"])
 def test_what_needs_named_actions_refuses_a_continuous_task(arm, cmd, needle):
     from collector import Dataset
     with Dataset(arm) as ds:

@@ -12,7 +12,8 @@ for every episode of the task (so rules can name them and a parser can check the
 Groups are the spec's `[action] groups` (every element but the grippers in one of them); without groups, an
 end-effector position (elements named x, y, z, or the three a vector's `pose` names, in the action or else the state)
 makes one group `ee` whose elements read x, y, z (`ee z-`), and otherwise every element but the grippers is one group
-`arm`. Element names lose a LeRobot `.pos` suffix in primitive names.
+`arm`. Element names lose a LeRobot `.pos` suffix in primitive names, and their group's name in front
+(`left_elbow_flex` of group `left` is `left elbow_flex+`).
 
 Per step, speeds are in units of each element's own noise (`velocity`), so one threshold (`still`) fits joints in
 degrees, positions in metres and a gripper in percent. A gripper moving is the step's primitive before any group
@@ -190,7 +191,7 @@ def velocity(values: np.ndarray, mode: str, w: int) -> np.ndarray:
     """Each element's smoothed velocity per step in units of its own noise: the difference of the values (a delta or
     velocity vector: the values), averaged over w steps, divided by the robust spread of what the averaging takes
     off (scaled to the average's own noise). The spread is at least the element's resolution (its smallest change)
-    over sqrt(w): a quantised encoder that sits still has no spread, and one tick is not a move."""
+    over w: a quantised encoder that sits still has no spread, and one tick is not a move (a tick every step is)."""
     values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
     raw = values if mode in ("delta", "velocity") else np.vstack([np.zeros((1, values.shape[1])),
                                                                    np.diff(values, axis=0)])
@@ -199,7 +200,7 @@ def velocity(values: np.ndarray, mode: str, w: int) -> np.ndarray:
     noise = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0) / np.sqrt(w) if len(r) else \
         np.zeros(values.shape[1])
     steps = np.abs(raw)
-    quantum = np.array([np.min(c[c > 0]) if (c > 0).any() else 0.0 for c in steps.T]) / np.sqrt(w)
+    quantum = np.array([np.min(c[c > 0]) if (c > 0).any() else 0.0 for c in steps.T]) / w
     return v / np.maximum(np.maximum(noise, quantum), 1e-9)
 
 
