@@ -21,7 +21,8 @@ degrees, positions in metres and a gripper in percent. A gripper moving is the s
 element and that element's sign. Hysteresis keeps the primitive while it still holds at `release` times the
 threshold (and reaches back to where its speed rose above that level), a group slowing to a `valley` between two
 peaks pauses there (two moves, each from rest to rest, that follow without a stop), another element or group takes
-over only when `switch` times faster, and runs shorter than `min_run_s` join their neighbour (a stop stays). So noise and a move's rising and falling speed give one run per move.
+over only when `switch` times faster, and runs shorter than `min_run_s` join their neighbour (a stop stays). So
+noise and a move's rising and falling speed give one run per move.
 """
 from __future__ import annotations
 
@@ -31,12 +32,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import EpisodeError
+
 STILL = "still"
 POSE_NAME = re.compile(r"^(?:(?:ee|eef|tcp|end_effector)[._])?([xyz])(?:[._](?:pos|position))?$", re.IGNORECASE)
 SUFFIX = re.compile(r"[._](?:pos|position)$")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Primitives:
     """One primitive id per control step, into `names` (and their `descriptions`): for a spec of named actions the
     action ids, names and descriptions themselves."""
@@ -98,7 +101,7 @@ class PrimitiveConfig:
     still: float = 2.5         # speed (noise units per element, RMS over a group) above which it moves
     release: float = 0.6       # a move spans the steps above this fraction of `still` around its passing it
     switch: float = 1.5        # another element or group takes over only when this many times faster
-    valley: float = 0.3        # a group slowing below this fraction of the peaks on both sides stops between moves
+    valley: float = 0.5        # a group slowing below this fraction of the peaks on both sides stops between moves
     min_run_s: float = 0.2     # shorter runs join a neighbour
 
 
@@ -145,7 +148,9 @@ def vocabulary(actions=(), action_vector=None, state=None) -> Vocabulary:
         return Vocabulary(tuple(a.name for a in actions), tuple(a.description for a in actions))
     names, descs = [STILL], ["nothing moves"]
     grippers = []
-    source, grip_elems = ("action", _grippers(action_vector)) if _grippers(action_vector) else ("state", _grippers(state))
+    source, grip_elems = ("action", _grippers(action_vector))
+    if not grip_elems:   # a gripper only the state reports
+        source, grip_elems = "state", _grippers(state)
     for g in grip_elems:
         word = "gripper" if len(grip_elems) == 1 else short_name(g)
         grippers.append((word, g, source))
@@ -226,8 +231,7 @@ def state_at_steps(ep) -> np.ndarray | None:
 def episode_primitives(spec, ep, cfg: PrimitiveConfig = PrimitiveConfig()) -> Primitives:
     """The primitives of an open episode under a spec: its named actions, or those of its action vectors."""
     if spec.discrete:
-        return Primitives(ep.actions(), *spec_vocabulary(spec)[:2])
-    from ..errors import EpisodeError
+        return Primitives(ep.actions(), spec.vocabulary.names, spec.vocabulary.descriptions)
     values = ep.action_values()
     if values.shape[1] != spec.action_vector.size:
         raise EpisodeError(f"{ep.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
@@ -237,11 +241,6 @@ def episode_primitives(spec, ep, cfg: PrimitiveConfig = PrimitiveConfig()) -> Pr
         raise EpisodeError(f"{ep.path}: /state vectors of {states.shape[1]} values; task {spec.name}'s [state] "
                            f"names {spec.state.size}")
     return vector_primitives(spec, values, states, cfg)
-
-
-def spec_vocabulary(spec) -> tuple[tuple[str, ...], tuple[str, ...], Vocabulary]:
-    v = spec.vocabulary
-    return v.names, v.descriptions, v
 
 
 def vector_primitives(spec, actions: np.ndarray, states: np.ndarray | None = None,

@@ -5,8 +5,9 @@ what a control step's action is: named discrete actions (with key bindings and C
 teleoperation), a continuous vector (`[action]`: joint positions, a gripper opening, end-effector moves; any robot),
 or both. `[state]` names the robot's proprioception vector the same way. Rule sets place stage boundaries in the
 sequence of motion primitives (collector.format.primitives: the named actions themselves, or for a vector what moves
-and which way, the gripper closing or opening); a spec without rules is valid. Nothing else in the toolkit knows a task by name: a new task
-is a new spec file, and every importer writes a starting one from its source's own metadata (`spec_text`).
+and which way, the gripper closing or opening); a spec without rules is valid. Nothing else in the toolkit knows a
+task by name: a new task is a new spec file, and every importer writes a starting one from its source's own
+metadata (`spec_text`).
 """
 from __future__ import annotations
 

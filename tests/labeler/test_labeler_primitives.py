@@ -11,7 +11,7 @@ from labeler_testkit import POURING, ids
 
 from collector import Dataset, Episode, SpecError, load_task, parse_task
 from collector.cli import main
-from collector.format.primitives import episode_primitives, vector_primitives
+from collector.format.primitives import PrimitiveConfig, episode_primitives, vector_primitives
 from collector.format.spec import spec_text
 from collector.format.stages import rule_boundaries
 from collector.record.synthetic import make_episode, pick_and_place, pick_and_place_spec
@@ -98,13 +98,16 @@ def test_noise_and_a_move_without_a_stop_between(tmp_path):
     rng = np.random.default_rng(1)
     # noise alone is still, however long
     assert vector_primitives(spec, rng.normal(0, 0.3, (300, 6))).runs() == [("still", 0, 300)]
-    # two moves of one joint, the second right after the first (each from rest to rest): two runs, a stop between
-    s = JERK(np.arange(1, 31) / 30)
+    # two quick moves of one joint, the second right after the first (each from rest to rest, half a second): the
+    # smoothed speed only dips between them, to a valley, and that is a stop between two runs
+    s = JERK(np.arange(1, 16) / 15)
     lift = np.r_[np.zeros(20), 20 * s, 20 + 20 * s, np.full(20, 40.0)]
     values = np.zeros((len(lift), 6))
     values[:, 1] = lift
-    names = [n for n, _, _ in vector_primitives(spec, values + rng.normal(0, 0.2, values.shape)).runs()]
+    values += rng.normal(0, 0.2, values.shape)
+    names = [n for n, _, _ in vector_primitives(spec, values).runs()]
     assert names == ["still", "arm shoulder_lift+", "still", "arm shoulder_lift+", "still"]
+    assert len(vector_primitives(spec, values, cfg=PrimitiveConfig(valley=0.0)).runs()) == 3   # one move without it
 
 
 def test_vocabulary_groups_end_effector_grippers_and_patterns():
