@@ -23,24 +23,32 @@ down-weighted by --within-weight.
 
 Continuous action vectors (any robot: a spec whose [action] is a vector, the default there, no flag needed): the
 vector of each step, and the /state vector where the episode has one, cut by a Gaussian within-segment cost (the
-squared error about each segment's mean) on per-step features:
-  direction  the direction of motion of the joints (every element but the gripper): each element's velocity (the
-             step's difference of the values smoothed over `smooth_s`; a delta or velocity vector's values
-             themselves) in units of its own noise (the robust spread of what the smoothing takes off), as a vector
-             v, taken as v / sqrt(|v|^2 + c^2) with c = `still` per element: a unit vector while the arm moves, 0
-             while it is still. Its length does not count, so one move is one segment however its speed rises and
-             falls (a velocity itself splits a bell-shaped move into its acceleration and its deceleration).
-  gripper    the gripper element's velocity, z-scored within the episode (closing < 0 < opening), where the spec
-             names a `gripper`: grasping and releasing are events of their own.
-  state      the state's direction of motion, the same way, at `state_weight` (what the robot did, beside what it
-             was told).
-As with named actions, the still steps before the first movement and after the last belong to the first and the last
-stage and are not cut. Measured on synthetic 6-joint pick-and-place demonstrations (collector.record.synthetic
-.pick_and_place: reach, grasp, transport, release, with minimum-jerk moves, tremor and noise; bench/label_arm.py):
-92.2 % of the frames against the truth on 20 episodes (and on 20 others), F1@25 100; most of the error is the
-reach's end, whose last approach continues the reach's direction. Tried and worse: z-scored velocities (55-76 %:
-they split each move at its peak speed), the gripper's opening as a level (it opens during the reach as well as at
-the release), each segment's own variance in the Gaussian (82-87 %).
+squared error about each segment's mean) on per-step features, for any number of joints, arms and grippers:
+  direction  the direction of motion of each part of the robot (the spec's [action] groups, else every element but
+             the grippers as one): each element's velocity (collector.format.primitives.velocity: the step's
+             difference of the values smoothed over `smooth_s`, a delta or velocity vector's values themselves, in
+             units of its own noise), as a vector v, taken as v / sqrt(|v|^2 + c^2) with c = `still` per element: a
+             unit vector while the part moves, 0 while it is still. Its length does not count, so one move is one
+             segment however its speed rises and falls (a velocity itself splits a bell-shaped move into its
+             acceleration and its deceleration). One direction per group keeps one arm's move from blurring into the
+             other's: two arms side by side are two parts.
+  gripper    each gripper's closing and opening, two features of their own (the negative and the positive part of
+             its velocity, z-scored within the episode): grasping and releasing are events, not a level.
+  state      the state's direction of motion (per group where the state has the groups' elements), at
+             `state_weight` (what the robot did, beside what it was told).
+A boundary also costs `stop_weight` times the robot's speed at it (0 where everything is still, 1 from the `still`
+threshold up): demonstrations change stage where the arm stops between moves, and where it never stops every cut
+costs the same. As with named actions, the still steps before the first movement and after the last belong to the
+first and the last stage and are not cut. Measured on synthetic pick-and-place demonstrations
+(collector.record.synthetic.pick_and_place: reach, grasp, transport, release, with minimum-jerk moves, tremor and
+noise; bench/label_arm.py, 20 episodes from seed 0 / from seed 20): a 6-element SO-101 arm 94.7 / 93.5 % of the
+frames against the truth (92.2 / 90.2 before the stop cost and the split gripper), 8 elements (7 joints) 94.4 / 93.6
+(92.8 / 92.1), two arms of 14 elements 95.0 / 93.8 (88.1 / 88.6 with one direction for both arms and one gripper);
+F1@25 100. Most of the error is the reach's end, whose last approach continues the reach's direction. Tried and
+worse: z-scored velocities (55-76 %: they split each move at its peak speed), the gripper's opening as a level (it
+opens during the reach as well as at the release), each segment's own variance in the Gaussian (82-87 %), the
+primitives (collector.format.primitives) one-hot as features (90-92 %), a stop cost of 300 or more (cuts forced into
+the wrong stop).
 
 Optional sensor features (--sensors): per-step audio RMS and mean frame-to-frame change of each image/depth
 stream, z-scored per episode, added as a Gaussian cost (within-segment squared error) with a small weight. On
@@ -54,6 +62,7 @@ import cv2
 import numpy as np
 
 from collector import Episode, EpisodeError
+from collector.format.primitives import direction, short_name, state_at_steps, velocity
 from collector.format.stages import labels_from_boundaries
 
 from .store import label_each, load_target, select_rows
@@ -73,9 +82,10 @@ class ChangepointConfig:
     moves: bool = False            # segment the measured moves (continuous actions) instead of the named actions
     smooth_s: float = 0.5          # continuous vectors: moving average before the velocities, seconds
     direction_weight: float = 9.0  # continuous vectors: the joints' direction of motion
-    gripper_weight: float = 1.0    # continuous vectors: the gripper's velocity (z-scored)
+    gripper_weight: float = 1.0    # continuous vectors: each gripper's closing and opening (z-scored velocity)
     state_weight: float = 1.0      # continuous vectors: the state's direction of motion, where there is a state
     still: float = 4.0             # continuous vectors: speed (noise units per element) below which nothing moves
+    stop_weight: float = 100.0     # continuous vectors: what a boundary costs while everything moves (0 at a stop)
 
     @property
     def vector_author(self) -> str:
@@ -227,82 +237,72 @@ def segment(actions, spec, cfg: ChangepointConfig = ChangepointConfig(), sensors
 
 # ---------------------------------------------------------------- continuous action vectors
 
-def _smooth(x: np.ndarray, w: int) -> np.ndarray:
-    """A centred moving average over w steps of each column (the ends padded with their values)."""
-    if w <= 1 or len(x) == 0:
-        return x
-    pad = np.pad(x, ((w // 2, w - 1 - w // 2), (0, 0)), mode="edge")
-    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(pad, axis=0)])
-    return (c[w:] - c[:-w]) / w
-
-
-def velocity(values: np.ndarray, mode: str, w: int) -> np.ndarray:
-    """Each element's smoothed velocity per step in units of its own noise: the difference of the values (a delta or
-    velocity vector: the values), averaged over w steps, divided by the robust spread of what the averaging takes
-    off (scaled to the average's own noise)."""
-    raw = values if mode in ("delta", "velocity") else np.vstack([np.zeros((1, values.shape[1])),
-                                                                   np.diff(values, axis=0)])
-    v = _smooth(raw, w)
-    r = raw - v
-    noise = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0) / np.sqrt(w)
-    return v / np.maximum(noise, 1e-9)
-
-
-def direction(v: np.ndarray, still: float) -> tuple[np.ndarray, np.ndarray]:
-    """v / sqrt(|v|^2 + c^2), c = still * sqrt(elements): a unit vector while moving, shrinking to 0 when still;
-    and whether each step moves (|v| > c)."""
-    c = still * np.sqrt(max(v.shape[1], 1))
-    speed = np.linalg.norm(v, axis=1)
-    return v / np.sqrt(speed ** 2 + c ** 2)[:, None], speed > c
-
-
 def vector_features(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()
-                    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+                    ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
     """Per control step: the features (n, F) of a continuous action vector (and the state, where recorded), whether
-    anything moves, and the features' names (see the module's docstring)."""
+    anything moves, the features' names and the speed (0 still .. 1 moving; see the module's docstring)."""
     vec = spec.action_vector
     values = ep.action_values()
     if values.shape[1] != vec.size:
         raise EpisodeError(f"{ep.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
                            f"names {vec.size}")
+    states = state_at_steps(ep) if spec.state is not None and cfg.state_weight > 0 else None
+    return features_of_vectors(spec, values, states, cfg)
+
+
+def features_of_vectors(spec, values: np.ndarray, states: np.ndarray | None = None,
+                        cfg: ChangepointConfig = ChangepointConfig()
+                        ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
+    """vector_features of action vectors (n, D) and the state at each step (n, D') or None."""
+    vec = spec.action_vector
     w = max(1, int(round(cfg.smooth_s * spec.control_hz)))
-    grip = vec.index(vec.gripper) if vec.gripper else None
-    joints = [k for k in range(vec.size) if k != grip]
+    grips = [vec.index(g) for g in vec.grippers]
+    joints = tuple(n for n in vec.names if n not in vec.grippers)
+    groups = vec.groups or ((("", joints),) if joints else ())
     v = velocity(values, vec.mode, w)
     cols, names = [], []
     moving = np.zeros(len(values), bool)
-    if joints:
-        u, moving = direction(v[:, joints], cfg.still)
+    for g, elements in groups:   # each part of the robot its own direction: one arm's move is not the other's
+        u, m = direction(v[:, [vec.index(e) for e in elements]], cfg.still)
         cols.append(cfg.direction_weight ** 0.5 * u)
-        names.append("direction")
-    if grip is not None:
-        cols.append(cfg.gripper_weight ** 0.5 * zscore(v[:, [grip]]))
-        moving = moving | (np.abs(v[:, grip]) > cfg.still)
-        names.append("gripper")
-    if spec.state is not None and "state" in ep.streams and ep.streams["state"].count and cfg.state_weight > 0:
-        t_state, states = ep.vectors("state")
-        at = np.maximum(np.searchsorted(t_state, ep.times("action").astype(np.int64), side="right") - 1, 0)
-        sg = spec.state.index(spec.state.gripper) if spec.state.gripper else None
-        keep = [k for k in range(states.shape[1]) if k != sg]
-        if keep:
-            u, _ = direction(velocity(states[at][:, keep], "position", w), cfg.still)
+        moving |= m
+        names.append(f"{g} direction" if vec.groups else "direction")
+    for g, k in zip(vec.grippers, grips):   # closing and opening: two events, each a feature of its own
+        z = zscore(v[:, [k]])[:, 0]
+        cols.append(cfg.gripper_weight ** 0.5 * np.column_stack([np.maximum(-z, 0), np.maximum(z, 0)]))
+        moving = moving | (np.abs(v[:, k]) > cfg.still)
+        word = "gripper" if len(grips) == 1 else short_name(g)
+        names += [f"{word} close", f"{word} open"]
+    if states is not None and cfg.state_weight > 0:
+        st = spec.state
+        parts = [(g, e) for g, e in groups if all(x in st.names for x in e)] if vec.groups else []
+        if len(parts) != len(groups) or not parts:   # the state's own elements, as one part
+            parts = [("", tuple(n for n in st.names if n not in st.grippers))] if len(st.names) > len(st.grippers) \
+                else []
+        for g, elements in parts:
+            u, _ = direction(velocity(states[:, [st.index(e) for e in elements]], "position", w), cfg.still)
             cols.append(cfg.state_weight ** 0.5 * u)
-            names.append("state direction")
+            names.append(f"{g} state direction" if g else "state direction")
     feats = np.hstack(cols) if cols else np.zeros((len(values), 0))
-    return feats, moving, names
+    speed = np.minimum(np.linalg.norm(v, axis=1) / (cfg.still * np.sqrt(max(vec.size, 1))), 1.0)
+    return feats, moving, names, speed
 
 
 def segment_vectors(features: np.ndarray, moving: np.ndarray, num_stages: int,
-                    cfg: ChangepointConfig = ChangepointConfig()) -> list[int]:
-    """S-1 boundaries cutting the span from the first moving step to the last by the Gaussian cost."""
+                    cfg: ChangepointConfig = ChangepointConfig(), speed: np.ndarray | None = None) -> list[int]:
+    """S-1 boundaries cutting the span from the first moving step to the last by the Gaussian cost, each boundary
+    costing `stop_weight` times the speed (0..1) at its step where `speed` is given."""
     n = len(features)
     idx = np.flatnonzero(moving)
     lo, hi = (int(idx[0]), int(idx[-1]) + 1) if len(idx) >= num_stages else (0, n)
     x = features[lo:hi]
+    at = np.r_[speed[lo:hi], 0.0] * cfg.stop_weight if speed is not None else np.zeros(hi - lo + 1)
 
     def costs(grid, c):
         length = grid[None, :] - grid[:, None]
-        return np.where(length >= c.min_size, gaussian_costs(x, grid), np.inf)
+        boundary = at[grid]
+        boundary[-1] = 0.0          # the last stage ends with the span, not at a boundary
+        return np.where(length >= c.min_size, gaussian_costs(x, grid) + boundary[None, :], np.inf)
     return cut(n, num_stages, lo, hi, costs, cfg)
 
 
@@ -331,16 +331,18 @@ def step_moves(ep: Episode, spec, within_weight: float = 0.1) -> np.ndarray:
 
 def vector_labels(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()):
     """Labels of an episode whose actions are continuous vectors, and the revision's info."""
-    feats, moving, names = vector_features(ep, spec, cfg)
+    feats, moving, names, speed = vector_features(ep, spec, cfg)
     if cfg.sensors:
         extra, sens_names = sensor_features(ep, spec)
         if extra.shape[1] and len(extra) == len(feats):
             feats, names = np.hstack([feats, cfg.sensor_weight ** 0.5 * zscore(extra)]), names + sens_names
-    bounds = segment_vectors(feats, moving, spec.num_stages, cfg)
+    bounds = segment_vectors(feats, moving, spec.num_stages, cfg, speed)
     info = {"method": "optimal partition, Gaussian cost on the action vector's direction of motion"
-                      + (" and the gripper's velocity" if spec.action_vector.gripper else ""),
+                      + (" and the gripper's closing and opening" if spec.action_vector.grippers else "")
+                      + ", boundaries costing the speed at them",
             "features": names, "boundaries": bounds, "smooth_s": cfg.smooth_s, "still": cfg.still,
             "direction_weight": cfg.direction_weight, "gripper_weight": cfg.gripper_weight,
+            "stop_weight": cfg.stop_weight,
             "state_weight": cfg.state_weight if "state direction" in names else 0.0,
             "sensor_weight": cfg.sensor_weight if cfg.sensors else 0.0, "min_size": cfg.min_size}
     return labels_from_boundaries(bounds, len(feats)), info
