@@ -12,7 +12,8 @@ labelled by change points (`msbot label changepoint`; with named actions also `-
   rule   the spec's rule set: the MS-Bot code's own takes (real teleoperation of an xArm) are scored against the
          code's rule stages (`--rules code`), as the code labels them
 
-A sample with neither is labelled and listed without a score. Left out: rosbag1-ubiquity-fiducials-images (one
+A sample with neither is labelled and listed without a score. An episode the LLM could not label gets the rule labels,
+flagged (its row counts the fallbacks): against the rules it scores what they do. Left out: rosbag1-ubiquity-fiducials-images (one
 camera frame, no topic to take steps from: it needs a map).
 
     .venv/bin/python bench/label_real.py [--llm] [--only NAME ...] [--out DIR] [--json FILE]
@@ -129,7 +130,7 @@ def label_sample(sample: Sample, root: Path, work: Path, llm: bool = False) -> d
         msbot("label", "llm", root, "--backend", "local", "--jobs", "1", "--example", example,
               *(("--rules", sample.rules) if sample.rules else ()))
         if reference:
-            out["scores"]["llm (SmolLM2)"] = score(root, "llm", reference)
+            out["scores"]["llm"] = score(root, "llm", reference)
     return out
 
 
@@ -150,7 +151,8 @@ def print_tables(results: list[dict]):
         if not r["scores"]:
             t.add_row("changepoint", str(r["steps"]), "none", *["-"] * 5)
         for name, s in r["scores"].items():
-            t.add_row(name + (f" ({s['fallbacks']} fallbacks)" if s["fallbacks"] else ""), str(r["steps"]),
+            fallbacks = f" ({s['fallbacks']} fallback{'s' * (s['fallbacks'] != 1)})" if s["fallbacks"] else ""
+            t.add_row(name + fallbacks, str(r["steps"]),
                       r["reference"], f"{s['accuracy']:.2f}", *(f"{s['f1'][k]:.1f}" for k in ("10", "25", "50")),
                       f"{s['edit']:.1f}")
         console.print(t)
