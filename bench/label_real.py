@@ -12,9 +12,9 @@ labelled by change points (`msbot label changepoint`; with named actions also `-
   rule   the spec's rule set: the MS-Bot code's own takes (real teleoperation of an xArm) are scored against the
          code's rule stages (`--rules code`), as the code labels them
 
-A sample with neither is labelled and listed without a score. An episode the LLM could not label gets the rule labels,
-flagged (its row counts the fallbacks): against the rules it scores what they do. Left out: rosbag1-ubiquity-fiducials-images (one
-camera frame, no topic to take steps from: it needs a map).
+A sample with neither is labelled and listed without a score. An episode the LLM could not label gets the rule
+labels, flagged (its row counts the fallbacks): against the rules it scores what they do. Left out:
+rosbag1-ubiquity-fiducials-images (one camera frame, no topic to take steps from: it needs a map).
 
     .venv/bin/python bench/label_real.py [--llm] [--only NAME ...] [--out DIR] [--json FILE]
 """

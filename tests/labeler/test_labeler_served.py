@@ -5,7 +5,6 @@ and the next run asks the server only for the rest."""
 import json
 import os
 import re
-import shutil
 import signal
 import socket
 import subprocess
@@ -40,8 +39,9 @@ LAUNCH = ("import runpy, sys, llama_cpp.llama_cpp as c; from labeler.local_worke
 
 
 class LlamaServer:
-    """One thread: llama.cpp's threads spin while they wait for each other, and on two busy cores two of them ran
-    ten times slower than one (0.63 against 0.06 s a token)."""
+    """The server on a free loopback port, its log (uvicorn's access lines among llama.cpp's) in a file. One thread:
+    llama.cpp's threads spin while they wait for each other, and on two busy cores two of them ran ten times slower
+    than one (0.63 against 0.06 s a token)."""
 
     def __init__(self, log: Path):
         with socket.socket() as s:
@@ -49,9 +49,9 @@ class LlamaServer:
             port = s.getsockname()[1]
         self.url, self.log = f"http://127.0.0.1:{port}/v1", log
         self._out = open(log, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-c", LAUNCH, "--model", str(smollm2_path()),
-                                      "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "4096",
-                                      "--n_threads", "1", "--verbose", "false"], stdout=self._out, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", LAUNCH, "--model", str(smollm2_path()), "--host", "127.0.0.1", "--port", str(port),
+             "--n_ctx", "4096", "--n_threads", "1", "--verbose", "false"], stdout=self._out, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 120
         while not self.idle():
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -89,21 +89,14 @@ def server(tmp_path_factory):
     s.close()
 
 
-@pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
+@pytest.fixture
+def dataset(tmp_path):
     """Short scripted peg-insertion demonstrations from the simulator (peg records fastest)."""
-    root = tmp_path_factory.mktemp("sim") / "ds"
+    root = tmp_path / "ds"
     spec = load_task("peg_insertion")
     with Dataset(root, create=True) as ds:
         for seed in range(1, EPISODES + 1):
             record_scripted(ds, spec, spec.resolve_params({}), seed=seed, sim_params=SIM_SMALL)
-    return root
-
-
-@pytest.fixture
-def dataset(recorded, tmp_path):
-    root = tmp_path / "ds"
-    shutil.copytree(recorded, root)
     return root
 
 
@@ -132,7 +125,8 @@ def test_the_server_takes_a_schema_with_index_bounds(server):
     (a TODO in its llama_grammar.py), so range checks stay the labeller's; an enum of the allowed values is held."""
     backend = OpenAIBackend(BackendConfig("openai", MODEL, server.url, timeout_s=120, max_tokens=64))
     messages = [{"role": "user", "content": "Give three numbers as JSON."}]
-    for items, allowed in (({"type": "integer", "minimum": 2, "maximum": 7}, None), ({"enum": [2, 3, 5, 7]}, {2, 3, 5, 7})):
+    bounded, listed = {"type": "integer", "minimum": 2, "maximum": 7}, {"enum": [2, 3, 5, 7]}
+    for items, allowed in ((bounded, None), (listed, {2, 3, 5, 7})):
         schema = {"type": "object", "additionalProperties": False, "required": ["boundaries"],
                   "properties": {"boundaries": {"type": "array", "minItems": 3, "maxItems": 3, "items": items}}}
         assert backend._response_format(schema) == {"type": "json_object", "schema": schema}
@@ -176,6 +170,8 @@ class InFlight:
 
 
 def test_killed_mid_run_then_resumed_in_parallel_then_cached(dataset, server, monkeypatch, capsys):
+    """A user's run killed with SIGKILL once it stored an episode; the catalog rebuilt from the journal; the next run,
+    two episodes in flight, labels the rest; a third asks nothing."""
     args = label_args(dataset, server, "--price", "1,2")
     msbot = Path(sys.executable).with_name("msbot")
     proc = subprocess.Popen([str(msbot), *args, "--jobs", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
