@@ -10,7 +10,13 @@ steps behind the commands, 30 Hz; the truth goes to /truth. `--robot 7x1` is an 
 `6x2` two such arms of 6 joints (14 elements, two grippers, an ALOHA's shape), each with the spec
 pick_and_place_spec writes. Cameras are written small and slow (they carry no signal here).
 
-    .venv/bin/python bench/label_arm.py [--episodes 20] [--robot 5x1 --robot 7x1 --robot 6x2] [--out DIR]
+`--imported` runs the chain on an imported dataset too: each robot's demonstrations exported with `msbot export
+lerobot --labels truth` and imported back with `msbot import lerobot` and no spec (the truth comes back as the
+dataset's stage annotation, a human revision), labelled with the printed starting spec plus what a user adds to it
+(the rules table; for two arms also both grippers and the arms' groups, as the printed spec knows one of each),
+scored against the carried stages.
+
+    .venv/bin/python bench/label_arm.py [--episodes 20] [--robot 5x1 --robot 7x1 --robot 6x2] [--imported] [--out DIR]
 """
 from __future__ import annotations
 
@@ -18,6 +24,7 @@ import argparse
 import contextlib
 import io
 import json
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -51,11 +58,48 @@ def write(root: Path, n: int, seed0: int = 0, shape: str = "5x1") -> Path:
     return root
 
 
-def score(root: Path, source: str) -> dict:
+def run(*argv) -> str:
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        assert msbot(["label", "eval", str(root), "--source", source, "--against", "truth", "--json"]) == 0
-    return json.loads(out.getvalue())
+        assert msbot([str(a) for a in argv]) == 0, argv
+    return out.getvalue()
+
+
+def score(root: Path, source: str, against: str = "truth") -> dict:
+    return json.loads(run("label", "eval", root, "--source", source, "--against", against, "--json"))
+
+
+def label(root: Path, spec: Path | None = None):
+    task = ["--task", spec] if spec else []
+    run("label", "changepoint", root, *task)
+    run("label", "rules", root, *task)
+
+
+def edited(printed: str, robot: str) -> str:
+    """The printed starting spec with what a user adds: the robot spec's rules table and, where it has two arms, its
+    grippers and groups (the printed spec names the first gripper and one arm)."""
+    grippers = re.search(r"^gripper = .*$", robot, re.M).group(0)
+    if grippers.startswith("gripper = ["):
+        printed = re.sub(r"^gripper = .*$", grippers, printed, flags=re.M)
+        groups = re.search(r"^groups = .*$", robot, re.M).group(0)
+        printed = printed.replace('mode = "position"\n', f'mode = "position"\n{groups}\n', 1)   # in [action]
+    return printed + "\n" + robot[robot.index("[rules.pick]"):]
+
+
+def imported(root: Path) -> Path:
+    """root through LeRobot and back: exported with its truth, imported with no spec, labelled with the printed
+    starting spec as a user edits it; returns the imported dataset."""
+    lerobot, back, spec = (root.with_name(f"{root.name}-{x}") for x in ("lerobot", "imported", "spec.toml"))
+    run("export", "lerobot", root, lerobot, "--labels", "truth")
+    run("import", "lerobot", lerobot, back)
+    shape = root.name.removeprefix("arm-")
+    robot = SPEC.read_text() if shape == "5x1" else pick_and_place_spec(*(int(x) for x in shape.split("x")))
+    spec.write_text(edited(run("import", "lerobot", lerobot, "--print-spec"), robot))
+    with Dataset(root) as a, Dataset(back) as b:   # the stages came back as they went out
+        truth = sorted(a.catalog.newest(e.id, "truth").labels for e in a.catalog.episodes())
+        assert truth == sorted(b.catalog.newest(e.id, "human").labels for e in b.catalog.episodes())
+    label(back, spec)
+    return back
 
 
 def main():
@@ -64,6 +108,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="the first demonstration's seed")
     ap.add_argument("--robot", action="append", metavar="JOINTSxARMS",
                     help="robot shape: joints per arm x arms (default: 5x1, 7x1 and 6x2)")
+    ap.add_argument("--imported", action="store_true",
+                    help="also through LeRobot and back: exported, imported with no spec, labelled, scored")
     ap.add_argument("--out", type=Path, help="write the datasets here and keep them (default: a temporary directory)")
     args = ap.parse_args()
     rows = []
@@ -71,21 +117,24 @@ def main():
         for shape in args.robot or ["5x1", "7x1", "6x2"]:
             root = (args.out or Path(tmp)) / f"arm-{shape}"
             write(root, args.episodes, args.seed, shape)
-            with contextlib.redirect_stdout(io.StringIO()):
-                assert msbot(["label", "changepoint", str(root)]) == 0
-                assert msbot(["label", "rules", str(root)]) == 0
-            cp, rules = score(root, "changepoint"), score(root, "rule")
-            rows.append((shape, robot_spec(shape)[0].action_vector.size, cp, rules))
-    print(f"{'robot':>6} {'elements':>8}  {'changepoint acc %':>17} {'F1@25':>6} {'bnd err':>7}  "
+            label(root)
+            size = robot_spec(shape)[0].action_vector.size
+            rows.append((shape, size, "recorded", score(root, "changepoint"), score(root, "rule")))
+            if args.imported:
+                back = imported(root)
+                rows.append((shape, size, "imported", score(back, "changepoint", "human"),
+                             score(back, "rule", "human")))
+    print(f"{'robot':>6} {'elements':>8} {'dataset':>8}  {'changepoint acc %':>17} {'F1@25':>6} {'bnd err':>7}  "
           f"{'rules acc %':>11} {'F1@25':>6} {'bnd err':>7}  rules target")
     ok = True
-    for shape, size, cp, rules in rows:
+    for shape, size, kind, cp, rules in rows:
         hit = rules["accuracy"] >= RULES_TARGET
         ok &= hit
-        print(f"{shape:>6} {size:>8}  {100 * cp['accuracy']:>17.2f} {cp['f1']['25']:>6.1f} "
+        print(f"{shape:>6} {size:>8} {kind:>8}  {100 * cp['accuracy']:>17.2f} {cp['f1']['25']:>6.1f} "
               f"{cp['mean_boundary_error']:>7.2f}  {100 * rules['accuracy']:>11.2f} {rules['f1']['25']:>6.1f} "
               f"{rules['mean_boundary_error']:>7.2f}  >= {100 * RULES_TARGET:.0f} % {'met' if hit else 'MISSED'}")
-    print(f"{args.episodes} episodes per robot from seed {args.seed}; frame accuracy against the truth")
+    print(f"{args.episodes} episodes per robot from seed {args.seed}; frame accuracy against the truth"
+          + ("; imported: against the stages the import carried (the truth exported)" if args.imported else ""))
     sys.exit(0 if ok else 1)
 
 

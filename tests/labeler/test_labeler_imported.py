@@ -112,7 +112,8 @@ def test_rules_from_the_printed_spec_and_change_points_score_against_the_carried
 # ---- LLM STEP: the third labeller of the chain. `msbot label llm` reads named actions only today; the llm branch
 # makes it read continuous specs over their motion primitives. This test is expected to fail until then (strict: it
 # turns red the day it passes, so the mark is removed and it joins the chain).
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="msbot label llm does not accept continuous specs yet (branch llm)")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="msbot label llm does not accept continuous specs yet (branch llm)")
 def test_the_llm_labels_the_imported_dataset_over_its_primitives(chain):
     pytest.importorskip("llama_cpp", reason="llama-cpp-python is not installed")
     # the documented path for a spec with rules: import with it, so the LLM's rule fallback has its rules
