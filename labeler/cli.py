@@ -325,16 +325,18 @@ def cmd_eval(args):
     if args.json:
         print(json.dumps(r, indent=1))
         return 0
-    from rich.console import Console
     from rich.markup import escape
-    t = _metric_table(["episode", "steps"], ["max", "fallback"])
+
+    from collector.tables import Col, console
+    fallbacks = [Col("fallback", drop=1)] if r["fallbacks"] else []   # a column only where an episode fell back
+    t = _metric_table([Col("episode"), Col("steps", drop=6)], [Col("max", "right", drop=5), *fallbacks])
     for row in r["rows"]:
         t.add_row(escape(row["episode"]), str(row["n_steps"]), f"{100 * row['accuracy']:.2f}",
                   *(f"{row['f1'][k]:.1f}" for k in ("10", "25", "50")), f"{row['edit']:.1f}",
                   f"{row['mean_boundary_error']:.2f}", str(row["worst_boundary_error"]),
-                  "yes" if row["fallback"] else "")
-    c = Console()
-    c.print(t)
+                  *(["yes" if row["fallback"] else ""] if fallbacks else []))
+    c = console()
+    t.print(c)
     f, m = r["f1"], r["f1_episode_mean"]
     c.print(f"[bold]{escape(source)} vs {escape(against)}[/]: frame accuracy {100 * r['accuracy']:.2f}% "
             f"({r['matching']} / {r['steps']} steps, {r['episodes']} episodes); "
@@ -353,16 +355,16 @@ def _num(v, fmt: str = "") -> str:
     return "-" if v is None else format(v, fmt)   # one-stage tasks have no boundaries
 
 
-def _metric_table(lead: list[str], tail=(), title=None):
-    """Names first (never cut), then accuracy, F1@{10,25,50}, Edit and mean boundary error: fits 80 columns."""
+def _metric_table(lead: list, tail=(), title=None):
+    """Names first (never cut), then accuracy, F1@{10,25,50}, Edit and mean boundary error; on a narrow terminal
+    F1@50, F1@10, edit and the boundary error go first."""
     from rich import box
-    from rich.table import Table
-    t = Table(box=box.SIMPLE_HEAD, title=title, show_edge=False, pad_edge=False, collapse_padding=True)
-    for name in lead:
-        t.add_column(name, no_wrap=True)
-    for name in ("acc %", "F1@10", "F1@25", "F1@50", "edit", "bnd err", *tail):
-        t.add_column(name, justify="right")
-    return t
+
+    from collector.tables import Col, FitTable
+    metrics = [Col("acc %", "right"), Col("F1@10", "right", drop=7), Col("F1@25", "right"),
+               Col("F1@50", "right", drop=8), Col("edit", "right", drop=4), Col("bnd err", "right", drop=3)]
+    return FitTable(*lead, *metrics, *tail, box=box.SIMPLE_HEAD, title=title, show_edge=False, pad_edge=False,
+                    collapse_padding=True)
 
 
 def _known_annotator(ds, flag: str, source: str):
@@ -385,9 +387,11 @@ def cmd_agreement(args):
     if args.json:
         print(json.dumps(r, indent=1))
         return 0
-    from rich.console import Console
     from rich.markup import escape
-    t = _metric_table(["labels", "reference", "episodes"], title="agreement over the episodes both labelled")
+
+    from collector.tables import Col, console
+    t = _metric_table([Col("labels"), Col("reference"), Col("episodes", "right", drop=6)],
+                      title="agreement over the episodes both labelled")
     kind = None
     for p in r["pairs"]:
         if kind is not None and p["kind"] != kind:
@@ -396,8 +400,8 @@ def cmd_agreement(args):
         t.add_row(escape(p["source"]), escape(p["against"]), str(p["episodes"]), f"{100 * p['accuracy']:.2f}",
                   *(f"{p['f1'][k]:.1f}" for k in ("10", "25", "50")), f"{p['edit']:.1f}",
                   _num(p["mean_boundary_error"], ".2f"))
-    c = Console()
-    c.print(t)
+    c = console()
+    t.print(c)
     who = [f"{a['name'][len('human:'):]} ({a['episodes']} episode{'s' * (a['episodes'] != 1)})"
            for a in r["annotators"]]
     c.print(f"annotators: {', '.join(who)}; sources: {', '.join(r['sources']) or 'none'}"

@@ -41,10 +41,12 @@ def cmd_assign(args):
     if not rows:
         raise UserError(f"{args.dataset}: no annotator has a queue yet (msbot assign {args.dataset} "
                         "--annotators a,b,c)")
-    from rich.console import Console
-    from rich.table import Table
-    t = Table("annotator", "assigned", "done", "left", "shared with another", title="annotators' queues")
+    from rich.markup import escape
+
+    from ..tables import Col, FitTable, console
+    t = FitTable(Col("annotator"), *(Col(h, "right") for h in ("assigned", "done", "left", "shared with another")),
+                 title="annotators' queues")
     for r in rows:
-        t.add_row(r.annotator, str(r.assigned), str(r.done), str(r.left), str(r.shared))
-    Console().print(t)
+        t.add_row(escape(r.annotator), str(r.assigned), str(r.done), str(r.left), str(r.shared))
+    t.print(console())
     return 0

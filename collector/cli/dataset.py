@@ -193,15 +193,17 @@ def _stderr_bar():
 
 
 def _print_episode(info: dict):
-    from rich.console import Console
-    from rich.table import Table
-    c = Console()
-    c.print(f"[bold]{info['path']}[/]  task {info['task']}  {info['duration_s']:.1f} s  "
-            f"params {json.dumps(info['parameters'])}  status {info['recording'].get('status', '?')}")
-    t = Table("stream", "kind", "messages", "rate (Hz)", "holds")
+    from rich.markup import escape
+
+    from ..tables import Col, FitTable, console
+    c = console()
+    c.print(f"[bold]{escape(info['path'])}[/]  task {info['task']}  {info['duration_s']:.1f} s  "
+            f"params {escape(json.dumps(info['parameters']))}  status {info['recording'].get('status', '?')}")
+    t = FitTable(Col("stream"), Col("kind", drop=2), Col("messages", "right", drop=1), Col("rate (Hz)", "right"),
+                 Col("holds"))
     for name, s in info["streams"].items():
-        t.add_row(name, s["kind"], str(s["count"]), f"{s['rate_hz']:.2f}", _holds(s))
-    c.print(t)
+        t.add_row(escape(name), s["kind"], str(s["count"]), f"{s['rate_hz']:.2f}", escape(_holds(s)))
+    t.print(c)
     for line in _robot_lines(info):
         c.print(line, highlight=False, markup=False)
 
@@ -246,24 +248,28 @@ def _elements(v: dict) -> str:
 
 
 def _print_dataset(info: dict):
-    from rich.console import Console
-    from rich.table import Column, Table
-    c = Console() if sys.stdout.isatty() else Console(width=max(Console().width, 160))   # piped: a file, no cuts
+    from rich.markup import escape
+
+    from ..tables import Col, FitTable, console
+    c = console()
     shown = f"{info['count']} episodes" if info["flag"] is None else \
         f"{info['count']} of {info['total']} episodes flagged {info['flag']}"
-    c.print(f"[bold]{info['path']}[/]: {shown}, {info['duration_s'] / 60:.1f} min; "
+    c.print(f"[bold]{escape(info['path'])}[/]: {shown}, {info['duration_s'] / 60:.1f} min; "
             f"sorted by {info['sort']}", highlight=False)
     for task, robot in info["tasks"].items():
         c.print(f"task {task}: " + "; ".join(_robot_lines(robot)), highlight=False, markup=False)
-    t = Table("task", "parameters", "s", "steps", "labels", "review", "score", "issues")
-    t.columns.insert(0, Column("episode", no_wrap=True))   # an id is what one copies: never cut
+    # where the terminal is narrow, what a look needs stays: the id (whole, what one copies), score and issues
+    one_task = len({r["task"] for r in info["episodes"]}) <= 1   # then the line above names it
+    t = FitTable(Col("episode"), Col("task", drop=9 if one_task else 3), Col("parameters", drop=7),
+                 Col("s", "right", drop=5), Col("steps", "right", drop=8), Col("labels", drop=6),
+                 Col("review", drop=4), Col("score", "right"), Col("issues"))
     for r in info["episodes"]:
         q = r["quality"]
-        t.add_row(r["id"] + (" [red](unreadable)[/]" if "error" in r else ""), r["task"],
-                  " ".join(f"{k}={v}" for k, v in r["parameters"].items()), f"{r['duration_s']:.1f}",
-                  str(r["n_steps"]), ",".join(r["label_sources"]), r["status"], f"{q['score']:g}",
-                  "; ".join("unreadable" if i.startswith("unreadable") else i for i in q["issues"]) or "-")
-    c.print(t)
+        t.add_row(escape(r["id"]) + (" [red](unreadable)[/]" if "error" in r else ""), escape(r["task"]),
+                  escape(" ".join(f"{k}={v}" for k, v in r["parameters"].items())), f"{r['duration_s']:.1f}",
+                  str(r["n_steps"]), ", ".join(r["label_sources"]), r["status"], f"{q['score']:g}",
+                  escape("; ".join("unreadable" if i.startswith("unreadable") else i for i in q["issues"]) or "-"))
+    t.print(c)
     for r in info["episodes"]:
         if "error" in r:
             c.print(f"[red]unreadable[/] {r['id']}: {r['error']}", markup=True, highlight=False)

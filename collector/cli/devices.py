@@ -41,25 +41,25 @@ def cmd_devices(args):
     if args.json:
         print(json.dumps(found, indent=2))
         return 0
-    from rich.console import Console
-    from rich.table import Table
-    console = Console()
-    table = Table(title="cameras", title_justify="left")
-    for col in ("kind", "name", "serial / device", "modes"):
-        table.add_column(col)
+    from rich.markup import escape
+
+    from ..tables import Col, FitTable
+    from ..tables import console as terminal
+    console = terminal()
+    table = FitTable(Col("kind", drop=1), Col("name"), Col("serial / device"), Col("modes", drop=2), title="cameras",
+                     title_justify="left")
     for c in found["cameras"]:
         modes = c["modes"]
         shown = ", ".join(modes[:6]) + (f" (+{len(modes) - 6} more)" if len(modes) > 6 else "")
-        table.add_row(c["kind"], c["name"], c.get("serial") or c.get("device", ""), shown)
+        table.add_row(c["kind"], escape(c["name"]), escape(c.get("serial") or c.get("device", "")), escape(shown))
     if found["cameras"]:
-        console.print(table)
+        table.print(console)
     if found["audio"]:
-        table = Table(title="audio inputs", title_justify="left")
-        for col in ("index", "name", "channels", "default rate"):
-            table.add_column(col)
+        table = FitTable(Col("index", "right"), Col("name"), Col("channels", "right", drop=1),
+                         Col("default rate", "right", drop=2), title="audio inputs", title_justify="left")
         for a in found["audio"]:
-            table.add_row(str(a["index"]), a["name"], str(a["channels"]), f"{a['default_rate']:g} Hz")
-        console.print(table)
+            table.add_row(str(a["index"]), escape(a["name"]), str(a["channels"]), f"{a['default_rate']:g} Hz")
+        table.print(console)
     arm = found["xarm"]
     if arm:
         if arm["reachable"]:
@@ -83,8 +83,8 @@ def cmd_check(args):
     args.encodings = {}
     robot, sensors = open_robot(spec, spec.resolve_params({}), args)
     clock, connected = Clock(), []
-    from rich.console import Console
-    console = Console(stderr=args.json)
+    from ..tables import console as terminal
+    console = terminal(stderr=args.json)
     try:
         with console.status(f"connecting to {robot.name}..."):
             robot.connect(clock)
@@ -121,23 +121,26 @@ def _spread(values) -> dict:
 
 
 def _print_check(console, report):
-    from rich.table import Table
+    from rich.markup import escape
+
+    from ..tables import Col, FitTable
     arm = report["arm"]
     if arm:
         console.print(f"[bold]{report['robot']}[/bold] {arm.get('ip', '')}: {arm.get('version', '')} "
                       f"error {arm.get('error', 0)} warning {arm.get('warning', 0)}")
-    table = Table(title_justify="left")
-    for col in ("stream", "device", "frames", "rate (measured/expected)", "dropped", "longest gap", "state"):
-        table.add_column(col)
+    table = FitTable(Col("stream"), Col("device", drop=1), Col("frames", "right", drop=3),   # the rate says it
+                     Col("rate (measured / expected)", "right"), Col("dropped", "right"),
+                     Col("longest gap", "right", drop=2), Col("state"))
     for s in report["streams"]:
         rate, expected = s["rate_hz"], s["expected_hz"]
         low = s["frames"] and rate < 0.9 * expected
         unit = "Hz" if s["unit"] == "frames" else "samples/s"
         rate_text = f"{rate:.1f}/{expected:g} {unit}"
-        table.add_row(s["stream"], s["device"], str(s["frames"]), f"[yellow]{rate_text}[/yellow]" if low else rate_text,
+        table.add_row(escape(s["stream"]), escape(s["device"]), str(s["frames"]),
+                      f"[yellow]{rate_text}[/yellow]" if low else rate_text,
                       f"[red]{s['dropped']}[/red]" if s["dropped"] else "0", f"{s['longest_gap_s'] * 1000:.0f} ms",
-                      f"[red]{s['error']}[/red]" if s["error"] else "[green]ok[/green]")
-    console.print(table)
+                      f"[red]{escape(s['error'])}[/red]" if s["error"] else "[green]ok[/green]")
+    table.print(console)
     if "round_trip_ms" in report:
         r = report["round_trip_ms"]
         slow = r["median"] > 100
