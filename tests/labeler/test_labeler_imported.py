@@ -7,7 +7,8 @@ annotation (tests/data/SOURCES.md), so nothing there can be scored. The scored c
 stages are known (collector.record.synthetic.pick_and_place, the SO-101's joints under lerobot's names) exported with
 `msbot export lerobot --labels truth`: the import reads the truth back as the dataset's own stage annotation (a human
 revision by `lerobot:so101_pick`) and its stage names from the subtask rows. The printed specs of the lerobot-written
-samples name the same elements, so the same rules table reads them."""
+samples name the same elements (with placeholder stages: a spec of four would need the import again with
+`--task`)."""
 import contextlib
 import io
 import json
