@@ -1,7 +1,9 @@
 """The dataset catalog: SQLite (WAL), append-only, an index of the journal.
 
 Tables: `episodes` (one row per registered MCAP file), `reviews` (accept/reject decisions; the newest is the
-episode's status), `revisions` (stage labels: per-step stage indices from a source, with author and parent),
+episode's status), `revisions` (stage labels: per-step stage indices from a source, with author and parent, and the
+version of the task's stage vocabulary they were written under), `vocabularies` (each task's stage names, versioned:
+see vocabulary.py),
 `assignments` (which annotator's queue holds an episode, in rounds: the newest round of an episode counts),
 `quality` (an episode file's quality flags, computed once; a newer row supersedes) and `journal_applied` (which
 journal lines the tables hold). Triggers refuse every UPDATE and DELETE, so no revision,
@@ -24,8 +26,11 @@ from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import CatalogError, StaleRevision
 from .journal import Journal, JournalError
+from .vocabulary import OPS, Vocabulary, check_mapping, check_names, readable_from, stage_map
 
 SOURCES = ("rule", "llm", "human", "truth", "changepoint")
 DEFAULT_PREFERENCE = ("human", "llm", "rule", "changepoint", "truth")
@@ -63,7 +68,20 @@ CREATE TABLE IF NOT EXISTS revisions (
     author TEXT NOT NULL,
     created_at TEXT NOT NULL,
     parent_id INTEGER REFERENCES revisions(id),
-    info TEXT NOT NULL DEFAULT '{}'
+    info TEXT NOT NULL DEFAULT '{}',
+    vocabulary INTEGER NOT NULL DEFAULT 0
+);
+CREATE TABLE IF NOT EXISTS vocabularies (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    task TEXT NOT NULL,
+    version INTEGER NOT NULL,
+    stages TEXT NOT NULL,
+    mapping TEXT,
+    change TEXT NOT NULL,
+    author TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    info TEXT NOT NULL DEFAULT '{}',
+    UNIQUE (task, version)
 );
 CREATE TABLE IF NOT EXISTS assignments (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -91,7 +109,7 @@ CREATE INDEX IF NOT EXISTS quality_by_episode ON quality(episode_id, id);
 APPEND_ONLY = "".join(
     f"CREATE TRIGGER IF NOT EXISTS {t}_no_{op.lower()} BEFORE {op} ON {t} "
     f"BEGIN SELECT RAISE(ABORT, '{t} are append-only'); END;\n"
-    for t in ("episodes", "reviews", "revisions", "assignments", "quality", "journal_applied")
+    for t in ("episodes", "reviews", "revisions", "assignments", "quality", "journal_applied", "vocabularies")
     for op in ("UPDATE", "DELETE"))
 
 
@@ -109,6 +127,7 @@ class Revision:
     created_at: str
     parent_id: int | None
     info: dict
+    vocabulary: int = 0   # the version of the task's stage vocabulary the labels were written under
 
 
 @dataclass(frozen=True)
@@ -129,6 +148,7 @@ class EpisodeRow:
     note: str = ""
 
 
+REVISION_COLUMNS = "id, episode_id, source, labels, author, created_at, parent_id, info"
 EPISODE_COLUMNS = ("id", "task", "parameters", "duration_s", "n_steps", "num_stages", "path", "checksum",
                    "recorded_at", "operator", "robot", "recording_status", "registered_at")
 
@@ -152,14 +172,29 @@ class Catalog:
                 self.db.execute("PRAGMA journal_mode=WAL")
                 self.db.execute("PRAGMA synchronous=FULL")
                 self.db.executescript(SCHEMA + APPEND_ONLY)
+                self._migrate()
             self.db.execute("PRAGMA foreign_keys=ON")
             self.db.execute("SELECT COUNT(*) FROM episodes").fetchone()
+            self._columns()
         except sqlite3.DatabaseError as e:
             raise CatalogError(f"{self.path}: not a usable catalog ({e}); "
                                "'msbot catalog rebuild' recreates it from the journal and the episodes") from None
         if self.journal is not None and not self.read_only and self._behind_journal():
             with self._writing():
                 pass   # applies what a dead writer left in the journal, or starts the journal of an old dataset
+
+    def _migrate(self):
+        """A catalog made before stage vocabularies: its revisions gain the version column (all were written under
+        version 0, the spec's stages)."""
+        if "vocabulary" not in {r[1] for r in self.db.execute("PRAGMA table_info(revisions)")}:
+            self.db.execute("ALTER TABLE revisions ADD COLUMN vocabulary INTEGER NOT NULL DEFAULT 0")
+
+    def _columns(self):
+        """What this catalog holds (one opened read-only may predate stage vocabularies)."""
+        have = {r[1] for r in self.db.execute("PRAGMA table_info(revisions)")}
+        self._rev_cols = REVISION_COLUMNS + (", vocabulary" if "vocabulary" in have else ", 0")
+        self._has_vocabularies = self.db.execute(
+            "SELECT COUNT(*) FROM sqlite_master WHERE type='table' AND name='vocabularies'").fetchone()[0] > 0
 
     def _behind_journal(self) -> bool:
         """Whether opening needs the write lock: the journal has bytes past the last line the catalog holds (a dead
@@ -295,10 +330,19 @@ class Catalog:
                       for c in EPISODE_COLUMNS))
         elif op == "revision":
             self.db.execute(
-                "INSERT INTO revisions(id, episode_id, source, labels, author, created_at, parent_id, info)"
-                " VALUES (?,?,?,?,?,?,?,?)",
+                "INSERT INTO revisions(id, episode_id, source, labels, author, created_at, parent_id, info, vocabulary)"
+                " VALUES (?,?,?,?,?,?,?,?,?)",
                 (e["id"], e["episode"], e["source"], json.dumps(e["labels"]), e["author"], e["created_at"],
-                 e.get("parent"), json.dumps(e.get("info") or {}, sort_keys=True)))
+                 e.get("parent"), json.dumps(e.get("info") or {}, sort_keys=True), e.get("vocabulary", 0)))
+        elif op == "vocabulary":
+            rows = ([{"version": 0, "stages": e["base"], "mapping": None, "change": "spec", "info": {}}]
+                    if e.get("base") is not None else []) + [e]
+            self.db.executemany(
+                "INSERT INTO vocabularies(task, version, stages, mapping, change, author, created_at, info)"
+                " VALUES (?,?,?,?,?,?,?,?)",
+                [(e["task"], r["version"], json.dumps(r["stages"]),
+                  None if r["mapping"] is None else json.dumps(r["mapping"]), r["change"], e["author"],
+                  e["created_at"], json.dumps(r.get("info") or {}, sort_keys=True)) for r in rows])
         elif op == "review":
             self.db.execute("INSERT INTO reviews(id, episode_id, status, note, author, created_at)"
                             " VALUES (?,?,?,?,?,?)",
@@ -325,6 +369,8 @@ class Catalog:
             self.db = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
             self.db.executescript("PRAGMA journal_mode=WAL; PRAGMA synchronous=FULL; PRAGMA foreign_keys=ON;"
                                   + SCHEMA + APPEND_ONLY)
+            self._migrate()
+            self._columns()
         self._ino = ino
 
     # -- episodes
@@ -336,6 +382,11 @@ class Catalog:
                 if have[0] != row["checksum"]:
                     raise CatalogError(f"episode {row['id']} is already registered with different content")
                 return False
+            base = self.vocabulary(row["task"], 0)
+            if base is not None and row["num_stages"] != base.size:
+                raise CatalogError(f"{row['path']}: its spec has {row['num_stages']} stages; task {row['task']}'s "
+                                   f"stages in this dataset start from {base.size} ({', '.join(base.stages)}); "
+                                   "give it another task name")
             self._write({"op": "register", "episode": {**{c: row.get(c) for c in EPISODE_COLUMNS},
                                                         "registered_at": now_iso()}})
         return True
@@ -383,11 +434,12 @@ class Catalog:
     # -- label revisions
     def add_revision(self, episode_id: str, labels, source: str, author: str, parent_id: int | None = None,
                      info: dict | None = None, expect_newest: bool | int | None = False,
-                     created_at: str | None = None) -> Revision:
+                     created_at: str | None = None, vocabulary: int = 0) -> Revision:
         """Append a revision. `expect_newest` is the newest revision id the edit was based on (True: the parent):
         if a human revision was saved after it, refuse with StaleRevision, so that two annotators cannot silently
         overwrite each other. Machine labels saved meanwhile (a labelling run) do not make a human's edit stale.
-        The parent is the revision edited, which need not be the newest."""
+        The parent is the revision edited, which need not be the newest. `vocabulary`: the version of the task's
+        stage vocabulary the labels are in (0: the stages of the spec in the episode file)."""
         if source not in SOURCES:
             raise CatalogError(f"label source must be one of {', '.join(SOURCES)}, not {source!r}")
         labels = [int(x) for x in labels]
@@ -395,8 +447,15 @@ class Catalog:
             ep = self.episode(episode_id)
             if len(labels) != ep.n_steps:
                 raise CatalogError(f"episode {episode_id}: {len(labels)} labels for {ep.n_steps} steps")
-            if labels and (min(labels) < 0 or max(labels) >= ep.num_stages):
-                raise CatalogError(f"episode {episode_id}: stage labels must lie in 0..{ep.num_stages - 1}")
+            size = ep.num_stages
+            if vocabulary:
+                v = self.vocabulary(ep.task, vocabulary)
+                if v is None:
+                    raise CatalogError(f"episode {episode_id}: task {ep.task} has no stage vocabulary version "
+                                       f"{vocabulary}")
+                size = v.size
+            if labels and (min(labels) < 0 or max(labels) >= size):
+                raise CatalogError(f"episode {episode_id}: stage labels must lie in 0..{size - 1}")
             if expect_newest is not False:
                 seen = parent_id if expect_newest is True else expect_newest
                 newer = self.db.execute("SELECT MAX(id) FROM revisions WHERE episode_id=? AND source='human'"
@@ -404,33 +463,40 @@ class Catalog:
                 if newer is not None:
                     raise StaleRevision(f"episode {episode_id}: revision {newer} was saved after these edits "
                                         f"started (from revision {seen}); reload and apply them again")
-            e = self._write({"op": "revision", "id": self._next_id("revisions"), "episode": episode_id,
-                             "source": source,
-                             "labels": labels, "author": author, "created_at": created_at or now_iso(),
-                             "parent": parent_id, "info": info or {}})
-        return Revision(e["id"], episode_id, source, labels, author, e["created_at"], parent_id, info or {})
+            entry = {"op": "revision", "id": self._next_id("revisions"), "episode": episode_id, "source": source,
+                     "labels": labels, "author": author, "created_at": created_at or now_iso(),
+                     "parent": parent_id, "info": info or {}}
+            if vocabulary:
+                entry["vocabulary"] = vocabulary   # absent: version 0, as every line before vocabularies
+            e = self._write(entry)
+        return Revision(e["id"], episode_id, source, labels, author, e["created_at"], parent_id, info or {},
+                        vocabulary)
+
+    def _revisions(self, where: str, args, tail: str = " ORDER BY id") -> list[Revision]:
+        with self._lock:
+            rows = self.db.execute(f"SELECT {self._rev_cols} FROM revisions" + (f" WHERE {where}" if where else "")
+                                   + tail, args).fetchall()
+        return [Revision(r[0], r[1], r[2], json.loads(r[3]), r[4], r[5], r[6], json.loads(r[7]), r[8])
+                for r in rows]
 
     def revisions(self, episode_id: str | None = None, source: str | None = None) -> list[Revision]:
-        q, args = "SELECT id, episode_id, source, labels, author, created_at, parent_id, info FROM revisions", []
-        where = []
+        where, args = [], []
         if episode_id is not None:
             where.append("episode_id=?")
             args.append(episode_id)
         if source is not None:
             where.append("source=?")
             args.append(source)
-        if where:
-            q += " WHERE " + " AND ".join(where)
-        with self._lock:
-            rows = self.db.execute(q + " ORDER BY id", args).fetchall()
-        return [Revision(r[0], r[1], r[2], json.loads(r[3]), r[4], r[5], r[6], json.loads(r[7])) for r in rows]
+        return self._revisions(" AND ".join(where), args)
 
-    def newest(self, episode_id: str, source: str) -> Revision | None:
-        with self._lock:
-            r = self.db.execute("SELECT id, episode_id, source, labels, author, created_at, parent_id, info"
-                                " FROM revisions WHERE episode_id=? AND source=? ORDER BY id DESC LIMIT 1",
-                                (episode_id, source)).fetchone()
-        return Revision(r[0], r[1], r[2], json.loads(r[3]), r[4], r[5], r[6], json.loads(r[7])) if r else None
+    def newest(self, episode_id: str, source: str, min_vocabulary: int = 0) -> Revision | None:
+        """The newest revision of a source (of those written under vocabulary version `min_vocabulary` or later)."""
+        if min_vocabulary and self._rev_cols.endswith(", 0"):
+            return None   # an old catalog, read-only: every revision is of version 0
+        rows = self._revisions("episode_id=? AND source=?" + (" AND vocabulary >= ?" if min_vocabulary else ""),
+                               (episode_id, source, *([min_vocabulary] if min_vocabulary else [])),
+                               " ORDER BY id DESC LIMIT 1")
+        return rows[0] if rows else None
 
     def newest_revision_ids(self) -> list[tuple[str, str, int]]:
         """(episode id, source, id of its newest revision) for every episode and source, in one query."""
@@ -438,21 +504,105 @@ class Catalog:
             return self.db.execute("SELECT episode_id, source, MAX(id) FROM revisions GROUP BY episode_id, source"
                                    ).fetchall()
 
-    def labels_of(self, revision_ids) -> list[tuple[int, str, str]]:
-        """(revision id, episode id, labels as stored JSON) of the given revisions: the caller parses only what it
-        has not cached."""
+    def labels_of(self, revision_ids) -> list[tuple[int, str, str, int]]:
+        """(revision id, episode id, labels as stored JSON, vocabulary version) of the given revisions: the caller
+        parses only what it has not cached."""
         ids = list(revision_ids)
+        vocab = self._rev_cols.rsplit(", ", 1)[1]
         with self._lock:
-            return self.db.execute("SELECT id, episode_id, labels FROM revisions WHERE id IN "
+            return self.db.execute(f"SELECT id, episode_id, labels, {vocab} FROM revisions WHERE id IN "
                                    f"({','.join('?' * len(ids))})", ids).fetchall()
 
     def current(self, episode_id: str, prefer=DEFAULT_PREFERENCE) -> Revision | None:
-        """The newest revision of the most preferred source present."""
+        """The newest revision of the most preferred source present that reads in the task's current stages (one
+        written under stages that a proposal replaced is kept, but is no current label: see vocabulary.py)."""
+        lo = readable_from(self.chain(self._task_of(episode_id)))
         for source in prefer:
-            rev = self.newest(episode_id, source)
+            rev = self.newest(episode_id, source, lo)
             if rev is not None:
                 return rev
         return None
+
+    def _task_of(self, episode_id: str) -> str:
+        with self._lock:
+            row = self.db.execute("SELECT task FROM episodes WHERE id=?", (episode_id,)).fetchone()
+        if row is None:
+            raise CatalogError(f"{self.path}: no episode {episode_id!r}")
+        return row[0]
+
+    # -- stage vocabularies (vocabulary.py)
+    def chain(self, task: str) -> dict[int, Vocabulary]:
+        """Every stored version of the task's stage vocabulary by number ({} when its stages never changed: all
+        its labels are of version 0, the spec's)."""
+        if not self._has_vocabularies:
+            return {}
+        with self._lock:
+            rows = self.db.execute("SELECT version, stages, mapping, change, author, created_at, info"
+                                   " FROM vocabularies WHERE task=? ORDER BY version", (task,)).fetchall()
+        return {r[0]: Vocabulary(task, r[0], tuple(json.loads(r[1])),
+                                 None if r[2] is None else tuple(json.loads(r[2])), r[3], r[4], r[5], json.loads(r[6]))
+                for r in rows}
+
+    def vocabulary(self, task: str, version: int | None = None) -> Vocabulary | None:
+        """A version of the task's stage vocabulary (default: the newest); None where it is not stored (version 0
+        of a task whose stages never changed: the spec's, which the episode files hold)."""
+        chain = self.chain(task)
+        return chain.get(max(chain, default=0) if version is None else version)
+
+    def vocabulary_tasks(self) -> list[str]:
+        if not self._has_vocabularies:
+            return []
+        with self._lock:
+            return [r[0] for r in self.db.execute("SELECT DISTINCT task FROM vocabularies ORDER BY task")]
+
+    def labels_in(self, rev: Revision, version: int | None = None, chain: dict | None = None) -> list[int] | None:
+        """The revision's labels in a version of its task's vocabulary (default: the newest), or None where no
+        chain of maps keeps their meaning (see vocabulary.stage_map)."""
+        chain = self.chain(self._task_of(rev.episode_id)) if chain is None else chain
+        version = max(chain, default=0) if version is None else version
+        if rev.vocabulary == version:
+            return list(rev.labels)
+        m = stage_map(chain, rev.vocabulary, version)
+        return None if m is None else m[np.asarray(rev.labels, np.int64)].tolist()
+
+    def add_vocabulary(self, task: str, stages, mapping, change: str, author: str, base=None,
+                       expect_version: int | None = None, info: dict | None = None) -> Vocabulary:
+        """Append the next version of a task's stage vocabulary: its stage names and the map from the version
+        before (None: new stages, no map). The task's first change also stores version 0 as `base` (the stages
+        of the spec its episodes hold). `expect_version`: the version the change was made from; if another was
+        stored since, refuse (two people renaming at once never undo each other)."""
+        if change not in OPS[1:]:
+            raise CatalogError(f"vocabulary change must be one of {', '.join(OPS[1:])}, not {change!r}")
+        stages = check_names(stages, f"task {task}: stages")
+        with self._writing():
+            sizes = [r[0] for r in self.db.execute("SELECT DISTINCT num_stages FROM episodes WHERE task=?", (task,))]
+            if not sizes:
+                raise CatalogError(f"{self.path}: no episode of task {task!r}")
+            chain = self.chain(task)
+            now = max(chain, default=0)
+            if expect_version is not None and expect_version != now:
+                raise StaleRevision(f"task {task}: its stages changed meanwhile (now version {now}: "
+                                    f"{', '.join(chain[now].stages)}); reload and try again")
+            if 0 not in chain:
+                if base is None:
+                    raise CatalogError(f"task {task}: the first change of its stages needs the spec's stages")
+                base = check_names(base, f"task {task}: the spec's stages")
+                if sizes != [len(base)]:
+                    raise CatalogError(f"task {task}: its episodes' specs have {' or '.join(map(str, sorted(sizes)))}"
+                                       f" stages, not one set of {len(base)}; give the episodes of another spec "
+                                       "another task name")
+                before = len(base)
+            else:
+                base, before = None, chain[now].size
+            if mapping is not None:
+                mapping = check_mapping(mapping, before, len(stages), f"task {task}: map")
+            entry = {"op": "vocabulary", "task": task, "version": now + 1, "stages": list(stages),
+                     "mapping": None if mapping is None else list(mapping), "change": change, "author": author,
+                     "created_at": now_iso(), "info": info or {}}
+            if base is not None:
+                entry["base"] = list(base)
+            self._write(entry)
+        return Vocabulary(task, now + 1, stages, mapping, change, author, entry["created_at"], info or {})
 
     def sources(self, episode_id: str) -> list[str]:
         with self._lock:
@@ -523,7 +673,29 @@ class Catalog:
 
     # -- human work as JSON
     def export_human(self) -> list[dict]:
-        return [_revision_json(r) for r in self.revisions(source="human")]
+        """Every human revision as JSON; one written under a changed stage vocabulary names its version and
+        stages."""
+        names = {}
+        out = []
+        for r in self.revisions(source="human"):
+            if r.vocabulary and (r.episode_id, r.vocabulary) not in names:
+                v = self.vocabulary(self._task_of(r.episode_id), r.vocabulary)
+                names[(r.episode_id, r.vocabulary)] = v.stages if v else ()
+            out.append(_revision_json(r, names.get((r.episode_id, r.vocabulary))))
+        return out
+
+    def _imported_version(self, item: dict, i: int) -> int:
+        """The vocabulary version of an imported human revision: the one it names, if this dataset has it with the
+        same stages (a revision is never read in other stages than it was written in)."""
+        version = item.get("vocabulary") or 0
+        if not version:
+            return 0
+        v = self.vocabulary(self._task_of(item["episode"]), version)
+        if v is None or list(v.stages) != list(item.get("stages") or []):
+            raise CatalogError(f"human revision #{i}: written under stages {', '.join(item.get('stages') or [])} "
+                               f"(vocabulary version {version}), which this dataset's task does not have as that "
+                               "version; nothing was imported")
+        return version
 
     def import_human(self, items: list[dict]) -> int:
         """Re-add human revisions (from export_human, or an old dataset's labels/human.jsonl); ones already present
@@ -540,20 +712,27 @@ class Catalog:
                 if key in have or item["episode"] not in known:
                     continue
                 self.add_revision(item["episode"], item["labels"], "human", item["author"],
-                                  info={**item.get("info", {}), "imported": True}, created_at=item["created_at"])
+                                  info={**item.get("info", {}), "imported": True}, created_at=item["created_at"],
+                                  vocabulary=self._imported_version(item, i))
                 have.add(key)
                 added += 1
         return added
 
 
-def _revision_json(r: Revision) -> dict:
-    return {"episode": r.episode_id, "labels": r.labels, "author": r.author, "created_at": r.created_at,
-            "revision": r.id, "parent": r.parent_id, "info": r.info}
+def _revision_json(r: Revision, stages=None) -> dict:
+    out = {"episode": r.episode_id, "labels": r.labels, "author": r.author, "created_at": r.created_at,
+           "revision": r.id, "parent": r.parent_id, "info": r.info}
+    if r.vocabulary:
+        out.update(vocabulary=r.vocabulary, stages=list(stages or ()))
+    return out
 
 
 def _revision_entry(r: Revision) -> dict:
-    return {"op": "revision", "id": r.id, "episode": r.episode_id, "source": r.source, "labels": r.labels,
-            "author": r.author, "created_at": r.created_at, "parent": r.parent_id, "info": r.info}
+    out = {"op": "revision", "id": r.id, "episode": r.episode_id, "source": r.source, "labels": r.labels,
+           "author": r.author, "created_at": r.created_at, "parent": r.parent_id, "info": r.info}
+    if r.vocabulary:
+        out["vocabulary"] = r.vocabulary
+    return out
 
 
 @contextmanager

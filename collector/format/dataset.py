@@ -2,7 +2,9 @@
 catalog.sqlite (its index).
 
 Every other package reads and writes data through this module: it opens episodes, registers them, hands out the
-catalog and selects curated subsets (accepted only, label-source preference, train/validation split).
+catalog, names each task's stages (its stage vocabulary: the spec's, or as renamed, merged or proposed since; see
+vocabulary.py) and selects curated subsets (accepted only, label-source preference, train/validation split) with
+their labels in the current stages.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from ..errors import CatalogError, UserError
 from .catalog import DEFAULT_PREFERENCE, Catalog, EpisodeRow, Revision
 from .episode import PARTIAL, Episode
 from .journal import JOURNAL, Journal
+from .vocabulary import Vocabulary, merged, renamed, restaged
 
 CATALOG = "catalog.sqlite"
 LEGACY_HUMAN_LOG = "labels/human.jsonl"   # before the journal: human revisions only
@@ -41,6 +44,7 @@ class Dataset:
         if not self.episodes_dir.is_dir() and os.access(self.root, os.W_OK):
             self.episodes_dir.mkdir()
         self.journal = Journal(self.root / JOURNAL)
+        self._spec_stages: dict[str, tuple[str, ...]] = {}   # task -> the stages of the spec in its files
         # A missing catalog is made anew from the journal as it opens (the journal is the record).
         self.catalog = Catalog(self.root / CATALOG, self.journal) if open_catalog else None
 
@@ -108,8 +112,11 @@ class Dataset:
             if new and truth and len(truth) == n_steps:
                 self.catalog.add_revision(row["id"], truth, "truth", "physics")
             if new and carried is not None and len(carried["labels"]) == n_steps:
+                named = carried["stages"]
+                version = 0 if named is None or named == spec.stages else \
+                    self._version_named(row["task"], named, spec.stages, row["path"])
                 self.catalog.add_revision(row["id"], carried["labels"], carried["source"], carried["author"],
-                                          info=carried["info"])
+                                          info=carried["info"], vocabulary=version)
         return self.catalog.episode(row["id"])
 
     def rebuild(self, progress=None) -> dict:
@@ -185,17 +192,102 @@ class Dataset:
                 side.unlink()
         return str(backup)
 
+    # -- stage vocabularies (vocabulary.py)
+    def tasks(self) -> list[str]:
+        return sorted({e.task for e in self.catalog.episodes()})
+
+    def vocabulary(self, task: str, version: int | None = None) -> Vocabulary:
+        """A version of the task's stage names (default: the current one). Version 0 is the spec's: stored with the
+        task's first change, read from an episode file before that."""
+        v = self.catalog.vocabulary(task, version)
+        if v is not None:
+            return v
+        if version not in (None, 0):
+            raise UserError(f"task {task}: no stage vocabulary version {version}")
+        return Vocabulary(task, 0, self.spec_stages(task))
+
+    def spec_stages(self, task: str) -> tuple[str, ...]:
+        """The stages of the spec in the task's episode files (its first readable one)."""
+        if task not in self._spec_stages:
+            rows = self.catalog.episodes(task=task)
+            if not rows:
+                raise UserError(f"{self.root}: no episode of task {task!r} (tasks: {', '.join(self.tasks()) or 'none'})")
+            for row in rows:
+                try:
+                    with Episode(self.path_of(row)) as ep:
+                        self._spec_stages[task] = ep.spec.stages
+                        break
+                except UserError:
+                    continue
+            else:
+                raise UserError(f"{self.root}: no episode file of task {task} can be read: its stage names are "
+                                "unknown")
+        return self._spec_stages[task]
+
+    def stage_names(self, rev: Revision) -> tuple[str, ...]:
+        """The stage names a revision was written in (its own version's, whatever the current one is)."""
+        return self.vocabulary(self.catalog.episode(rev.episode_id).task, rev.vocabulary).stages
+
+    def rename_stage(self, task: str, old: str, new: str, author: str, expect_version: int | None = None
+                     ) -> Vocabulary:
+        """Rename one stage of a task, for the whole dataset: a new vocabulary version (the old one is kept)."""
+        return self._change_stages(task, lambda v: renamed(v, old, new), "rename", author, expect_version,
+                                   {"renamed": [old, new]})
+
+    def merge_stages(self, task: str, names, into: str, author: str, expect_version: int | None = None
+                     ) -> Vocabulary:
+        """Merge adjacent stages of a task into one, for the whole dataset: a new vocabulary version that maps
+        them to one stage, so every revision before reads in it."""
+        return self._change_stages(task, lambda v: merged(v, names, into), "merge", author, expect_version,
+                                   {"merged": list(names), "into": into})
+
+    def propose_stages(self, task: str, stages, author: str, info: dict | None = None) -> Vocabulary:
+        """New stages for a task (an LLM's proposal): a version without a map from the old ones, whose labels keep
+        their own stages."""
+        return self._change_stages(task, lambda v: (tuple(stages), None), "propose", author, None, info or {})
+
+    def _change_stages(self, task, change, kind: str, author: str, expect_version, info) -> Vocabulary:
+        base = self.spec_stages(task) if self.catalog.vocabulary(task, 0) is None else None
+        with self.catalog.batch():   # read and write under the catalog's write lock: no change comes between
+            now = self.vocabulary(task)
+            if expect_version is not None and expect_version != now.version:
+                from ..errors import StaleRevision
+                raise StaleRevision(f"task {task}: its stages changed meanwhile (now version {now.version}: "
+                                    f"{', '.join(now.stages)}); reload and try again")
+            stages, mapping = change(now)
+            return self.catalog.add_vocabulary(task, stages, mapping, kind, author,
+                                               base=base if now.version == 0 else None,
+                                               expect_version=now.version, info=info)
+
+    def _version_named(self, task: str, stages: tuple[str, ...], spec_stages, path: str) -> int:
+        """The vocabulary version whose stages a file's carried labels name (an MCAP export of a dataset whose
+        stages changed, or its LeRobot export imported again): the newest with those names, else a new one."""
+        chain = self.catalog.chain(task)
+        have = [v for v, voc in chain.items() if voc.stages == stages]
+        if have:
+            return max(have)
+        v = self.catalog.add_vocabulary(task, stages, None, "import", "import",
+                                        base=None if 0 in chain else spec_stages, info={"from": path})
+        return v.version
+
+    def current_spec(self, spec):
+        """The spec (of an episode file) with its task's current stage names: what a training set stores."""
+        return restaged(spec, self.catalog.chain(spec.name))
+
     # -- curation, shared by every export and by trainset building
     def select(self, only_accepted: bool = False, prefer=DEFAULT_PREFERENCE, task: str | None = None,
                split: tuple[int, int] | None = None, seed: int = 0) -> list["Selected"]:
         rows = [e for e in self.catalog.episodes(task=task) if e.status != "rejected"]
         if only_accepted:
             rows = [e for e in rows if e.status == "accepted"]
-        out = []
+        out, chains, names = [], {}, {}
         for e in rows:
             rev = self.catalog.current(e.id, prefer)
             if rev is not None:
-                out.append(Selected(e, rev, "train"))
+                chain = chains.setdefault(e.task, self.catalog.chain(e.task))
+                if e.task not in names:
+                    names[e.task] = self.vocabulary(e.task).stages if chain else None
+                out.append(Selected(e, rev, "train", self.catalog.labels_in(rev, chain=chain), names[e.task]))
         if split:
             out = assign_split(out, split, seed)
         return out
@@ -203,9 +295,20 @@ class Dataset:
 
 @dataclass
 class Selected:
+    """An episode chosen for an export or a training set, its current revision, and that revision's labels in the
+    task's current stages (`stages`: their names; None where the stages never changed: the spec's)."""
     episode: EpisodeRow
     revision: Revision
     split: str
+    labels: list[int] | None = None
+    stages: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if self.labels is None:
+            self.labels = list(self.revision.labels)
+
+    def stage_names(self, spec) -> tuple[str, ...]:
+        return self.stages if self.stages is not None else spec.stages
 
 
 def assign_split(items: list[Selected], split: tuple[int, int], seed: int = 0) -> list[Selected]:
@@ -256,9 +359,18 @@ def carried_labels(ep: Episode) -> dict | None:
     except (KeyError, ValueError, TypeError):
         return None
     source = rec.get("source", "human")
-    if source not in SOURCES or any(not 0 <= x < ep.spec.num_stages for x in labels):
+    try:   # the stage names the labels are in (an export of a dataset whose stages changed: not the spec's)
+        stages = tuple(json.loads(rec["stages"])) if rec.get("stages") else None
+        if stages is not None:
+            from .vocabulary import check_names
+            check_names(stages)
+    except (ValueError, TypeError, UserError):
         return None
-    return {"labels": labels, "source": source, "author": rec.get("author") or "import", "info": info}
+    size = len(stages) if stages is not None else ep.spec.num_stages
+    if source not in SOURCES or any(not 0 <= x < size for x in labels):
+        return None
+    return {"labels": labels, "source": source, "author": rec.get("author") or "import", "info": info,
+            "stages": stages}
 
 
 def read_jsonl(path: Path) -> list[dict]:

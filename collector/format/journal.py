@@ -7,8 +7,9 @@ next writer (or the next open) applies before anything else, so the catalog neve
 never applies one twice (each line has a sequence number, and the catalog records which it has applied). A writer
 killed during its append leaves a torn last line, which was never acknowledged: the next writer cuts it off.
 
-A line is {"seq": N, "op": "register" | "revision" | "review" | "assign" | "quality", ..., "crc": "xxxxxxxx"}, the
-CRC-32 of the line's JSON without the crc key (keys sorted), so a damaged line is found by its number before anything is changed.
+A line is {"seq": N, "op": "register" | "revision" | "review" | "assign" | "quality" | "vocabulary", ...,
+"crc": "xxxxxxxx"}, the CRC-32 of the line's JSON without the crc key (keys sorted), so a damaged line is found by its
+number before anything is changed.
 """
 from __future__ import annotations
 

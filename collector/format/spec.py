@@ -645,6 +645,36 @@ def _toml(value) -> str:
     return json.dumps(str(value), ensure_ascii=False)
 
 
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _key(k: str) -> str:
+    return k if _BARE_KEY.match(k) else json.dumps(k, ensure_ascii=False)
+
+
+def _inline(value) -> str:
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{_key(k)} = {_inline(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (list, tuple)) and any(isinstance(v, dict) for v in value):
+        return "[" + ", ".join(_inline(v) for v in value) + "]"
+    return _toml(value)
+
+
+def toml_document(doc: dict, prefix: str = "") -> str:
+    """A parsed spec document (tomllib's dict) as TOML again: plain keys first, then tables and arrays of tables
+    (comments are not kept). `parse_task` reads back what it writes."""
+    plain = [f"{_key(k)} = {_inline(v)}" for k, v in doc.items()
+             if not isinstance(v, dict) and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))]
+    out = ["\n".join(plain)] if plain else []
+    for k, v in doc.items():
+        name = f"{prefix}{_key(k)}"
+        if isinstance(v, dict):
+            out.append(f"[{name}]\n" + toml_document(v, f"{name}.").rstrip("\n"))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            out += [f"[[{name}]]\n" + "\n".join(f"{_key(a)} = {_inline(b)}" for a, b in x.items()) for x in v]
+    return "\n\n".join(o for o in out if o) + "\n"
+
+
 def _vector_lines(v: Vector, action: bool = False, sensor: bool = False) -> list[str]:
     units = v.units[0] if len(set(v.units)) == 1 else list(v.units)
     lines = [f"names = {_toml(v.names)}", f"units = {_toml(units)}"]
