@@ -9,7 +9,7 @@ import numpy as np
 
 from collector.errors import UserError
 
-from .evaluate import score, summarise
+from .evaluate import current_stages, score, summarise
 from .store import select_rows
 
 MACHINE = ("rule", "llm", "changepoint", "truth")
@@ -17,15 +17,28 @@ MATRIX_TAU = "25"   # the F1 drawn in the matrix picture
 
 
 def labellings(ds, rows) -> dict[str, dict[str, list[int]]]:
-    """Labeller -> episode id -> labels, annotators (sorted) first, then the machine sources present."""
-    keep = {r.id for r in rows}
+    """Labeller -> episode id -> labels in the task's current stages, annotators (sorted) first, then the machine
+    sources present (a revision written under stages a proposal replaced is left out)."""
+    keep = {r.id: r for r in rows}
+    tasks = {}
+
+    def current(rev):
+        row = keep[rev.episode_id]
+        if row.task not in tasks:
+            tasks[row.task] = current_stages(ds, row.task, row.num_stages)
+        chain, lo, _ = tasks[row.task]
+        return ds.catalog.labels_in(rev, chain=chain) if rev.vocabulary >= lo else None
+
     humans: dict[str, dict[str, list[int]]] = {}
     for rev in ds.catalog.revisions(source="human"):   # id order: an author's later revision replaces the earlier
-        if rev.episode_id in keep:
-            humans.setdefault(f"human:{rev.author}", {})[rev.episode_id] = rev.labels
+        if rev.episode_id in keep and (labels := current(rev)) is not None:
+            humans.setdefault(f"human:{rev.author}", {})[rev.episode_id] = labels
     out = {name: humans[name] for name in sorted(humans)}
     for source in MACHINE:
-        got = {rev.episode_id: rev.labels for rev in ds.catalog.revisions(source=source) if rev.episode_id in keep}
+        got = {}
+        for rev in ds.catalog.revisions(source=source):
+            if rev.episode_id in keep and (labels := current(rev)) is not None:
+                got[rev.episode_id] = labels
         if got:
             out[source] = got
     return out
@@ -34,7 +47,8 @@ def labellings(ds, rows) -> dict[str, dict[str, list[int]]]:
 def agreement(ds, episodes=None) -> dict:
     rows = select_rows(ds, episodes)
     order = {r.id: i for i, r in enumerate(rows)}
-    stages = {r.id: r.num_stages for r in rows}
+    sizes = {r.task: current_stages(ds, r.task, r.num_stages)[2] for r in rows}
+    stages = {r.id: sizes[r.task] for r in rows}
     lab = labellings(ds, rows)
     annotators = [n for n in lab if n.startswith("human:")]
     if not annotators:

@@ -112,27 +112,42 @@ def parse_source(text: str, flag: str = "--source") -> str:
     return text
 
 
-def newest(ds, episode_id: str, source: str):
-    """The newest revision of a source, or of one annotator's human revisions for human:NAME (None if none)."""
+def newest(ds, episode_id: str, source: str, min_vocabulary: int = 0):
+    """The newest revision of a source, or of one annotator's human revisions for human:NAME (None if none), of
+    those written under stage vocabulary version `min_vocabulary` or later."""
     _, sep, author = source.partition(":")
     if not sep:
-        return ds.catalog.newest(episode_id, source)
-    mine = [r for r in ds.catalog.revisions(episode_id, "human") if r.author == author]
+        return ds.catalog.newest(episode_id, source, min_vocabulary)
+    mine = [r for r in ds.catalog.revisions(episode_id, "human") if r.author == author
+            and r.vocabulary >= min_vocabulary]
     return mine[-1] if mine else None   # revisions come in id order
 
 
+def current_stages(ds, task: str, num_stages: int) -> tuple[dict, int, int]:
+    """A task's vocabulary chain, the oldest version whose labels read in its current stages, and how many stages
+    those are: every revision is scored in the current stages (renamed or merged ones read through their maps)."""
+    from collector.format.vocabulary import readable_from
+    chain = ds.catalog.chain(task)
+    return chain, readable_from(chain), chain[max(chain)].size if chain else num_stages
+
+
 def evaluate(ds, source: str, against: str, episodes=None) -> dict:
-    """Score the newest `source` revision of every episode against its newest `against` revision."""
+    """Score the newest `source` revision of every episode against its newest `against` revision, both in the
+    task's current stages."""
     rows = ds.catalog.episodes()
     if episodes:
         rows = [r for r in rows if r.id in set(episodes)]
-    scores, skipped = [], []
+    scores, skipped, tasks = [], [], {}
     for row in rows:
-        got, ref = newest(ds, row.id, source), newest(ds, row.id, against)
+        if row.task not in tasks:
+            tasks[row.task] = current_stages(ds, row.task, row.num_stages)
+        chain, lo, size = tasks[row.task]
+        got, ref = newest(ds, row.id, source, lo), newest(ds, row.id, against, lo)
         if got is None or ref is None:
             skipped.append({"episode": row.id, "missing": source if got is None else against})
             continue
-        scores.append(score(got.labels, ref.labels, row.num_stages, row.id, bool(got.info.get("fallback"))))
+        scores.append(score(ds.catalog.labels_in(got, chain=chain), ds.catalog.labels_in(ref, chain=chain), size,
+                            row.id, bool(got.info.get("fallback"))))
     return summarise(scores, source, against, skipped)
 
 

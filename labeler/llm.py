@@ -153,8 +153,9 @@ def example_from_episode(ds, row, rules: str | None = None) -> Example:
     target = load_target(ds, row)
     for source in ("human", "rule"):
         rev = ds.catalog.newest(row.id, source)
-        if rev is not None:
-            return Example(row.id, target.actions, np.asarray(rev.labels), source)
+        labels = ds.catalog.labels_in(rev, 0) if rev is not None else None   # in the spec's stages, or none
+        if labels is not None:
+            return Example(row.id, target.actions, np.asarray(labels), source)
     r = rule_labels(target.spec, target.actions, rules)
     return Example(row.id, target.actions, r.labels, f"rules:{r.rules} (computed)")
 

@@ -74,17 +74,20 @@ def needs_named_actions(spec, what: str):
                         "motion primitives ('msbot label primitives' prints them)")
 
 
-def store(ds: Dataset, episode_id: str, labels, source: str, author: str, info: dict) -> Revision | None:
+def store(ds: Dataset, episode_id: str, labels, source: str, author: str, info: dict,
+          vocabulary: int = 0) -> Revision | None:
     """Append a revision unless the newest one of this source and author already holds the same labels (re-running
-    a labeler must not bloat the append-only catalog). A fallback and a real answer are never "the same".
-    Returns the new revision or None when unchanged."""
+    a labeler must not bloat the append-only catalog). A fallback and a real answer are never "the same", nor
+    labels in another version of the task's stage vocabulary (0: the spec's stages). Returns the new revision or
+    None when unchanged."""
     labels = [int(x) for x in labels]
     for rev in reversed(ds.catalog.revisions(episode_id, source)):
         if rev.author == author:
-            if rev.labels == labels and rev.info.get("fallback", False) == info.get("fallback", False):
+            if rev.labels == labels and rev.vocabulary == vocabulary and \
+                    rev.info.get("fallback", False) == info.get("fallback", False):
                 return None
             break
-    return ds.catalog.add_revision(episode_id, labels, source, author, info=info)
+    return ds.catalog.add_revision(episode_id, labels, source, author, info=info, vocabulary=vocabulary)
 
 
 def label_each(ds: Dataset, rows: list[EpisodeRow], label_one, source: str, summary: dict, on_progress=None) -> dict:

@@ -356,13 +356,14 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
             kinds = {m: ep.kind(m) for m in spec.modalities if m in ep.streams}
             pre = replace(pre, frames=opts.frames or spec.frames or pre.frames,
                           stored_as=tuple(f"{m}={ep.encoding(m)}" for m, k in kinds.items() if k in ("image", "depth")))
+        recorded, spec = spec, ds.current_spec(spec)   # stored with the dataset's current stage names
         info = TaskInfo.from_spec(spec, kinds, pre)
         tmp = out.with_name(out.name + ".tmp")
         if tmp.exists():
             shutil.rmtree(tmp)   # a previous build that died; it never became a training set
         tmp.mkdir(parents=True)
         try:
-            manifest = _write(ds, chosen, spec, info, pre, tmp, opts)
+            manifest = _write(ds, chosen, spec, info, pre, tmp, opts, recorded)
             os.replace(tmp, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -372,7 +373,9 @@ def build(dataset: str | Path, out: str | Path, opts: BuildOptions | None = None
         ds.close()
 
 
-def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: BuildOptions) -> dict:
+def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: BuildOptions, recorded) -> dict:
+    """`spec`: the task's spec with the dataset's current stages; `recorded`: the one in the first episode file, which
+    every other file must match."""
     n_total = sum(s.episode.n_steps for s in chosen)
     W, H = pre.image_size
     T, P = pre.frames, len(info.conditioned)
@@ -406,15 +409,15 @@ def _write(ds, chosen, spec, info: TaskInfo, pre: Preprocess, tmp: Path, opts: B
         for e_idx, sel in enumerate(chosen):
             row = sel.episode
             with ds.open(row.id) as ep:
-                if (ep.spec.actions, ep.spec.stages, ep.spec.modalities) != (spec.actions, spec.stages,
-                                                                             spec.modalities):
+                if (ep.spec.actions, ep.spec.stages, ep.spec.modalities) != (recorded.actions, recorded.stages,
+                                                                             recorded.modalities):
                     raise UserError(f"{ds.path_of(row)}: recorded with a different {spec.name} spec "
                                     "(actions, stages or modalities differ)")
                 acts = ep.read("action")
                 n = len(acts)
                 if n != row.n_steps:
                     raise UserError(f"{ds.path_of(row)}: has {n} steps, the catalog says {row.n_steps}")
-                labels = np.asarray(sel.revision.labels, np.int64)
+                labels = np.asarray(sel.labels, np.int64)   # in the current stages
                 if len(labels) != n:
                     raise UserError(f"episode {row.id}: label revision {sel.revision.id} has {len(labels)} "
                                     f"labels for {n} steps")

@@ -12,7 +12,7 @@ import os
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +21,10 @@ from collector import Dataset, StaleRevision, UserError
 from collector.format.analysis import read_analysis
 from collector.format.assign import Progress, tally
 from collector.format.catalog import STATUSES
+from collector.format.vocabulary import merged, readable_from, renamed, stage_map
 
 from .guard import Guard, guarding
-from .labels import Draft, boundaries_of, describe_changes
+from .labels import Draft, boundaries_of, describe_changes, labels_of
 from .media import EpisodeMedia, MediaConfig, declaration
 from .timelines import (MODALITY_COLOURS, STAGE_COLOURS, action_chart, colour, legend_html, marker, score_chart,
                         stage_chart, vector_chart)
@@ -135,6 +136,11 @@ class Viewer:
             if s is not by and s.episode_id == episode_id:
                 s.labels_changed_elsewhere(message)
 
+    def stages_changed(self, task: str, by: "Session", message: str):
+        """Tell every session that a task's stage names changed (a rename or merge from one of them)."""
+        for s in list(self.sessions.values()):
+            s.stages_changed(task, message if s is not by else None)
+
     def stop(self):
         for s in list(self.sessions.values()):
             s.close()
@@ -148,6 +154,9 @@ class Session:
         self.lock = threading.RLock()
         self.media: EpisodeMedia | None = None
         self.episode_id: str | None = None
+        self.task: str | None = None
+        self.vocab = None               # the task's current stage vocabulary (collector/format/vocabulary.py)
+        self.hidden: list = []          # revisions written under stages a proposal replaced: kept, not shown
         self.draft: Draft | None = None
         self.rows: list[tuple[str, list[int]]] = []
         self.step = 0
@@ -214,6 +223,13 @@ class Session:
         with g.add_folder("Review"):
             self.review_info = g.add_markdown("")
             self.note = g.add_text("Note", "", hint="saved with Accept or Reject (under the stage timeline)")
+        with g.add_folder("Stages", expand_by_default=False):
+            self.stages_info = g.add_markdown("Open an episode to see its task's stages.")
+            self.stage_change = g.add_dropdown("Change", ("-",), hint="rename a stage, or merge two adjacent ones, "
+                                                                      "in every episode of the task")
+            self.stage_name = g.add_text("New name", "", hint="the stage's new name, or the merged stage's")
+            self.stage_apply = g.add_button("Apply to every episode…", disabled=True)
+            self.stage_apply.on_click(lambda _: self.confirm_stage_change())
         self._bridge_input = g.add_text("bridge", self.bridge.nonce)
 
         self.streams_panel = g.add_panel()
@@ -433,7 +449,7 @@ class Session:
                 return
             if self.media:
                 self.media.close()
-            self.media, self.episode_id = media, episode_id
+            self.media, self.episode_id, self.task = media, episode_id, row.task
             self.step = 0
             self._shown = self._marked = None
             self.analysis = read_analysis(self.viewer.ds.root, episode_id)
@@ -462,12 +478,26 @@ class Session:
             cat = self.viewer.catalog()
             revs = cat.revisions(self.episode_id)
             current = cat.current(self.episode_id)
+            chain = cat.chain(self.task)
+            try:
+                self.vocab = self.viewer.ds.vocabulary(self.task)
+            except UserError:   # no file of the task can be read: the spec's names are this one's
+                from collector.format.vocabulary import Vocabulary
+                self.vocab = Vocabulary(self.task, 0, self.media.spec.stages)
+
+        def read(r):   # a revision as it reads in the current stages (renamed or merged through the maps)
+            return replace(r, labels=cat.labels_in(r, chain=chain)) if r.vocabulary != self.vocab.version else r
+        lo = readable_from(chain)
         newest = revs[-1].id if revs else None
         by_source = {}
         for r in revs:
-            by_source[r.source] = r
-        self.revisions = [by_source[s] for s in ROW_SOURCES if s in by_source]
-        n, S = self.media.n_steps, self.media.spec.num_stages
+            if r.vocabulary >= lo:
+                by_source[r.source] = r
+        self.hidden = [r for r in revs if r.vocabulary < lo]
+        self.revisions = [read(by_source[s]) for s in ROW_SOURCES if s in by_source]
+        current = read(current) if current is not None else None
+        self._show_stages()
+        n, S = self.media.n_steps, self.vocab.size
         if start_new_draft or self.draft is None:
             self.draft = Draft.start(current.labels if current else None, n, S, newest, current.id if current else None)
         self._newest_seen = newest
@@ -496,11 +526,10 @@ class Session:
         for h in self._timeline_widgets:
             h.remove()
         self._timeline_widgets, self._charts = [], {}
-        spec = self.media.spec
         with self._timeline_tab:
             # stages first: their boundary handles are where the annotator works (workbench.js)
-            self._charts["stages"] = g.add_uplot(**stage_chart(self._stage_rows(), spec.stages, 0))
-            self._legend = g.add_html(legend_html(spec.stages, [name for name, _ in self._stage_rows()]))
+            self._charts["stages"] = g.add_uplot(**stage_chart(self._stage_rows(), self.stages, self.step))
+            self._legend = g.add_html(legend_html(self.stages, [name for name, _ in self._stage_rows()]))
             # the correction loop under the stage chart: what changes, then save / undo / accept / reject / next
             self._changes = g.add_markdown(self.changes_info.content)
             bar = g.add_button_group("Labels", tuple(self._bar))
@@ -629,7 +658,7 @@ class Session:
     def _step_text(self, step: int) -> str:
         m = self.media
         t = (m.step_time(step) - m.ep.start_ns) / 1e9
-        stage = m.spec.stages[self.draft.labels[step]] if m.n_steps else "-"
+        stage = self.stages[self.draft.labels[step]] if m.n_steps else "-"
         return (f"step **{step}** / {m.n_steps - 1} · t = {t:.2f} s of {m.ep.duration_s:.1f} s · "
                 f"action **{m.action_name(step)}** · stage (edit) **{stage}**")
 
@@ -685,7 +714,7 @@ class Session:
     # ---------------------------------------------------------------- correction
     def _sync_boundary_widgets(self):
         """Show the draft on the multi-slider and the charts (setting .value fires on_update: guarded)."""
-        d, spec = self.draft, self.media.spec
+        d, stages = self.draft, self.stages
         self._syncing = True
         try:
             self.boundaries.max = max(d.n_steps, 1)
@@ -695,7 +724,7 @@ class Session:
                     self._recreate_boundaries()
                 else:
                     self.boundaries.value = d.boundaries
-            options = tuple(f"{k + 1}: {spec.stages[k]} > {spec.stages[k + 1]}" for k in range(len(d.boundaries)))
+            options = tuple(f"{k + 1}: {stages[k]} > {stages[k + 1]}" for k in range(len(d.boundaries)))
             if tuple(self.boundary_menu.options) != (options or ("-",)):
                 self.boundary_menu.options = options or ("-",)
         finally:
@@ -703,25 +732,27 @@ class Session:
         seed = self._seed
         self.base_info.content = (
             f"Editing from **{seed.source} #{seed.id}** by {seed.author}" if seed else "No labels yet: editing a guess"
-        ) + f" · boundaries {', '.join(map(str, d.boundaries))}" + (" · **unsaved**" if d.dirty else "")
+        ) + f" · boundaries {', '.join(map(str, d.boundaries))}" + (" · **unsaved**" if d.dirty else "") + (
+            f" · {len(self.hidden)} revision(s) under earlier stages ({self._hidden_stages()}) kept, not shown"
+            if self.hidden else "")
         before = boundaries_of(seed.labels, d.num_stages) if seed else None
-        changes = describe_changes(before, d.boundaries, spec.stages, d.n_steps)
+        changes = describe_changes(before, d.boundaries, stages, d.n_steps)
         text = (f"**Changes from {seed.source} #{seed.id}** (unsaved):\n" + "\n".join(f"- {c}" for c in changes)
                 if seed and changes else f"No changes from {seed.source} #{seed.id}." if seed else
                 "**Changes**: " + changes[0])
         for widget in (self.changes_info, getattr(self, "_changes", None)):
             if widget is not None and widget.content != text:
                 widget.content = text
-        state = state_html(d.n_steps, d.boundaries, spec.stages)
+        state = state_html(d.n_steps, d.boundaries, stages)
         if self.state.content != state:
             self.state.content = state
         if "stages" in self._charts:
             rows = self._stage_rows()
-            chart, new = self._charts["stages"], stage_chart(rows, spec.stages, self.step)
+            chart, new = self._charts["stages"], stage_chart(rows, stages, self.step)
             if len(new["series"]) != len(chart.series):    # a source appeared: the rows change
                 chart.series, chart.scales, chart.height = new["series"], new["scales"], new["height"]
             chart.data = new["data"]
-            self._legend.content = legend_html(spec.stages, [name for name, _ in rows])
+            self._legend.content = legend_html(stages, [name for name, _ in rows])
         if self.media.n_steps:
             self.info.content = self._step_text(self.step)
 
@@ -770,7 +801,7 @@ class Session:
                 with self.viewer.catalog_lock:
                     rev = self.viewer.catalog().add_revision(self.episode_id, d.labels, "human", author,
                                                              parent_id=d.seed_id, info=info,
-                                                             expect_newest=d.base_id)
+                                                             expect_newest=d.base_id, vocabulary=self.vocab.version)
             except StaleRevision as e:
                 self._offer_reload(str(e))
                 return False
@@ -810,8 +841,8 @@ class Session:
                 cat = self.viewer.catalog()
                 revs = cat.revisions(self.episode_id)
                 current = cat.current(self.episode_id)
-            self.draft.rebase(current.labels if current else None, revs[-1].id if revs else None,
-                              current.id if current else None)
+                labels = cat.labels_in(current) if current else None   # in the current stages
+            self.draft.rebase(labels, revs[-1].id if revs else None, current.id if current else None)
             self._load_labels(start_new_draft=False)
             self._sync_boundary_widgets()
             self._say("Reloaded the newest labels; **Undo** brings back your edits.")
@@ -835,6 +866,129 @@ class Session:
         self._say(f"**{what}**: {why}")
         self.client.add_notification(what, why, color="red", auto_close_seconds=None)
         print(f"msbot view: {what.lower()} ({self.episode_id}): {why}", file=sys.stderr, flush=True)
+
+    # ---------------------------------------------------------------- the task's stages, for the whole dataset
+    @property
+    def stages(self) -> tuple[str, ...]:
+        return self.vocab.stages if self.vocab is not None else self.media.spec.stages
+
+    def _hidden_stages(self) -> str:
+        names = set()
+        for r in self.hidden:
+            try:
+                names.add(" > ".join(self.viewer.ds.vocabulary(self.task, r.vocabulary).stages))
+            except UserError:
+                pass
+        return "; ".join(sorted(names)) or "?"
+
+    def _show_stages(self):
+        """The Stages folder: the task's current names and the changes on offer."""
+        v = self.vocab
+        text = f"Task **{self.task}**: " + " > ".join(f"**{s}**" for s in v.stages) + \
+            (f" · stage vocabulary version {v.version} ({v.change})" if v.version else " · the spec's stages")
+        if getattr(self, "_stage_message", None):
+            text += "\n\n" + self._stage_message
+        if self.stages_info.content != text:
+            self.stages_info.content = text
+        options = tuple(f"rename {s}" for s in v.stages) + \
+            tuple(f"merge {a} + {b}" for a, b in zip(v.stages, v.stages[1:]))
+        if tuple(self.stage_change.options) != options:
+            self.stage_change.options = options
+        self.stage_apply.disabled = False
+
+    def _planned_change(self):
+        """What the Stages folder asks for: (kind, names, new name, stages after, map), or a UserError."""
+        choice, new = self.stage_change.value, self.stage_name.value.strip()
+        kind, _, rest = choice.partition(" ")
+        if kind not in ("rename", "merge"):
+            raise UserError("choose a change first")
+        names = [rest] if kind == "rename" else rest.split(" + ")
+        if not new:
+            raise UserError("enter the " + ("stage's new name" if kind == "rename" else "merged stage's name"))
+        stages, mapping = renamed(self.vocab, names[0], new) if kind == "rename" else merged(self.vocab, names, new)
+        return kind, names, new, stages, mapping
+
+    def confirm_stage_change(self):
+        """Ask before renaming or merging stages in every episode of the task; say what stays as it is."""
+        if self.vocab is None or self.episode_id is None:
+            return
+        author = self.annotator.value.strip()
+        try:
+            if not author:
+                raise UserError("enter your name in Annotator first")
+            kind, names, new, stages, _ = self._planned_change()
+        except UserError as e:
+            self._stage_say(f"**Not changed**: {e}", error=True)
+            return
+        with self.viewer.catalog_lock:
+            n = len(self.viewer.catalog().episodes(task=self.task))
+        g = self.client.gui
+        title = "Rename a stage" if kind == "rename" else "Merge two stages"
+        modal = g.add_modal(f"{title} in all {n} episodes?")
+        what = f"Rename **{names[0]}** to **{new}**" if kind == "rename" else \
+            f"Merge **{names[0]}** and **{names[1]}** into **{new}**"
+        with modal:
+            g.add_markdown(f"{what} in every episode of task **{self.task}** ({n} episodes).\n\n"
+                           f"Stages now: {' > '.join(self.vocab.stages)}\n\nStages after: {' > '.join(stages)}\n\n"
+                           "Every label revision keeps its meaning: the ones saved before read in the new stages, "
+                           "and keep their own stage names.")
+            yes = g.add_button(title, color="green")
+            no = g.add_button("Cancel", color="gray")
+
+        def apply(_):
+            modal.close()
+            self.apply_stage_change(kind, names, new, author)
+        yes.on_click(apply)
+        no.on_click(lambda _: modal.close())
+
+    def apply_stage_change(self, kind: str, names, new: str, author: str):
+        version = self.vocab.version
+        try:
+            with self.viewer.catalog_lock:
+                ds = self.viewer.ds
+                v = ds.rename_stage(self.task, names[0], new, author, expect_version=version) if kind == "rename" \
+                    else ds.merge_stages(self.task, names, new, author, expect_version=version)
+        except Exception as e:
+            self._stage_say(f"**Not changed**: {e if isinstance(e, UserError) else f'{type(e).__name__}: {e}'}",
+                            error=True)
+            return
+        done = f"renamed {names[0]} to {new}" if kind == "rename" else f"merged {' and '.join(names)} into {new}"
+        self.stage_name.value = ""
+        self._stage_say(f"**Done**: {done} · stages now {' > '.join(v.stages)} (version {v.version})")
+        self.client.add_notification("Stages changed", f"{self.task}: {done} in every episode (version {v.version})",
+                                     color="green", auto_close_seconds=5)
+        self.viewer.stages_changed(self.task, self, f"{author} {done}")
+
+    def _stage_say(self, text: str, error: bool = False):
+        self._stage_message = text
+        if self.vocab is not None:
+            self._show_stages()
+        else:
+            self.stages_info.content = text
+        if error:
+            self.client.add_notification("Stages not changed", text.replace("**Not changed**: ", ""), color="red",
+                                         auto_close_seconds=8)
+
+    def stages_changed(self, task: str, message: str | None):
+        """A task's stages were renamed or merged: show the new names; an unsaved edit comes along (its labels
+        mapped into the new stages, which renames and merges always allow)."""
+        with self.lock:
+            if self.media is None or task != self.task:
+                return
+            old, keep = self.vocab.version, self.draft
+            self._load_labels(start_new_draft=True)
+            with self.viewer.catalog_lock:
+                m = stage_map(self.viewer.catalog().chain(task), old, self.vocab.version)
+            if keep is not None and keep.dirty and m is not None:
+                def mapped(bounds):
+                    return m[np.asarray(labels_of(bounds, keep.n_steps), np.int64)]
+                self.draft = Draft.start(mapped(keep.boundaries), keep.n_steps, self.vocab.size, keep.base_id,
+                                         keep.seed_id)
+                self.draft.saved = boundaries_of(mapped(keep.saved), self.vocab.size)
+            self._layout_timelines()
+            self._sync_boundary_widgets()
+        if message:
+            self.client.add_notification("Stages changed", f"{message} (task {task})", auto_close_seconds=10)
 
     # ---------------------------------------------------------------- review
     def _show_review(self, row):

@@ -81,7 +81,7 @@ def cmd_export_rrd(args):
     src, out = Path(args.episode), Path(args.out)
     if out.suffix != ".rrd":
         raise UserError(f"{out}: the output file must end in .rrd")
-    analysis = None
+    analysis, stages = None, None
     if src.is_dir():
         if not args.episode_id:
             raise UserError(f"{src}: a dataset needs --episode ID (or give the episode's .mcap file)")
@@ -89,9 +89,12 @@ def cmd_export_rrd(args):
             row = ds.catalog.episode(args.episode_id)
             path = ds.path_of(row)
             labels = {}
-            for source in ds.catalog.sources(row.id):
-                rev = ds.catalog.newest(row.id, source)
-                labels[source] = rev.labels
+            for source in ds.catalog.sources(row.id):   # each source's newest revision in the current stages
+                rev = ds.catalog.current(row.id, (source,))
+                if rev is not None:
+                    labels[source] = ds.catalog.labels_in(rev)
+            if ds.catalog.chain(row.task):
+                stages = ds.vocabulary(row.task).stages
             analysis = read_analysis(ds.root, row.id)
     else:
         if not src.exists():
@@ -107,7 +110,7 @@ def cmd_export_rrd(args):
     with progress() as p:
         task = p.add_task(f"exporting {path.name}", total=None, status="")
         result = export_rrd(path, out, labels, analysis,
-                            progress=lambda done, total: p.update(task, completed=done, total=total))
+                            progress=lambda done, total: p.update(task, completed=done, total=total), stages=stages)
         p.update(task, completed=result["frames"], total=result["frames"])
     print(f"wrote {out}: {len(result['entities'])} entities ({', '.join(result['entities'])})")
     return 0

@@ -34,8 +34,10 @@ def _rgba(hex_colours) -> np.ndarray:
 
 
 def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list[int]] | None = None,
-               analysis: Analysis | None = None, config: RrdConfig = RrdConfig(), progress=None) -> dict:
-    """Write the recording; returns {"entities": [...], "frames": n}. `progress(n_done, n_total)` is optional."""
+               analysis: Analysis | None = None, config: RrdConfig = RrdConfig(), progress=None,
+               stages=None) -> dict:
+    """Write the recording; returns {"entities": [...], "frames": n}. `progress(n_done, n_total)` is optional;
+    `stages`: the names the labels are in (default: the spec's; a dataset's current ones where they changed)."""
     import rerun as rr
     import rerun.blueprint as rrb
 
@@ -133,16 +135,17 @@ def export_rrd(episode_path: str | Path, out: str | Path, labels: dict[str, list
             entities.append("action")
         done += len(step_ns)
 
-        stage_colours = _rgba(colour(STAGE_COLOURS, s) for s in range(spec.num_stages))
+        names = list(stages or spec.stages)
+        stage_colours = _rgba(colour(STAGE_COLOURS, s) for s in range(len(names)))
         for source, labs in (labels or {}).items():
             entity = f"labels/{source}"
             entities.append(entity)
-            rec.log(entity, rr.StateConfiguration(values=list(spec.stages), colors=stage_colours), static=True)
+            rec.log(entity, rr.StateConfiguration(values=names, colors=stage_colours), static=True)
             prev = None
             for i, stage in enumerate(labs[:len(step_ns)]):
                 if stage != prev:
                     at(int(step_ns[i]))
-                    rec.log(entity, rr.StateChange(state=spec.stages[int(stage)]))
+                    rec.log(entity, rr.StateChange(state=names[int(stage)]))
                     prev = stage
 
         if analysis is not None:

@@ -10,7 +10,7 @@ from importlib.metadata import entry_points
 
 from ..errors import UserError
 from ..version import __version__
-from . import annotate, collect, dataset, devices, export, imports
+from . import annotate, collect, dataset, devices, export, imports, stages
 from .parsing import GROUPS, Parser
 
 
@@ -20,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"msbot {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     GROUPS.clear()
-    for own in (dataset, annotate, collect, devices, export, imports):
+    for own in (dataset, annotate, collect, devices, export, imports, stages):
         own.register(sub)
     for ep in sorted(entry_points(group="msbot.commands"), key=lambda e: e.name):
         ep.load()(sub)

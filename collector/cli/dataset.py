@@ -168,6 +168,12 @@ def cmd_info(args):
                     "duration_s": round(sum(r["duration_s"] for r in rows), 3),
                     "sort": args.sort, "flag": args.flag, "total": len(episodes),
                     "unfinished": [str(p) for p in ds.unfinished()]}
+            for task in tasks:   # the dataset's stage names: the spec's, or as renamed, merged or proposed since
+                try:
+                    v = ds.vocabulary(task)
+                    tasks[task] = {**tasks[task], "stages": list(v.stages), "stages_version": v.version}
+                except UserError:
+                    pass
         if args.json:
             print(json.dumps(info, indent=2))
         else:
@@ -257,7 +263,10 @@ def _print_dataset(info: dict):
     c.print(f"[bold]{escape(info['path'])}[/]: {shown}, {info['duration_s'] / 60:.1f} min; "
             f"sorted by {info['sort']}", highlight=False)
     for task, robot in info["tasks"].items():
-        c.print(f"task {task}: " + "; ".join(_robot_lines(robot)), highlight=False, markup=False)
+        stages = [f"stages {' > '.join(robot['stages'])}" + (f" (stage vocabulary version {robot['stages_version']})"
+                                                            if robot["stages_version"] else "")] \
+            if "stages" in robot else []
+        c.print(f"task {task}: " + "; ".join(stages + _robot_lines(robot)), highlight=False, markup=False)
     # where the terminal is narrow, what a look needs stays: the id (whole, what one copies), score and issues
     one_task = len({r["task"] for r in info["episodes"]}) <= 1   # then the line above names it
     t = FitTable(Col("episode"), Col("task", drop=9 if one_task else 3), Col("parameters", drop=7),

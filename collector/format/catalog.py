@@ -555,6 +555,22 @@ class Catalog:
         with self._lock:
             return [r[0] for r in self.db.execute("SELECT DISTINCT task FROM vocabularies ORDER BY task")]
 
+    def copy_vocabulary(self, chain: dict[int, Vocabulary]):
+        """Another dataset's versions of a task's vocabulary, as they are (an export's copies carry labels in
+        them), into a catalog that has none of that task's yet."""
+        with self._writing():
+            for v in sorted(k for k in chain if k > 0):
+                c = chain[v]
+                self.add_vocabulary(c.task, c.stages, c.mapping, c.change, c.author,
+                                    base=chain[0].stages if v == 1 else None, expect_version=v - 1, info=c.info)
+
+    def revision_counts(self, task: str) -> dict[int, int]:
+        """The task's label revisions by the vocabulary version they were written under."""
+        vocab = "r." + self._rev_cols.rsplit(", ", 1)[1] if not self._rev_cols.endswith(", 0") else "0"
+        with self._lock:
+            return dict(self.db.execute(f"SELECT {vocab}, COUNT(*) FROM revisions r JOIN episodes e ON e.id ="
+                                        f" r.episode_id WHERE e.task=? GROUP BY 1", (task,)).fetchall())
+
     def labels_in(self, rev: Revision, version: int | None = None, chain: dict | None = None) -> list[int] | None:
         """The revision's labels in a version of its task's vocabulary (default: the newest), or None where no
         chain of maps keeps their meaning (see vocabulary.stage_map)."""
@@ -576,7 +592,7 @@ class Catalog:
         stages = check_names(stages, f"task {task}: stages")
         with self._writing():
             sizes = [r[0] for r in self.db.execute("SELECT DISTINCT num_stages FROM episodes WHERE task=?", (task,))]
-            if not sizes:
+            if not sizes and base is None:
                 raise CatalogError(f"{self.path}: no episode of task {task!r}")
             chain = self.chain(task)
             now = max(chain, default=0)
@@ -587,7 +603,7 @@ class Catalog:
                 if base is None:
                     raise CatalogError(f"task {task}: the first change of its stages needs the spec's stages")
                 base = check_names(base, f"task {task}: the spec's stages")
-                if sizes != [len(base)]:
+                if sizes and sizes != [len(base)]:
                     raise CatalogError(f"task {task}: its episodes' specs have {' or '.join(map(str, sorted(sizes)))}"
                                        f" stages, not one set of {len(base)}; give the episodes of another spec "
                                        "another task name")

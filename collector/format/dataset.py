@@ -211,7 +211,8 @@ class Dataset:
         if task not in self._spec_stages:
             rows = self.catalog.episodes(task=task)
             if not rows:
-                raise UserError(f"{self.root}: no episode of task {task!r} (tasks: {', '.join(self.tasks()) or 'none'})")
+                raise UserError(f"{self.root}: no episode of task {task!r} "
+                                f"(tasks: {', '.join(self.tasks()) or 'none'})")
             for row in rows:
                 try:
                     with Episode(self.path_of(row)) as ep:

@@ -516,31 +516,48 @@ def ensure_quality(ds, progress=True) -> dict[str, dict]:
 
 # ---------------------------------------------------------------- per dataset, when read
 
-_BOUNDS: dict[tuple[str, int], np.ndarray] = {}   # (dataset, revision id) -> its stage boundaries (rows never change)
+# (dataset, its task's stage vocabulary version, revision id) -> the revision's stage boundaries in that version's
+# stages (rows never change)
+_BOUNDS: dict[tuple[str, int, int], np.ndarray] = {}
 _BOUNDS_LOCK = threading.Lock()
 
 
 def _label_disagreement(ds, rows) -> dict[str, dict]:
     """Per episode: the largest boundary difference between the newest revisions of any two sources, where it is
     more than LABEL_STEPS."""
+    from .vocabulary import readable_from, stage_map
     cat = ds.catalog
-    key = str(ds.root.resolve())
     newest = cat.newest_revision_ids()
-    stages = {r.id: r.num_stages for r in rows}
+    task_of = {r.id: r.task for r in rows}
+    chains = {t: cat.chain(t) for t in set(task_of.values())}
+    now = {t: max(c, default=0) for t, c in chains.items()}   # boundaries are compared in the current stages
+    stages = {r.id: chains[r.task][now[r.task]].size if chains[r.task] else r.num_stages for r in rows}
+    key = {t: (str(ds.root.resolve()), now[t]) for t in chains}
+
+    def bounds(eid: str, labels: str, vocab: int):
+        task = task_of.get(eid)
+        if task is None:
+            return None
+        if vocab != now[task]:
+            m = stage_map(chains[task], vocab, now[task]) if vocab >= readable_from(chains[task]) else None
+            if m is None:
+                return np.zeros(0, np.int64)   # written under stages a proposal replaced: compared with nothing
+            return np.asarray(boundaries_from_labels(m[np.asarray(json.loads(labels), np.int64)], stages[eid]))
+        return np.asarray(boundaries_from_labels(json.loads(labels), stages[eid]))
+
     with _BOUNDS_LOCK:
-        missing = [rid for _, _, rid in newest if (key, rid) not in _BOUNDS]
+        missing = [rid for eid, _, rid in newest if eid in task_of and (*key[task_of[eid]], rid) not in _BOUNDS]
     for i in range(0, len(missing), 500):
         part = missing[i:i + 500]
-        got = cat.labels_of(part)
-        computed = {(key, rid): np.asarray(boundaries_from_labels(json.loads(labels), stages.get(eid, 0)))
-                    for rid, eid, labels in got}
+        computed = {(*key[task_of[eid]], rid): bounds(eid, labels, vocab)
+                    for rid, eid, labels, vocab in cat.labels_of(part)}
         with _BOUNDS_LOCK:
             _BOUNDS.update(computed)
     per: dict[str, dict[str, np.ndarray]] = {}
     with _BOUNDS_LOCK:
         for eid, source, rid in newest:
-            b = _BOUNDS.get((key, rid))
-            if b is not None and eid in stages:
+            b = _BOUNDS.get((*key[task_of[eid]], rid)) if eid in task_of else None
+            if b is not None and len(b):
                 per.setdefault(eid, {})[source] = b
     out = {}
     for eid, by_source in per.items():

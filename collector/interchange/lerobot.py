@@ -530,7 +530,8 @@ def export_lerobot(ds: Dataset, out: str | Path, cfg: LeRobotExportConfig = LeRo
         for v in videos.values():
             v.close()
         splits = _splits(chosen)
-        _write_meta(tmp, spec, fps, layout, videos, tasks, episodes, stats, splits, robots, ds, cfg, index)
+        _write_meta(tmp, spec, fps, layout, videos, tasks, episodes, stats, splits, robots, ds, cfg, index,
+                    chosen[0].stage_names(spec))
         finish_output(tmp, out)
     except BaseException:
         import shutil
@@ -544,7 +545,7 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     import pyarrow as pa
     spec, fps = layout.spec, layout.fps
     actions = ep.read("action")
-    labels = np.asarray(s.revision.labels, np.int64)
+    labels = np.asarray(s.labels, np.int64)   # in the task's current stages
     if len(labels) != len(actions):
         raise UserError(f"{where}: label revision {s.revision.id} has {len(labels)} labels for "
                         f"{len(actions)} control steps")
@@ -598,7 +599,7 @@ def _episode(ep, s, layout: _Layout, videos: dict, cfg, e_index: int, index0: in
     arrays = {k: (_fixed(v, v.dtype) if v.ndim == 2 and v.shape[1] > 1 else pa.array(v.reshape(n)))
               for k, v in cols.items()}
     if cfg.language:
-        arrays["language_persistent"] = _language_column(_subtask_rows(stage, spec.stages, fps), n)
+        arrays["language_persistent"] = _language_column(_subtask_rows(stage, s.stage_names(spec), fps), n)
     table = pa.table(arrays)
 
     row = {"episode_index": e_index, "length": n, "dataset_from_index": index0, "dataset_to_index": index0 + n}
@@ -638,7 +639,8 @@ def _splits(chosen) -> dict:
     return out
 
 
-def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, splits, robots, ds, cfg, total):
+def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, splits, robots, ds, cfg, total,
+                stages):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -680,7 +682,7 @@ def _write_meta(tmp: Path, spec, fps, layout, videos, tasks, episodes, stats, sp
         "msbot": {
             "software_version": __version__, "source_dataset": str(ds.root),
             "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "task": spec.name, "control_hz": spec.control_hz, "stages": list(spec.stages),
+            "task": spec.name, "control_hz": spec.control_hz, "stages": list(stages),
             "actions": [a.name for a in spec.actions],
             "curation": {"only_accepted": cfg.only_accepted, "label_preference": list(cfg.prefer),
                          "split": list(cfg.split) if cfg.split else None, "seed": cfg.seed},

@@ -758,8 +758,10 @@ def _write_named(run, source, spec, layout, ep, eid, cols, meta_row, stride, aud
     if labels is not None:
         labels = [labels[i] for i in steps]
         source_ = meta_row.get("msbot/label_source") or "human"
+        # an msbot export's observation.stage is in its dataset's stages then, which may have been renamed or merged
+        named = (source.msbot or {}).get("stages") if "observation.stage" in cols else None
         record = labels_record(labels, source_ if source_ != "truth" else "human",
-                               meta_row.get("msbot/label_author") or f"lerobot:{source.name}", spec.stages,
+                               meta_row.get("msbot/label_author") or f"lerobot:{source.name}", named or spec.stages,
                                {"imported_from": str(source.root), "lerobot_episode": ep.index,
                                 "revision": meta_row.get("msbot/label_revision")})
     else:

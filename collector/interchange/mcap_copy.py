@@ -8,6 +8,8 @@ metadata, attachments) plus:
   msbot.labels    a metadata record: the revision exported (id, source, author, created, parent), the labels,
                   the stage names, the split, the label preference, when it was exported and the revision's
                   info; registering the file (here, or `msbot catalog rebuild` on a copy) adds it as a revision
+Labels and names are the task's current stages in the dataset (its stage vocabulary: vocabulary.py), which the
+copies' catalog gets too; a copy registered elsewhere stores its labels under a vocabulary version with those names.
 The output is a dataset in its own right: episodes/<id>.mcap and a fresh catalog in which each episode is
 registered, carries the exported revision as its newest revision of that source, and keeps its review status.
 Everything is written to OUT.tmp and renamed to OUT at the end, so OUT is complete or absent.
@@ -86,6 +88,8 @@ def export_mcap(ds: Dataset, out: str | Path, cfg: McapExportConfig = McapExport
     try:
         target = Dataset(tmp, create=True)
         try:
+            for task in sorted({s.episode.task for s in chosen}):   # the copies' labels are in these stages
+                target.catalog.copy_vocabulary(ds.catalog.chain(task))
             with progress() as bar:
                 task = bar.add_task("exporting mcap", total=len(chosen), status="")
                 for s in chosen:
@@ -108,8 +112,8 @@ def stage_messages(src: Path, s: Selected) -> tuple[list[tuple[int, dict]], tupl
     """(log time, /stage message) per control step, at the step's action time; and the stage names."""
     with Episode(src) as ep:
         actions = ep.read("action")
-        stages = ep.spec.stages
-    labels = s.revision.labels
+        stages = s.stage_names(ep.spec)   # the task's current stages in the dataset
+    labels = s.labels
     if len(labels) != len(actions):
         raise UserError(f"{src}: revision {s.revision.id} has {len(labels)} labels for {len(actions)} steps")
     return [(a.t_ns, {"step": k, "stage": int(st), "name": stages[st], "source": s.revision.source,
@@ -163,7 +167,7 @@ def copy_with_stages(src: Path, dst: Path, s: Selected, prefer=DEFAULT_PREFERENC
         r = s.revision
         w.add_metadata("msbot.labels", {
             "revision": str(r.id), "source": r.source, "author": r.author, "created_at": r.created_at,
-            "parent": json.dumps(r.parent_id), "labels": json.dumps(r.labels),
+            "parent": json.dumps(r.parent_id), "labels": json.dumps(s.labels),
             "stages": json.dumps(list(stage_names)),
             "split": s.split, "preference": ",".join(prefer),
             "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
