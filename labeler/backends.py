@@ -102,8 +102,9 @@ class OpenAIBackend:
 
     def _response_format(self, schema: dict) -> dict:
         if self.format == "json_schema":
-            strict = {**schema, "properties": {"boundaries": {"type": "array", "items": {"type": "integer"}}}}
-            return {"type": "json_schema", "json_schema": {"name": "stage_boundaries", "schema": strict, "strict": True}}
+            # strict mode takes no length limits; the answer's own check holds them
+            name = "stage_names" if "stages" in schema.get("properties", {}) else "stage_boundaries"
+            return {"type": "json_schema", "json_schema": {"name": name, "schema": _unbounded(schema), "strict": True}}
         return {"type": "json_object", "schema": schema}   # llama.cpp's server reads the schema from here
 
     def complete(self, messages: list[dict], schema: dict) -> Reply:
@@ -214,6 +215,14 @@ class LocalBackend:
 
     def close(self):
         self.worker.close()
+
+
+def _unbounded(schema):
+    """A JSON schema without its length limits (minItems, maxItems, minLength, maxLength)."""
+    if isinstance(schema, dict):
+        return {k: _unbounded(v) for k, v in schema.items()
+                if k not in ("minItems", "maxItems", "minLength", "maxLength")}
+    return schema
 
 
 def _short(e: Exception) -> str:

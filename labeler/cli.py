@@ -87,6 +87,31 @@ def register(sub):
     q.add_argument("--json", action="store_true", help="print the pairs and the matrix as JSON")
     q.set_defaults(func=cmd_agreement)
 
+    from collector.cli.parsing import subgroup
+    g = subgroup(sub, "stages", "a task's stage names for the whole dataset: show, rename, merge, propose")
+    q = g.add_parser("propose", help="stage names and each episode's boundaries from an LLM, with no labelled "
+                                     "example (an import with placeholder stages); source 'llm'")
+    q.add_argument("dataset")
+    q.add_argument("--task", help="the task to propose stages for (needed when the dataset holds several)")
+    q.add_argument("--backend", choices=["openai", "anthropic", "local"], default="local",
+                   help="openai: any OpenAI-compatible server; anthropic: Claude; local: SmolLM2 in process "
+                        "(default)")
+    q.add_argument("--model", help="model name (openai, anthropic) or a .gguf file (local; default SmolLM2-135M)")
+    q.add_argument("--base-url", help="server URL, e.g. http://localhost:8080/v1 (vLLM, Ollama, llama.cpp)")
+    q.add_argument("--stages", type=int, metavar="N", help="exactly N stages (default: the model says, 2 to 8)")
+    q.add_argument("--names", help="the stages, comma-separated: ask the model only where they begin")
+    q.add_argument("--show", type=int, default=3, metavar="K",
+                   help="episodes whose motion the model sees when it names the stages (default 3)")
+    q.add_argument("--episode", action="append", help="only this episode (repeatable; default: all of the task)")
+    q.add_argument("--jobs", type=int, default=1, help="episodes in flight at once (default 1)")
+    q.add_argument("--retries", type=int, default=2, help="attempts after the first, each told its error (default 2)")
+    q.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for one reply (default 60)")
+    q.add_argument("--no-cache", action="store_true", help="ask again even when a reply to this prompt is cached")
+    q.add_argument("--response-format", choices=["auto", "json_schema", "json_object"], default="auto",
+                   help="openai backend: structured output kind (as for msbot label llm)")
+    q.add_argument("--dry-run", action="store_true", help="show the proposal; write nothing")
+    q.set_defaults(func=cmd_propose)
+
 
 def _common(q, spec=True):
     q.add_argument("--episode", action="append", help="only this episode (repeatable; default: all)")
@@ -406,4 +431,49 @@ def cmd_agreement(args):
            for a in r["annotators"]]
     c.print(f"annotators: {', '.join(who)}; sources: {', '.join(r['sources']) or 'none'}"
             + (f"; matrix written to {png}" if png else ""), highlight=False, markup=False)
+    return 0
+
+
+def cmd_propose(args):
+    from collector.cli.stages import task_for
+
+    from .backends import BackendConfig, make_backend
+    from .vocabulary import ProposeConfig, propose
+    for flag, value, low in (("--jobs", args.jobs, 1), ("--retries", args.retries, 0), ("--show", args.show, 1)):
+        if value < low:
+            raise UserError(f"{flag} must be at least {low}")
+    if args.timeout <= 0:
+        raise UserError("--timeout must be positive")
+    names = tuple(n.strip() for n in args.names.split(",") if n.strip()) if args.names else ()
+    if args.names is not None and args.stages is not None and len(names) != args.stages:
+        raise UserError(f"--names gives {len(names)} stages and --stages says {args.stages}")
+    cfg = ProposeConfig(stages=args.stages, names=names, show=args.show, retries=args.retries, jobs=args.jobs,
+                        use_cache=not args.no_cache, dry_run=args.dry_run)
+    bcfg = BackendConfig(args.backend, args.model, args.base_url, args.timeout, response_format=args.response_format)
+    with _open(args.dataset) as ds:
+        from .store import select_rows
+        task = task_for(ds, args.task)
+        n = len([r for r in select_rows(ds, args.episode, task=task) if r.status != "rejected"])
+        backend = make_backend(bcfg)
+        bar, tick = _bar(n, f"proposing stages ({backend.name})")
+        try:
+            with bar:
+                s = propose(ds, task, bcfg, cfg, args.episode, backend=backend, on_progress=tick)
+        finally:
+            getattr(backend, "close", lambda: None)()
+    print(f"stages for {task}" + (" (given)" if names else f" proposed by {s['backend']}") + ": "
+          + " > ".join(s["stages"]))
+    for eid, b in s["boundaries"].items():
+        print(f"  {eid}: " + ", ".join(f"{name} from step {step}" for name, step in zip(s["stages"][1:], b))
+              + ("  (change points: the model's boundaries did not check out)"
+                 if any(f["episode"] == eid for f in s["fallback"]) else ""))
+    usage = (f"{s['calls']} calls ({s['cached_calls']} cached), {s['prompt_tokens']} prompt + "
+             f"{s['completion_tokens']} completion tokens")
+    if s["version"] is None:
+        print(f"dry run: nothing written; {usage}")
+        return 0
+    print(f"stored: stage vocabulary version {s['version']}; {s['stored']} llm revisions written under it, "
+          f"{s['unchanged']} unchanged, {len(s['fallback'])} change-point fallbacks; {usage}")
+    print(f"next: msbot stages show {args.dataset}  |  msbot view {args.dataset}  |  "
+          f"msbot stages rename {args.dataset} OLD NEW")
     return 0

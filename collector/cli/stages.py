@@ -90,7 +90,7 @@ def cmd_show(args):
             what = {"spec": "the spec's stages", "rename": "renamed", "merge": "merged", "propose": "proposed",
                     "import": "imported"}.get(v["change"], v["change"])
             who = f" by {v['author']}" if v["author"] else ""
-            when = f" {v['created_at']}" if v["created_at"] else ""
+            when = f" {v['created_at']}" if v["created_at"] and v["version"] else ""
             reads = "" if v["read_in_current"] or not v["revisions"] else \
                 " (kept under their own stages: a later proposal replaced them)"
             print(f"  version {v['version']}: {' > '.join(v['stages'])}  [{what}{who}{when}; "

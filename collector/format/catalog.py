@@ -335,13 +335,13 @@ class Catalog:
                 (e["id"], e["episode"], e["source"], json.dumps(e["labels"]), e["author"], e["created_at"],
                  e.get("parent"), json.dumps(e.get("info") or {}, sort_keys=True), e.get("vocabulary", 0)))
         elif op == "vocabulary":
-            rows = ([{"version": 0, "stages": e["base"], "mapping": None, "change": "spec", "info": {}}]
-                    if e.get("base") is not None else []) + [e]
+            rows = ([{"version": 0, "stages": e["base"], "mapping": None, "change": "spec", "author": ""}]
+                    if e.get("base") is not None else []) + [e]   # version 0: the spec's stages, stored with the first
             self.db.executemany(
                 "INSERT INTO vocabularies(task, version, stages, mapping, change, author, created_at, info)"
                 " VALUES (?,?,?,?,?,?,?,?)",
                 [(e["task"], r["version"], json.dumps(r["stages"]),
-                  None if r["mapping"] is None else json.dumps(r["mapping"]), r["change"], e["author"],
+                  None if r["mapping"] is None else json.dumps(r["mapping"]), r["change"], r["author"],
                   e["created_at"], json.dumps(r.get("info") or {}, sort_keys=True)) for r in rows])
         elif op == "review":
             self.db.execute("INSERT INTO reviews(id, episode_id, status, note, author, created_at)"
