@@ -592,9 +592,9 @@ class Catalog:
         stages = check_names(stages, f"task {task}: stages")
         with self._writing():
             sizes = [r[0] for r in self.db.execute("SELECT DISTINCT num_stages FROM episodes WHERE task=?", (task,))]
-            if not sizes and base is None:
-                raise CatalogError(f"{self.path}: no episode of task {task!r}")
             chain = self.chain(task)
+            if not sizes and base is None and not chain:
+                raise CatalogError(f"{self.path}: no episode of task {task!r}")
             now = max(chain, default=0)
             if expect_version is not None and expect_version != now:
                 raise StaleRevision(f"task {task}: its stages changed meanwhile (now version {now}: "
