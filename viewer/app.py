@@ -227,7 +227,7 @@ class Session:
             self.stages_info = g.add_markdown("Open an episode to see its task's stages.")
             self.stage_change = g.add_dropdown("Change", ("-",), hint="rename a stage, or merge two adjacent ones, "
                                                                       "in every episode of the task")
-            self.stage_name = g.add_text("New name", "", hint="the stage's new name, or the merged stage's")
+            self.stage_name = g.add_text("Stage name", "", hint="the stage's new name, or the merged stage's")
             self.stage_apply = g.add_button("Apply to every episode…", disabled=True)
             self.stage_apply.on_click(lambda _: self.confirm_stage_change())
         self._bridge_input = g.add_text("bridge", self.bridge.nonce)
