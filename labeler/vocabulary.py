@@ -129,7 +129,7 @@ def vector_motion(ep: Episode, spec, segments: int | None = None) -> Motion:
         name = "/".join(parts) or "still"
         if name not in names:
             names.append(name)
-            descriptions.append(", ".join(said) + " (by most of its range)" if said else "nothing moves much")
+            descriptions.append(", ".join(said) if said else "nothing moves much")
         ids[a:b] = names.index(name)
     return _runs(ids, names, descriptions)
 
@@ -227,9 +227,11 @@ def vocabulary_messages(spec, text: str, motions: list[Motion], count: int | Non
         "Motion primitives (what the robot does over a stretch of steps):\n" + glossary_text(motions),
         f"Demonstrations, each as its primitives run-length compressed as [primitive*steps, ...] "
         f"({spec.control_hz:g} steps per second):\n{demos}",
-        "Every demonstration goes through the same stages of the task, in the same order. Name them: "
-        f"{how_many} stages, each a short lower-case name of one to three words (such as reach, grasp, lift, "
-        'place), in the order they happen. Answer with a JSON object {"stages": [...]}.',
+        f"Every demonstration goes through the same {how_many} stages of the task, in the same order; a stage is "
+        "what the robot is doing towards the task's goal (reaching, grasping, lifting, placing, ...), usually "
+        "several primitives long.",
+        'Answer with a JSON object {"stages": [...]} naming the stages in the order they happen, each in one to '
+        "three lower-case words.",
     ])
     return [{"role": "system", "content": SYSTEM}, {"role": "user", "content": user}]
 
