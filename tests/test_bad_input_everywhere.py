@@ -42,6 +42,10 @@ DATASET_COMMANDS = [
     ["eval", "{ds}", "--episodes", "1"],
     ["export", "lerobot", "{ds}", "{d}/lerobot"],
     ["export", "mcap", "{ds}", "{d}/mcap"],
+    ["stages", "show", "{ds}"],
+    ["stages", "rename", "{ds}", "a", "b"],
+    ["stages", "merge", "{ds}", "a", "b", "--into", "c"],
+    ["stages", "propose", "{ds}", "--backend", "openai", "--model", "m", "--base-url", "http://127.0.0.1:9/v1"],
 ]
 
 
