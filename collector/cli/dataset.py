@@ -307,6 +307,9 @@ def cmd_catalog_rebuild(args):
     print(f"catalog rebuilt from {r['journal_lines']} journal lines: {r['episodes']} episodes, {r['reviews']} "
           f"reviews, revisions {revs} ({r['parents']} with parents); {r['human_revisions']} human revisions restored"
           + (f"; old catalog kept as {r['backup']}" if r["backup"] else ""))
+    if r["vocabularies"]:
+        print("stage names: " + "; ".join(f"{t} at version {v}" for t, v in r["vocabularies"].items())
+              + " (msbot stages show)")
     if r["torn_tail"]:
         print("left out: a torn last journal line (a write that never finished, so never acknowledged)")
     if r["legacy_human_revisions"]:

@@ -166,6 +166,7 @@ class Dataset:
             episodes=len(cat.episodes()), reviews=cat.db.execute("SELECT COUNT(*) FROM reviews").fetchone()[0],
             revisions={s: sum(r.source == s for r in revs) for s in sorted({r.source for r in revs})},
             parents=sum(r.parent_id is not None for r in revs),
+            vocabularies={t: max(cat.chain(t)) for t in cat.vocabulary_tasks()},
             missing=[r.id for r in cat.episodes() if not self.path_of(r).exists()])
         report["human_revisions"] = report["revisions"].get("human", 0)
         return report

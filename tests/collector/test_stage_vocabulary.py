@@ -97,7 +97,7 @@ def test_rename_and_merge_keep_every_revision_meaning(root, capsys):
     for name in ("catalog.sqlite", "catalog.sqlite-wal", "catalog.sqlite-shm"):
         (root / name).unlink(missing_ok=True)
     rc, out, _ = msbot(capsys, "catalog", "rebuild", root)
-    assert rc == 0 and state(root) == before
+    assert rc == 0 and state(root) == before and "stage names: peg_insertion at version 2" in out
 
 
 @pytest.mark.parametrize("args, says", [
