@@ -438,7 +438,7 @@ def cmd_propose(args):
     from collector.cli.stages import task_for
 
     from .backends import BackendConfig, make_backend
-    from .vocabulary import ProposeConfig, propose
+    from .propose import ProposeConfig, propose
     for flag, value, low in (("--jobs", args.jobs, 1), ("--retries", args.retries, 0), ("--show", args.show, 1)):
         if value < low:
             raise UserError(f"{flag} must be at least {low}")

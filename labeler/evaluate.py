@@ -126,8 +126,8 @@ def newest(ds, episode_id: str, source: str, min_vocabulary: int = 0):
 def current_stages(ds, task: str, num_stages: int) -> tuple[dict, int, int]:
     """A task's vocabulary chain, the oldest version whose labels read in its current stages, and how many stages
     those are: every revision is scored in the current stages (renamed or merged ones read through their maps)."""
-    from collector.format.vocabulary import readable_from
-    chain = ds.catalog.chain(task)
+    from collector.format.stage_vocabulary import readable_from
+    chain = ds.catalog.stage_chain(task)
     return chain, readable_from(chain), chain[max(chain)].size if chain else num_stages
 
 

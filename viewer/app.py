@@ -21,7 +21,7 @@ from collector import Dataset, StaleRevision, UserError
 from collector.format.analysis import read_analysis
 from collector.format.assign import Progress, tally
 from collector.format.catalog import STATUSES
-from collector.format.vocabulary import merged, readable_from, renamed, stage_map
+from collector.format.stage_vocabulary import merged, readable_from, renamed, stage_map
 
 from .guard import Guard, guarding
 from .labels import Draft, boundaries_of, describe_changes, labels_of
@@ -155,7 +155,7 @@ class Session:
         self.media: EpisodeMedia | None = None
         self.episode_id: str | None = None
         self.task: str | None = None
-        self.vocab = None               # the task's current stage vocabulary (collector/format/vocabulary.py)
+        self.vocab = None               # the task's current stage vocabulary (collector/format/stage_vocabulary.py)
         self.hidden: list = []          # revisions written under stages a proposal replaced: kept, not shown
         self.draft: Draft | None = None
         self.rows: list[tuple[str, list[int]]] = []
@@ -478,12 +478,12 @@ class Session:
             cat = self.viewer.catalog()
             revs = cat.revisions(self.episode_id)
             current = cat.current(self.episode_id)
-            chain = cat.chain(self.task)
+            chain = cat.stage_chain(self.task)
             try:
-                self.vocab = self.viewer.ds.vocabulary(self.task)
+                self.vocab = self.viewer.ds.stage_vocabulary(self.task)
             except UserError:   # no file of the task can be read: the spec's names are this one's
-                from collector.format.vocabulary import Vocabulary
-                self.vocab = Vocabulary(self.task, 0, self.media.spec.stages)
+                from collector.format.stage_vocabulary import StageVocabulary
+                self.vocab = StageVocabulary(self.task, 0, self.media.spec.stages)
 
         def read(r):   # a revision as it reads in the current stages (renamed or merged through the maps)
             return replace(r, labels=cat.labels_in(r, chain=chain)) if r.vocabulary != self.vocab.version else r
@@ -876,7 +876,7 @@ class Session:
         names = set()
         for r in self.hidden:
             try:
-                names.add(" > ".join(self.viewer.ds.vocabulary(self.task, r.vocabulary).stages))
+                names.add(" > ".join(self.viewer.ds.stage_vocabulary(self.task, r.vocabulary).stages))
             except UserError:
                 pass
         return "; ".join(sorted(names)) or "?"
@@ -978,7 +978,7 @@ class Session:
             old, keep = self.vocab.version, self.draft
             self._load_labels(start_new_draft=True)
             with self.viewer.catalog_lock:
-                m = stage_map(self.viewer.catalog().chain(task), old, self.vocab.version)
+                m = stage_map(self.viewer.catalog().stage_chain(task), old, self.vocab.version)
             if keep is not None and keep.dirty and m is not None:
                 def mapped(bounds):
                     return m[np.asarray(labels_of(bounds, keep.n_steps), np.int64)]

@@ -93,8 +93,8 @@ def cmd_export_rrd(args):
                 rev = ds.catalog.current(row.id, (source,))
                 if rev is not None:
                     labels[source] = ds.catalog.labels_in(rev)
-            if ds.catalog.chain(row.task):
-                stages = ds.vocabulary(row.task).stages
+            if ds.catalog.stage_chain(row.task):
+                stages = ds.stage_vocabulary(row.task).stages
             analysis = read_analysis(ds.root, row.id)
     else:
         if not src.exists():

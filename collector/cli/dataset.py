@@ -170,7 +170,7 @@ def cmd_info(args):
                     "unfinished": [str(p) for p in ds.unfinished()]}
             for task in tasks:   # the dataset's stage names: the spec's, or as renamed, merged or proposed since
                 try:
-                    v = ds.vocabulary(task)
+                    v = ds.stage_vocabulary(task)
                     tasks[task] = {**tasks[task], "stages": list(v.stages), "stages_version": v.version}
                 except UserError:
                     pass

@@ -1,5 +1,5 @@
 """`msbot stages show|rename|merge`: a task's stage names for the whole dataset, versioned (collector/format/
-vocabulary.py). The labeler adds `msbot stages propose` (names and boundaries from an LLM) to the group."""
+stage_vocabulary.py). The labeler adds `msbot stages propose` (names and boundaries from an LLM) to the group."""
 from __future__ import annotations
 
 import json
@@ -50,7 +50,7 @@ def task_for(ds, task: str | None, names=()) -> str:
         return task
     if len(tasks) == 1:
         return tasks[0]
-    having = [t for t in tasks if all(n in ds.vocabulary(t).stages for n in names)] if names else []
+    having = [t for t in tasks if all(n in ds.stage_vocabulary(t).stages for n in names)] if names else []
     if len(having) == 1:
         return having[0]
     raise UserError(f"{ds.root} holds tasks {', '.join(tasks)}; say which with --task")
@@ -59,14 +59,14 @@ def task_for(ds, task: str | None, names=()) -> str:
 def describe(ds, task: str) -> dict:
     """A task's vocabulary: the current stages and every version, with how many revisions each holds and
     whether they read in the current stages."""
-    from ..format.vocabulary import readable_from
-    chain = ds.catalog.chain(task)
-    now = ds.vocabulary(task)
+    from ..format.stage_vocabulary import readable_from
+    chain = ds.catalog.stage_chain(task)
+    now = ds.stage_vocabulary(task)
     counts = ds.catalog.revision_counts(task)
     lo = readable_from(chain)
     versions = []
     for v in sorted(set(chain) | {0}):
-        voc = chain.get(v) or ds.vocabulary(task, 0)
+        voc = chain.get(v) or ds.stage_vocabulary(task, 0)
         versions.append({"version": v, "change": voc.change, "stages": list(voc.stages),
                          "mapping": list(voc.mapping) if voc.mapping is not None else None, "author": voc.author,
                          "created_at": voc.created_at, "info": voc.info, "revisions": counts.get(v, 0),

@@ -3,7 +3,7 @@
 Tables: `episodes` (one row per registered MCAP file), `reviews` (accept/reject decisions; the newest is the
 episode's status), `revisions` (stage labels: per-step stage indices from a source, with author and parent, and the
 version of the task's stage vocabulary they were written under), `vocabularies` (each task's stage names, versioned:
-see vocabulary.py),
+see stage_vocabulary.py),
 `assignments` (which annotator's queue holds an episode, in rounds: the newest round of an episode counts),
 `quality` (an episode file's quality flags, computed once; a newer row supersedes) and `journal_applied` (which
 journal lines the tables hold). Triggers refuse every UPDATE and DELETE, so no revision,
@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import CatalogError, StaleRevision
 from .journal import Journal, JournalError
-from .vocabulary import OPS, Vocabulary, check_mapping, check_names, readable_from, stage_map
+from .stage_vocabulary import OPS, StageVocabulary, check_mapping, check_names, readable_from, stage_map
 
 SOURCES = ("rule", "llm", "human", "truth", "changepoint")
 DEFAULT_PREFERENCE = ("human", "llm", "rule", "changepoint", "truth")
@@ -382,7 +382,7 @@ class Catalog:
                 if have[0] != row["checksum"]:
                     raise CatalogError(f"episode {row['id']} is already registered with different content")
                 return False
-            base = self.vocabulary(row["task"], 0)
+            base = self.stage_vocabulary(row["task"], 0)
             if base is not None and row["num_stages"] != base.size:
                 raise CatalogError(f"{row['path']}: its spec has {row['num_stages']} stages; task {row['task']}'s "
                                    f"stages in this dataset start from {base.size} ({', '.join(base.stages)}); "
@@ -449,7 +449,7 @@ class Catalog:
                 raise CatalogError(f"episode {episode_id}: {len(labels)} labels for {ep.n_steps} steps")
             size = ep.num_stages
             if vocabulary:
-                v = self.vocabulary(ep.task, vocabulary)
+                v = self.stage_vocabulary(ep.task, vocabulary)
                 if v is None:
                     raise CatalogError(f"episode {episode_id}: task {ep.task} has no stage vocabulary version "
                                        f"{vocabulary}")
@@ -515,8 +515,8 @@ class Catalog:
 
     def current(self, episode_id: str, prefer=DEFAULT_PREFERENCE) -> Revision | None:
         """The newest revision of the most preferred source present that reads in the task's current stages (one
-        written under stages that a proposal replaced is kept, but is no current label: see vocabulary.py)."""
-        lo = readable_from(self.chain(self._task_of(episode_id)))
+        written under stages that a proposal replaced is kept, but is no current label: see stage_vocabulary.py)."""
+        lo = readable_from(self.stage_chain(self._task_of(episode_id)))
         for source in prefer:
             rev = self.newest(episode_id, source, lo)
             if rev is not None:
@@ -530,8 +530,8 @@ class Catalog:
             raise CatalogError(f"{self.path}: no episode {episode_id!r}")
         return row[0]
 
-    # -- stage vocabularies (vocabulary.py)
-    def chain(self, task: str) -> dict[int, Vocabulary]:
+    # -- stage vocabularies (stage_vocabulary.py)
+    def stage_chain(self, task: str) -> dict[int, StageVocabulary]:
         """Every stored version of the task's stage vocabulary by number ({} when its stages never changed: all
         its labels are of version 0, the spec's)."""
         if not self._has_vocabularies:
@@ -539,29 +539,29 @@ class Catalog:
         with self._lock:
             rows = self.db.execute("SELECT version, stages, mapping, change, author, created_at, info"
                                    " FROM vocabularies WHERE task=? ORDER BY version", (task,)).fetchall()
-        return {r[0]: Vocabulary(task, r[0], tuple(json.loads(r[1])),
+        return {r[0]: StageVocabulary(task, r[0], tuple(json.loads(r[1])),
                                  None if r[2] is None else tuple(json.loads(r[2])), r[3], r[4], r[5], json.loads(r[6]))
                 for r in rows}
 
-    def vocabulary(self, task: str, version: int | None = None) -> Vocabulary | None:
+    def stage_vocabulary(self, task: str, version: int | None = None) -> StageVocabulary | None:
         """A version of the task's stage vocabulary (default: the newest); None where it is not stored (version 0
         of a task whose stages never changed: the spec's, which the episode files hold)."""
-        chain = self.chain(task)
+        chain = self.stage_chain(task)
         return chain.get(max(chain, default=0) if version is None else version)
 
-    def vocabulary_tasks(self) -> list[str]:
+    def stage_vocabulary_tasks(self) -> list[str]:
         if not self._has_vocabularies:
             return []
         with self._lock:
             return [r[0] for r in self.db.execute("SELECT DISTINCT task FROM vocabularies ORDER BY task")]
 
-    def copy_vocabulary(self, chain: dict[int, Vocabulary]):
+    def copy_stage_chain(self, chain: dict[int, StageVocabulary]):
         """Another dataset's versions of a task's vocabulary, as they are (an export's copies carry labels in
         them), into a catalog that has none of that task's yet."""
         with self._writing():
             for v in sorted(k for k in chain if k > 0):
                 c = chain[v]
-                self.add_vocabulary(c.task, c.stages, c.mapping, c.change, c.author,
+                self.add_stage_vocabulary(c.task, c.stages, c.mapping, c.change, c.author,
                                     base=chain[0].stages if v == 1 else None, expect_version=v - 1, info=c.info)
 
     def revision_counts(self, task: str) -> dict[int, int]:
@@ -574,15 +574,15 @@ class Catalog:
     def labels_in(self, rev: Revision, version: int | None = None, chain: dict | None = None) -> list[int] | None:
         """The revision's labels in a version of its task's vocabulary (default: the newest), or None where no
         chain of maps keeps their meaning (see vocabulary.stage_map)."""
-        chain = self.chain(self._task_of(rev.episode_id)) if chain is None else chain
+        chain = self.stage_chain(self._task_of(rev.episode_id)) if chain is None else chain
         version = max(chain, default=0) if version is None else version
         if rev.vocabulary == version:
             return list(rev.labels)
         m = stage_map(chain, rev.vocabulary, version)
         return None if m is None else m[np.asarray(rev.labels, np.int64)].tolist()
 
-    def add_vocabulary(self, task: str, stages, mapping, change: str, author: str, base=None,
-                       expect_version: int | None = None, info: dict | None = None) -> Vocabulary:
+    def add_stage_vocabulary(self, task: str, stages, mapping, change: str, author: str, base=None,
+                       expect_version: int | None = None, info: dict | None = None) -> StageVocabulary:
         """Append the next version of a task's stage vocabulary: its stage names and the map from the version
         before (None: new stages, no map). The task's first change also stores version 0 as `base` (the stages
         of the spec its episodes hold). `expect_version`: the version the change was made from; if another was
@@ -592,7 +592,7 @@ class Catalog:
         stages = check_names(stages, f"task {task}: stages")
         with self._writing():
             sizes = [r[0] for r in self.db.execute("SELECT DISTINCT num_stages FROM episodes WHERE task=?", (task,))]
-            chain = self.chain(task)
+            chain = self.stage_chain(task)
             if not sizes and base is None and not chain:
                 raise CatalogError(f"{self.path}: no episode of task {task!r}")
             now = max(chain, default=0)
@@ -618,7 +618,7 @@ class Catalog:
             if base is not None:
                 entry["base"] = list(base)
             self._write(entry)
-        return Vocabulary(task, now + 1, stages, mapping, change, author, entry["created_at"], info or {})
+        return StageVocabulary(task, now + 1, stages, mapping, change, author, entry["created_at"], info or {})
 
     def sources(self, episode_id: str) -> list[str]:
         with self._lock:
@@ -695,7 +695,7 @@ class Catalog:
         out = []
         for r in self.revisions(source="human"):
             if r.vocabulary and (r.episode_id, r.vocabulary) not in names:
-                v = self.vocabulary(self._task_of(r.episode_id), r.vocabulary)
+                v = self.stage_vocabulary(self._task_of(r.episode_id), r.vocabulary)
                 names[(r.episode_id, r.vocabulary)] = v.stages if v else ()
             out.append(_revision_json(r, names.get((r.episode_id, r.vocabulary))))
         return out
@@ -706,7 +706,7 @@ class Catalog:
         version = item.get("vocabulary") or 0
         if not version:
             return 0
-        v = self.vocabulary(self._task_of(item["episode"]), version)
+        v = self.stage_vocabulary(self._task_of(item["episode"]), version)
         if v is None or list(v.stages) != list(item.get("stages") or []):
             raise CatalogError(f"human revision #{i}: written under stages {', '.join(item.get('stages') or [])} "
                                f"(vocabulary version {version}), which this dataset's task does not have as that "

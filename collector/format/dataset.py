@@ -3,7 +3,7 @@ catalog.sqlite (its index).
 
 Every other package reads and writes data through this module: it opens episodes, registers them, hands out the
 catalog, names each task's stages (its stage vocabulary: the spec's, or as renamed, merged or proposed since; see
-vocabulary.py) and selects curated subsets (accepted only, label-source preference, train/validation split) with
+stage_vocabulary.py) and selects curated subsets (accepted only, label-source preference, train/validation split) with
 their labels in the current stages.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from ..errors import CatalogError, UserError
 from .catalog import DEFAULT_PREFERENCE, Catalog, EpisodeRow, Revision
 from .episode import PARTIAL, Episode
 from .journal import JOURNAL, Journal
-from .vocabulary import Vocabulary, merged, renamed, restaged
+from .stage_vocabulary import StageVocabulary, merged, renamed, restaged
 
 CATALOG = "catalog.sqlite"
 LEGACY_HUMAN_LOG = "labels/human.jsonl"   # before the journal: human revisions only
@@ -166,7 +166,7 @@ class Dataset:
             episodes=len(cat.episodes()), reviews=cat.db.execute("SELECT COUNT(*) FROM reviews").fetchone()[0],
             revisions={s: sum(r.source == s for r in revs) for s in sorted({r.source for r in revs})},
             parents=sum(r.parent_id is not None for r in revs),
-            vocabularies={t: max(cat.chain(t)) for t in cat.vocabulary_tasks()},
+            vocabularies={t: max(cat.stage_chain(t)) for t in cat.stage_vocabulary_tasks()},
             missing=[r.id for r in cat.episodes() if not self.path_of(r).exists()])
         report["human_revisions"] = report["revisions"].get("human", 0)
         return report
@@ -193,19 +193,19 @@ class Dataset:
                 side.unlink()
         return str(backup)
 
-    # -- stage vocabularies (vocabulary.py)
+    # -- stage vocabularies (stage_vocabulary.py)
     def tasks(self) -> list[str]:
         return sorted({e.task for e in self.catalog.episodes()})
 
-    def vocabulary(self, task: str, version: int | None = None) -> Vocabulary:
+    def stage_vocabulary(self, task: str, version: int | None = None) -> StageVocabulary:
         """A version of the task's stage names (default: the current one). Version 0 is the spec's: stored with the
         task's first change, read from an episode file before that."""
-        v = self.catalog.vocabulary(task, version)
+        v = self.catalog.stage_vocabulary(task, version)
         if v is not None:
             return v
         if version not in (None, 0):
             raise UserError(f"task {task}: no stage vocabulary version {version}")
-        return Vocabulary(task, 0, self.spec_stages(task))
+        return StageVocabulary(task, 0, self.spec_stages(task))
 
     def spec_stages(self, task: str) -> tuple[str, ...]:
         """The stages of the spec in the task's episode files (its first readable one)."""
@@ -228,53 +228,53 @@ class Dataset:
 
     def stage_names(self, rev: Revision) -> tuple[str, ...]:
         """The stage names a revision was written in (its own version's, whatever the current one is)."""
-        return self.vocabulary(self.catalog.episode(rev.episode_id).task, rev.vocabulary).stages
+        return self.stage_vocabulary(self.catalog.episode(rev.episode_id).task, rev.vocabulary).stages
 
     def rename_stage(self, task: str, old: str, new: str, author: str, expect_version: int | None = None
-                     ) -> Vocabulary:
+                     ) -> StageVocabulary:
         """Rename one stage of a task, for the whole dataset: a new vocabulary version (the old one is kept)."""
         return self._change_stages(task, lambda v: renamed(v, old, new), "rename", author, expect_version,
                                    {"renamed": [old, new]})
 
     def merge_stages(self, task: str, names, into: str, author: str, expect_version: int | None = None
-                     ) -> Vocabulary:
+                     ) -> StageVocabulary:
         """Merge adjacent stages of a task into one, for the whole dataset: a new vocabulary version that maps
         them to one stage, so every revision before reads in it."""
         return self._change_stages(task, lambda v: merged(v, names, into), "merge", author, expect_version,
                                    {"merged": list(names), "into": into})
 
-    def propose_stages(self, task: str, stages, author: str, info: dict | None = None) -> Vocabulary:
+    def propose_stages(self, task: str, stages, author: str, info: dict | None = None) -> StageVocabulary:
         """New stages for a task (an LLM's proposal): a version without a map from the old ones, whose labels keep
         their own stages."""
         return self._change_stages(task, lambda v: (tuple(stages), None), "propose", author, None, info or {})
 
-    def _change_stages(self, task, change, kind: str, author: str, expect_version, info) -> Vocabulary:
-        base = self.spec_stages(task) if self.catalog.vocabulary(task, 0) is None else None
+    def _change_stages(self, task, change, kind: str, author: str, expect_version, info) -> StageVocabulary:
+        base = self.spec_stages(task) if self.catalog.stage_vocabulary(task, 0) is None else None
         with self.catalog.batch():   # read and write under the catalog's write lock: no change comes between
-            now = self.vocabulary(task)
+            now = self.stage_vocabulary(task)
             if expect_version is not None and expect_version != now.version:
                 from ..errors import StaleRevision
                 raise StaleRevision(f"task {task}: its stages changed meanwhile (now version {now.version}: "
                                     f"{', '.join(now.stages)}); reload and try again")
             stages, mapping = change(now)
-            return self.catalog.add_vocabulary(task, stages, mapping, kind, author,
+            return self.catalog.add_stage_vocabulary(task, stages, mapping, kind, author,
                                                base=base if now.version == 0 else None,
                                                expect_version=now.version, info=info)
 
     def _version_named(self, task: str, stages: tuple[str, ...], spec_stages, path: str) -> int:
         """The vocabulary version whose stages a file's carried labels name (an MCAP export of a dataset whose
         stages changed, or its LeRobot export imported again): the newest with those names, else a new one."""
-        chain = self.catalog.chain(task)
+        chain = self.catalog.stage_chain(task)
         have = [v for v, voc in chain.items() if voc.stages == stages]
         if have:
             return max(have)
-        v = self.catalog.add_vocabulary(task, stages, None, "import", "import",
+        v = self.catalog.add_stage_vocabulary(task, stages, None, "import", "import",
                                         base=None if 0 in chain else spec_stages, info={"from": path})
         return v.version
 
     def current_spec(self, spec):
         """The spec (of an episode file) with its task's current stage names: what a training set stores."""
-        return restaged(spec, self.catalog.chain(spec.name))
+        return restaged(spec, self.catalog.stage_chain(spec.name))
 
     # -- curation, shared by every export and by trainset building
     def select(self, only_accepted: bool = False, prefer=DEFAULT_PREFERENCE, task: str | None = None,
@@ -286,9 +286,9 @@ class Dataset:
         for e in rows:
             rev = self.catalog.current(e.id, prefer)
             if rev is not None:
-                chain = chains.setdefault(e.task, self.catalog.chain(e.task))
+                chain = chains.setdefault(e.task, self.catalog.stage_chain(e.task))
                 if e.task not in names:
-                    names[e.task] = self.vocabulary(e.task).stages if chain else None
+                    names[e.task] = self.stage_vocabulary(e.task).stages if chain else None
                 out.append(Selected(e, rev, "train", self.catalog.labels_in(rev, chain=chain), names[e.task]))
         if split:
             out = assign_split(out, split, seed)
@@ -364,7 +364,7 @@ def carried_labels(ep: Episode) -> dict | None:
     try:   # the stage names the labels are in (an export of a dataset whose stages changed: not the spec's)
         stages = tuple(json.loads(rec["stages"])) if rec.get("stages") else None
         if stages is not None:
-            from .vocabulary import check_names
+            from .stage_vocabulary import check_names
             check_names(stages)
     except (ValueError, TypeError, UserError):
         return None

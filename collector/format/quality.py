@@ -525,11 +525,11 @@ _BOUNDS_LOCK = threading.Lock()
 def _label_disagreement(ds, rows) -> dict[str, dict]:
     """Per episode: the largest boundary difference between the newest revisions of any two sources, where it is
     more than LABEL_STEPS."""
-    from .vocabulary import readable_from, stage_map
+    from .stage_vocabulary import readable_from, stage_map
     cat = ds.catalog
     newest = cat.newest_revision_ids()
     task_of = {r.id: r.task for r in rows}
-    chains = {t: cat.chain(t) for t in set(task_of.values())}
+    chains = {t: cat.stage_chain(t) for t in set(task_of.values())}
     now = {t: max(c, default=0) for t, c in chains.items()}   # boundaries are compared in the current stages
     stages = {r.id: chains[r.task][now[r.task]].size if chains[r.task] else r.num_stages for r in rows}
     key = {t: (str(ds.root.resolve()), now[t]) for t in chains}

@@ -8,7 +8,7 @@ metadata, attachments) plus:
   msbot.labels    a metadata record: the revision exported (id, source, author, created, parent), the labels,
                   the stage names, the split, the label preference, when it was exported and the revision's
                   info; registering the file (here, or `msbot catalog rebuild` on a copy) adds it as a revision
-Labels and names are the task's current stages in the dataset (its stage vocabulary: vocabulary.py), which the
+Labels and names are the task's current stages in the dataset (its stage vocabulary: stage_vocabulary.py), which the
 copies' catalog gets too; a copy registered elsewhere stores its labels under a vocabulary version with those names.
 The output is a dataset in its own right: episodes/<id>.mcap and a fresh catalog in which each episode is
 registered, carries the exported revision as its newest revision of that source, and keeps its review status.
@@ -89,7 +89,7 @@ def export_mcap(ds: Dataset, out: str | Path, cfg: McapExportConfig = McapExport
         target = Dataset(tmp, create=True)
         try:
             for task in sorted({s.episode.task for s in chosen}):   # the copies' labels are in these stages
-                target.catalog.copy_vocabulary(ds.catalog.chain(task))
+                target.catalog.copy_stage_chain(ds.catalog.stage_chain(task))
             with progress() as bar:
                 task = bar.add_task("exporting mcap", total=len(chosen), status="")
                 for s in chosen:

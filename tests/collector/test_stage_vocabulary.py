@@ -15,7 +15,7 @@ import pytest
 from collector import Dataset, load_task, parse_task
 from collector.cli import main
 from collector.format.spec import toml_document
-from collector.format.vocabulary import check_mapping, check_names
+from collector.format.stage_vocabulary import check_mapping, check_names
 from collector.record.synthetic import make_episode
 
 PEG = [0] * 4 + [5] * 3 + [4] * 3 + [1] * 2
@@ -41,7 +41,7 @@ def msbot(capsys, *args) -> tuple[int, str, str]:
 def state(root: Path) -> dict:
     """The vocabulary chain and every revision with its version, comparably."""
     with Dataset(root) as ds:
-        chain = ds.catalog.chain("peg_insertion")
+        chain = ds.catalog.stage_chain("peg_insertion")
         return {"chain": {v: (c.stages, c.mapping, c.change) for v, c in chain.items()},
                 "revisions": [(r.id, r.source, tuple(r.labels), r.vocabulary) for r in ds.catalog.revisions()]}
 
@@ -123,9 +123,9 @@ def test_a_vocabulary_is_checked_as_it_is_written(root):
         check_mapping([0, 2, 1], 3, 2)
     with Dataset(root) as ds:
         with pytest.raises(Exception, match="needs the spec's stages"):
-            ds.catalog.add_vocabulary("peg_insertion", ["a", "b"], None, "propose", "x")
+            ds.catalog.add_stage_vocabulary("peg_insertion", ["a", "b"], None, "propose", "x")
         with pytest.raises(Exception, match="not one set of 2"):
-            ds.catalog.add_vocabulary("peg_insertion", ["a", "b"], None, "propose", "x", base=["p", "q"])
+            ds.catalog.add_stage_vocabulary("peg_insertion", ["a", "b"], None, "propose", "x", base=["p", "q"])
         v = ds.propose_stages("peg_insertion", ["align", "insert", "turn", "push"], "llm:test")
         with pytest.raises(Exception, match=r"stage labels must lie in 0\.\.3"):
             ds.catalog.add_revision("peg-0", [0] * 6 + [4] * 6, "llm", "x", vocabulary=v.version)
@@ -203,11 +203,11 @@ def test_kill_9_mid_change_leaves_the_old_or_the_new_vocabulary(root, tmp_path, 
     assert p.returncode == -signal.SIGKILL, p.stderr[-500:]
     live = state(root)   # opening applies a line the killed writer appended, or cuts its torn one off
     with Dataset(root) as ds:
-        assert ds.vocabulary("peg_insertion").stages == after
-        for v, voc in ds.catalog.chain("peg_insertion").items():   # every version whole
+        assert ds.stage_vocabulary("peg_insertion").stages == after
+        for v, voc in ds.catalog.stage_chain("peg_insertion").items():   # every version whole
             check_names(voc.stages)
             if voc.mapping is not None:
-                check_mapping(voc.mapping, ds.catalog.chain("peg_insertion")[v - 1].size, voc.size)
+                check_mapping(voc.mapping, ds.catalog.stage_chain("peg_insertion")[v - 1].size, voc.size)
     assert live["revisions"] == before["revisions"]
     assert len(live["chain"]) == len(before["chain"]) + (how == "appended")
     for name in ("catalog.sqlite", "catalog.sqlite-wal", "catalog.sqlite-shm"):

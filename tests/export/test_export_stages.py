@@ -63,7 +63,7 @@ def test_mcap_export_copies_carry_the_current_stages(msbot, merged_ds, tmp_path)
     out = tmp_path / "mcap"
     assert msbot(["export", "mcap", merged_ds, out, "--labels", "human,truth"]) == 0
     with Dataset(out) as ds:
-        assert ds.vocabulary("peg_insertion").stages == ("first_insertion", "finish")
+        assert ds.stage_vocabulary("peg_insertion").stages == ("first_insertion", "finish")
         rev = ds.catalog.newest("peg-1", "human")
         assert ds.stage_names(rev) == ("first_insertion", "finish") and rev.labels == current(HUMAN)
         physics, exported = ds.catalog.revisions("peg-0", "truth")   # the copy's own truth is of the spec's stages

@@ -38,7 +38,7 @@ def test_rename_and_merge_stages_with_a_confirmation(browser, viewer, dataset):
     page.get_by_text("Rename a stage in all 1 episodes?").wait_for()            # nothing is changed before this
     page.get_by_text("Stages after: first_insertion > turning > second_insertion").wait_for()
     with Dataset(dataset) as ds:
-        assert ds.catalog.chain("peg_insertion") == {}
+        assert ds.catalog.stage_chain("peg_insertion") == {}
     page.get_by_role("button", name="Rename a stage").click()
     page.get_by_text(re.compile(r"Done.*renamed rotating to turning")).first.wait_for()
     page.get_by_text("peg_insertion: renamed rotating to turning in every episode").first.wait_for()   # notice
@@ -59,7 +59,7 @@ def test_rename_and_merge_stages_with_a_confirmation(browser, viewer, dataset):
     page.get_by_role("button", name="Save revision").click()
     page.get_by_text(re.compile(r"Saved revision #\d+")).wait_for()
     with Dataset(dataset) as ds:
-        assert ds.vocabulary("peg_insertion").stages == ("first_insertion", "finish")
+        assert ds.stage_vocabulary("peg_insertion").stages == ("first_insertion", "finish")
         rev = ds.catalog.newest("peg-0", "human")
         assert rev.vocabulary == 2 and rev.labels == [0] * 9 + [1] * 26
         truth = ds.catalog.newest("peg-0", "truth")
@@ -72,7 +72,7 @@ def test_rename_and_merge_stages_with_a_confirmation(browser, viewer, dataset):
     page.get_by_role("button", name="Apply to every episode…").click()
     page.get_by_text("Not changed: enter the stage's new name", exact=False).first.wait_for()
     with Dataset(dataset) as ds:
-        assert max(ds.catalog.chain("peg_insertion")) == 2
+        assert max(ds.catalog.stage_chain("peg_insertion")) == 2
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "viewer-stages.png"))
     page.context.close()

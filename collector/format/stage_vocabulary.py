@@ -27,7 +27,7 @@ OPS = ("spec", "rename", "merge", "propose", "import")
 
 
 @dataclass(frozen=True)
-class Vocabulary:
+class StageVocabulary:
     task: str
     version: int
     stages: tuple[str, ...]
@@ -72,7 +72,7 @@ def check_mapping(mapping, before: int, after: int, where: str = "mapping") -> t
     return m
 
 
-def renamed(v: Vocabulary, old: str, new: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
+def renamed(v: StageVocabulary, old: str, new: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
     """The stages and map of renaming stage `old` to `new`."""
     k = v.index(old)
     if new == old:
@@ -84,7 +84,7 @@ def renamed(v: Vocabulary, old: str, new: str) -> tuple[tuple[str, ...], tuple[i
     return check_names(stages, f"new name {new!r}"), tuple(range(v.size))
 
 
-def merged(v: Vocabulary, names, into: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
+def merged(v: StageVocabulary, names, into: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
     """The stages and map of merging the named stages, which must be adjacent, into one stage named `into`."""
     names = list(dict.fromkeys(names))
     if len(names) < 2:
@@ -102,7 +102,7 @@ def merged(v: Vocabulary, names, into: str) -> tuple[tuple[str, ...], tuple[int,
     return check_names(stages, f"--into {into!r}"), mapping
 
 
-def stage_map(chain: dict[int, Vocabulary], a: int, b: int) -> np.ndarray | None:
+def stage_map(chain: dict[int, StageVocabulary], a: int, b: int) -> np.ndarray | None:
     """Version a's stage indices in version b's, or None where no chain of maps keeps their meaning: forward through
     every map from a to b; backward only through renames (a merge cannot be undone, a proposal has no map)."""
     if a not in chain or b not in chain:
@@ -122,19 +122,19 @@ def stage_map(chain: dict[int, Vocabulary], a: int, b: int) -> np.ndarray | None
     return m
 
 
-def readable_from(chain: dict[int, Vocabulary]) -> int:
+def readable_from(chain: dict[int, StageVocabulary]) -> int:
     """The oldest version whose labels read in the newest one: the newest version without a map (0 at least)."""
     return max([v for v, voc in chain.items() if voc.mapping is None], default=0)
 
 
-def renames_only(chain: dict[int, Vocabulary], newest: int) -> bool:
+def renames_only(chain: dict[int, StageVocabulary], newest: int) -> bool:
     """Whether every version after 0 up to `newest` only renamed stages (a stage's meaning, and a rule set's search
     for it, unchanged)."""
     return all(chain[v].mapping is not None and list(chain[v].mapping) == list(range(chain[v].size))
                for v in range(1, newest + 1))
 
 
-def restaged(spec, chain: dict[int, Vocabulary]):
+def restaged(spec, chain: dict[int, StageVocabulary]):
     """The spec with the newest version's stage names: what a training set built now stores. Its rule sets are kept
     through renames (their `enters` renamed); after a merge or a proposal they no longer fit and are left out (a
     merged rule's search for the next boundary would start at another step)."""

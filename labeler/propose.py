@@ -12,14 +12,12 @@ An answer that fails its check goes back to the model with the error. Stage name
 run (nothing is written); an episode whose boundaries never check out is cut by change points into the proposed
 stages (labeler/changepoint.py), flagged as a fallback.
 
-The names become a new version of the task's stage vocabulary (collector/format/vocabulary.py, change "propose"), and
-the boundaries `llm` revisions written under it, all in one catalog commit; every earlier revision keeps its own
-stages. Proposing the current names again adds no version.
+The names become a new version of the task's stage vocabulary (collector/format/stage_vocabulary.py, change
+"propose"), and the boundaries `llm` revisions written under it, all in one catalog commit; every earlier revision
+keeps its own stages. Proposing the current names again adds no version.
 
-Motion primitives, per step: the labeler's own where the target has them (`Target.primitives`); else the named
-action of a discrete spec, and for a continuous action vector the change-point segments of its motion (about one a
-second, 4 to 16), each named by what moves most over it (`shoulder_lift+` / `elbow_flex-`, the gripper closing or
-opening, or `still`), as runs.
+The motion is each episode's primitives (collector/format/primitives.py: a discrete spec's named actions, or for an
+action vector `still`, `gripper close`, `arm shoulder_lift+`, ...) as runs, `[primitive*steps, ...]`.
 """
 from __future__ import annotations
 
@@ -30,9 +28,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from collector import Episode, EpisodeError, UserError
+from collector import Episode, UserError
+from collector.format.stage_vocabulary import check_names
 from collector.format.stages import labels_from_boundaries
-from collector.format.vocabulary import check_names
 
 from .backends import BackendConfig, BackendError, ModelCrashed, make_backend
 from .llm import CACHE_DIR, ReplyCache, ask
@@ -88,63 +86,10 @@ def _runs(ids: np.ndarray, names, descriptions) -> Motion:
     return Motion(run_names, counts, np.r_[starts, n].astype(np.int64), glossary)
 
 
-def _short(element: str) -> str:
-    return re.sub(r"\.(pos|position|angle)$", "", element)
-
-
-def vector_motion(ep: Episode, spec, segments: int | None = None) -> Motion:
-    """A continuous action vector's change-point segments, each named by what moves most over it: the one or two
-    joints that travel furthest (in units of their range over the episode) and which way, the gripper closing or
-    opening, or nothing (`still`)."""
-    from .changepoint import ChangepointConfig, segment_vectors, vector_features
-    cfg = ChangepointConfig()
-    feats, moving, _ = vector_features(ep, spec, cfg)
-    values = ep.action_values()
-    n = len(values)
-    if n == 0:
-        return Motion([], [], np.zeros(1, np.int64), {})
-    k = segments or int(np.clip(round(n / max(spec.control_hz, 1e-9)), 4, 16))
-    k = max(1, min(k, n))
-    bounds = segment_vectors(feats, moving, k, cfg) if k > 1 else []
-    edges = [0] + [b for b in bounds if 0 < b < n] + [n]
-    vec = spec.action_vector
-    span = np.ptp(values, axis=0)
-    span = np.where(span > 1e-9, span, 1.0)
-    grip = vec.index(vec.gripper) if vec.gripper else None
-    ids, names, descriptions = np.zeros(n, np.int64), [], []
-    for a, b in zip(edges, edges[1:]):
-        if b <= a:
-            continue
-        d = (values[b - 1] - values[a]) / span
-        parts, said = [], []
-        if grip is not None and abs(d[grip]) >= 0.3:
-            parts.append("gripper_closes" if d[grip] < 0 else "gripper_opens")
-            said.append(f"the gripper ({vec.gripper}) {'closes' if d[grip] < 0 else 'opens'}")
-        joints = [j for j in range(len(d)) if j != grip]
-        top = sorted(joints, key=lambda j: -abs(d[j]))[:2]
-        big = [j for j in top if abs(d[j]) >= 0.15 and abs(d[j]) >= 0.5 * abs(d[top[0]])]
-        for j in big:
-            parts.append(f"{_short(vec.names[j])}{'+' if d[j] > 0 else '-'}")
-            said.append(f"{vec.names[j]} {'rises' if d[j] > 0 else 'falls'}")
-        name = "/".join(parts) or "still"
-        if name not in names:
-            names.append(name)
-            descriptions.append(", ".join(said) if said else "nothing moves much")
-        ids[a:b] = names.index(name)
-    return _runs(ids, names, descriptions)
-
-
-def motion_of(target, ep: Episode) -> Motion:
-    """The episode's primitives (see the module's docstring)."""
-    p = getattr(target, "primitives", None)
-    if p is not None:
-        return _runs(p.ids, list(p.names), list(p.descriptions))
-    spec = target.spec
-    if spec.discrete:
-        names = [a.name for a in spec.actions]
-        descr = [a.description or ("hold still" if a.is_hold else a.name) for a in spec.actions]
-        return _runs(target.actions, names, descr)
-    return vector_motion(ep, spec)
+def motion_of(target) -> Motion:
+    """The episode's motion primitives (collector/format/primitives.py) as runs."""
+    p = target.primitives
+    return _runs(p.ids, list(p.names), list(p.descriptions))
 
 
 # ---------------------------------------------------------------- the questions
@@ -310,12 +255,9 @@ def propose(ds, task: str, backend_cfg: BackendConfig, cfg: ProposeConfig = Prop
     targets, motions, metas = [], [], []
     for row in rows:
         target = load_target(ds, row)
-        try:
-            with Episode(ds.path_of(row)) as ep:
-                motions.append(motion_of(target, ep))
-                metas.append(ep.meta)
-        except EpisodeError as e:
-            raise UserError(f"{ds.path_of(row)}: {e}") from None
+        with Episode(ds.path_of(row)) as ep:
+            metas.append(ep.meta)
+        motions.append(motion_of(target))
         targets.append(target)
     spec = targets[0].spec
     text = task_text(spec, metas)
@@ -378,7 +320,7 @@ def propose(ds, task: str, backend_cfg: BackendConfig, cfg: ProposeConfig = Prop
     author = f"llm:{backend.name}"
     stored = 0
     with ds.catalog.batch():   # the names and every episode's labels in one commit: all of them, or none
-        now = ds.vocabulary(task)
+        now = ds.stage_vocabulary(task)
         version = now.version if now.stages == names else ds.propose_stages(
             task, names, author, {"backend": backend.name, "episodes": len(rows),
                                   "shown": summary["vocabulary"].get("shown", [])}).version
