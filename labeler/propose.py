@@ -76,20 +76,14 @@ class Motion:
         return "[" + ", ".join(items) + "]"
 
 
-def _runs(ids: np.ndarray, names, descriptions) -> Motion:
-    ids = np.asarray(ids, np.int64)
-    n = len(ids)
-    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]]) if n else np.zeros(0, np.int64)
-    counts = np.diff(np.r_[starts, n]).tolist()
-    run_names = [names[int(ids[s])] for s in starts]
-    glossary = {names[int(i)]: descriptions[int(i)] for i in dict.fromkeys(ids.tolist())}
-    return Motion(run_names, counts, np.r_[starts, n].astype(np.int64), glossary)
-
-
 def motion_of(target) -> Motion:
-    """The episode's motion primitives (collector/format/primitives.py) as runs."""
+    """The episode's motion primitives (collector/format/primitives.py) as runs, with what each one means."""
     p = target.primitives
-    return _runs(p.ids, list(p.names), list(p.descriptions))
+    runs = p.runs()
+    used = dict.fromkeys(np.asarray(p.ids, np.int64).tolist())
+    return Motion([name for name, _, _ in runs], [k for _, _, k in runs],
+                  np.array([s for _, s, _ in runs] + [len(p)], np.int64),
+                  {p.names[i]: p.descriptions[i] for i in used})
 
 
 # ---------------------------------------------------------------- the questions
