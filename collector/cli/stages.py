@@ -99,8 +99,10 @@ def cmd_show(args):
 
 
 def _report(ds, task: str, v, what: str):
+    from ..format.stage_vocabulary import readable_from
     counts = ds.catalog.revision_counts(task)
-    older = sum(n for k, n in counts.items() if k < v.version)
+    lo = readable_from(ds.catalog.stage_chain(task))
+    older = sum(n for k, n in counts.items() if lo <= k < v.version)
     print(f"task {task}: {what}; stages now {' > '.join(v.stages)} (stage vocabulary version {v.version}); "
           f"{older} revisions written before keep their own stage names and read in the new ones")
 
