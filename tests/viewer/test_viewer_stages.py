@@ -5,7 +5,7 @@ import re
 import pytest
 
 from collector import Dataset
-from viewer_testkit import ARTIFACTS, choose, open_episode, page_for, scrub, text_field, wait_for
+from viewer_testkit import ARTIFACTS, choose, open_episode, page_for, scrub, text_field
 
 pytestmark = pytest.mark.browser
 
