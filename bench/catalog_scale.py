@@ -5,7 +5,7 @@
     .venv/bin/python bench/catalog_scale.py --baseline-src DIR    # also time `label rules` of an older checkout
                                                                   # (e.g. a git worktree) on a copy, same run
 
-Targets (issue 14): at 3000 episodes `msbot label rules` <= 15 s, the episode table <= 1 s and an episode open
+Targets: at 3000 episodes `msbot label rules` <= 15 s, the episode table <= 1 s and an episode open
 <= 1 s in Chromium. Figures are medians of --repeats runs.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Per-stream encodings for smaller episode files (issue 18): today's JPEG and raw depth vs x264 and predicted depth.
+"""Per-stream encodings for smaller episode files: today's JPEG and raw depth vs x264 and predicted depth.
 One thread, medians of 3 repeats, on the synthetic source and on raw simulator frames (middle of a scripted episode).
 
     python bench/encodings.py [--frames 60] [--quick] [--task peg_insertion]     # --quick: 20 frames, 1 repeat
@@ -9,7 +9,7 @@ included), PSNR mean/min vs raw, worst seek (fresh decoder, keyframe to the GOP'
 trip: the PSNR ceiling of any 4:2:0 codec. Depth (uint16 mm @30 Hz): zstd-1 raw (today), left residual + byte planes
 + zstd-1 (lossless), the same on 3 mm steps (<= 1 mm), 16-bit PNG, round trips checked. The summary totals the
 paper's sensor set (+ 44.1 kHz int16 mono audio, as today) today vs recommended, and the encode CPU that implies.
-Targets (issue 18): >= 4x fewer bytes per stream second; colour PSNR >= 40 dB vs raw; depth within its bound (1 mm).
+Targets: >= 4x fewer bytes per stream second; colour PSNR >= 40 dB vs raw; depth within its bound (1 mm).
 """
 import os
 

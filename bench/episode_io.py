@@ -8,7 +8,7 @@ Per variant and source: bytes per stream second (all streams, and per image/dept
 colour PSNR against the raw frames (min and mean over rgb and tactile), the largest depth error in mm; on the
 synthetic source also the write speed (one thread, as fast as it goes: real-time factor) and, over 20 windows at
 different places, opening the file + reading a 1 s window of every stream (median) and decoding that window's
-images. Targets (issue 18): total >= 4x smaller, colour >= 40 dB, depth within its bound (the default's: 2 mm),
+images. Targets: total >= 4x smaller, colour >= 40 dB, depth within its bound (the default's: 2 mm),
 open + 1 s window <= 20 ms. The synthetic frames' per-pixel colour noise caps any 4:2:0 codec near 32 dB
 (bench/encodings.py), JPEG included, so the 40 dB figure is read on the simulator's frames.
 """
@@ -147,6 +147,17 @@ def report(title: str, res: dict):
             line += (f"; write real-time factor {r['rtf']:.2f}; open + 1 s window {r['windows'][0]:.1f} ms median, "
                      f"decoding its images {r['windows'][1]:.0f} ms")
         print(line)
+    # the targets, read on the default encodings
+    r = res["default (h264, depth <= 2 mm)"]
+    fid = r["fidelity"]
+    colour = min(v for k in IMAGES if k in fid for v in fid[k])
+    verdict = [f"{base / r['mb_s']:.2f}x smaller [target >= 4x]",
+               f"colour PSNR min {colour:.1f} dB [target >= 40; judged on the simulated episode]"]
+    if "depth" in fid:
+        verdict.append(f"depth max error {fid['depth']} mm [target <= 2]")
+    if "windows" in r:
+        verdict.append(f"open + 1 s window {r['windows'][0]:.1f} ms [target <= 20]")
+    print("  default against the targets: " + "; ".join(verdict))
 
 
 def main():

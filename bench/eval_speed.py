@@ -8,6 +8,9 @@ pouring episode per process, each in a fresh process with one torch thread: alon
 bench/paper_table.py evaluates. The baseline is the same code with trainer.trainset.one_blas_thread replaced by a
 no-op (OpenBLAS's default: every core). Variants alternate, so machine load hits them alike. Prints the median
 ms per step and the ratio to the baseline measured in the same run.
+
+Target: one BLAS thread (trainer.trainset.one_blas_thread, which evaluation and training use) at least as fast as the
+default, alone and side by side (ratio >= 1x): the choice it backs.
 """
 import argparse
 import json
@@ -88,7 +91,8 @@ def main() -> int:
         base = statistics.median(times[("BLAS default (baseline)", parallel)])
         for label in ("BLAS default (baseline)", "BLAS one thread"):
             m = statistics.median(times[(label, parallel)])
-            print(f"  {parallel} at once  {label:24s} {m:6.1f} ms  ({base / m:.2f}x)")
+            print(f"  {parallel} at once  {label:24s} {m:6.1f} ms  ({base / m:.2f}x)"
+                  + ("" if label.startswith("BLAS default") else "  [target >= 1x]"))
     return 0
 
 

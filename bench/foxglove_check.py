@@ -78,7 +78,8 @@ def main():
         for p in paths:
             print(p.name)
             results.append(check(p, mods))
-    print("Foxglove's reader: every message decoded" if all(results) else "Foxglove's reader: FAILED")
+    print(f"Foxglove's reader: {sum(results)} of {len(results)} files decoded whole "
+          f"[target: every message of every file]: {'met' if all(results) else 'NOT met'}")
     sys.exit(0 if all(results) else 1)
 
 

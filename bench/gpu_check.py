@@ -1,4 +1,4 @@
-"""MS-Bot pouring in the paper's configuration on a GPU, end to end: the check of issue 16 item 6, sized for a lent
+"""MS-Bot pouring in the paper's configuration on a GPU, end to end, sized for a lent
 device machine's few minutes.
 
     python3 bench/gpu_check.py --out DIR [--demos 10] [--workers N] [--train-minutes 5] [--episodes 3]
@@ -18,6 +18,9 @@ carried wheels. Phases, each timed:
 
 Everything is written under DIR; DIR/gpu_check.json holds the phases' seconds, the epochs reached, the validation
 figures and the closed-loop scores.
+
+Target: the paper table's pouring target, MS-Bot's mean error <= 5 g, with the paper's configuration, and the epochs
+reached of the paper's 75.
 """
 from __future__ import annotations
 
@@ -126,6 +129,10 @@ def main(argv=None) -> int:
         (out / "gpu_check.json").write_text(json.dumps(report, indent=1, default=str))
     print(json.dumps({k: report[k] for k in ("device", "seconds", "epochs", "epoch_s") if k in report}))
     print("closed loop:", json.dumps(report["closed_loop"]["overall"]))
+    error = report["closed_loop"]["overall"].get("scores", {}).get("error_g", {}).get("mean")
+    if error is not None:
+        print(f"MS-Bot, paper configuration, {report['epochs']} of the paper's 75 epochs: pouring error {error:.2f} g "
+              f"[target <= 5]: {'met' if error <= 5 else 'NOT met'}")
     return 0
 
 

@@ -6,7 +6,7 @@
 
 Each task runs three policies over the same episode, alternating so that machine load hits them alike:
 streaming in bf16 (the default where the CPU has native bf16), streaming in fp32, and the fp32 full re-encode of all
-T frames of every modality each step (the baseline; the issue quotes ~165 ms for it here). Pouring runs twice: with the
+T frames of every modality each step (the baseline). Pouring runs twice: with the
 paper's audio pieces (six pieces of the last 3 s, re-encoded every step) and with anchored pieces (one new piece per
 step, cached like frames; `msbot trainset build --audio anchored`).
 
@@ -116,6 +116,9 @@ def main():
             for k, v in r["latency"].items():
                 print(f"  {k:15s} {v['median_ms']:6.1f} ({v['p90_ms']:6.1f})  {v['encoded']:2d}/step  "
                       f"{base / v['median_ms']:4.1f}x")
+            ours = r["latency"]["streaming bf16"]["median_ms"]
+            print(f"  streaming bf16 (the default where the CPU has native bf16) {ours:.1f} ms per step "
+                  f"[target <= 35]: {'met' if ours <= 35 else 'NOT met'}")
             print(f"  same actions streaming vs full: fp32 {r['same_actions_fp32']}, bf16 {r['same_actions_bf16']}"
                   f" | bf16 agrees with fp32 on {100 * r['bf16_vs_fp32_agreement']:.0f}% of steps"
                   f" | {time.perf_counter() - t0:.0f} s")

@@ -4,7 +4,7 @@ in a catalog rebuilt from the journal alone, with ids, parents and reviews.
     .venv/bin/python bench/kill_loop.py [--kills 50]
 
 The writer (tests/collector/mixed_writer.py) saves human revisions based on the newest one, reviews, and batches of
-rule and change-point revisions, and prints one line per write only after it returned. Target (issue 14): 100 % of
+rule and change-point revisions, and prints one line per write only after it returned. Target: 100 % of
 acknowledged writes restored.
 """
 from __future__ import annotations

@@ -291,7 +291,7 @@ def main():
                       f"({took:.0f} s)")
                 shutil.rmtree(tmp / "viz", ignore_errors=True)
     print(f"lerobot {version}: LeRobotDataset loads {runs - failures} of {runs} exports as exported; "
-          f"lerobot-dataset-viz draws {runs - viz_failures} of {runs}")
+          f"lerobot-dataset-viz draws {runs - viz_failures} of {runs} [target: {runs} of {runs} both]")
     sys.exit(1 if failures or viz_failures else 0)
 
 

@@ -93,11 +93,11 @@ def main():
             topics = sorted(lv[0]["view"])
             delays = ", ".join(f"{t} {statistics.median(r['view'][t]['delay_p95_ms'] for r in lv):.0f} ms "
                                f"({statistics.median(r['view'][t]['rate_hz'] for r in lv):.0f} Hz)" for t in topics)
-            print(f"{name}: dropped in the file {med(lv, 'dropped'):.0f}, "
+            print(f"{name}: dropped in the file {med(lv, 'dropped'):.0f} (target 0), "
                   f"recorder CPU {100 * med(lv, 'cpu_share'):.1f}%"
-                  f" of one core, extra over default {100 * statistics.median(extra):.1f}% (pairs "
+                  f" of one core, extra over default {100 * statistics.median(extra):.1f}% [target <= 10] (pairs "
                   f"{', '.join(f'{100 * x:.1f}' for x in extra)}); dropped for the view {med(lv, 'view_dropped'):.0f};"
-                  f" delay p95 per stream: {delays}")
+                  f" delay p95 per stream [target <= 200 ms]: {delays}")
             continue
         fs = fast[name]
         print(f"{name:8s} real-time pace: dropped frames {med(lv, 'dropped'):.0f} (target 0), recorder CPU "

@@ -8,6 +8,9 @@ per second of wall time), with the starting map, on
     mostly the fixed cost of opening a bag and a dataset).
 
     .venv/bin/python bench/rosbag_import.py [--seconds 20]
+
+Target: the synthetic take imports faster than it was recorded (>= 1x real time), so a day's bags import within
+the day.
 """
 from __future__ import annotations
 
@@ -60,7 +63,7 @@ def take(storage: str, seconds: float) -> dict:
     return topics
 
 
-def measure(label: str, bag: Path, tmp: Path):
+def measure(label: str, bag: Path, tmp: Path, target: float | None = None):
     t = time.perf_counter()
     try:
         r = import_rosbag([bag], tmp / f"ds-{label}")
@@ -70,7 +73,8 @@ def measure(label: str, bag: Path, tmp: Path):
     wall = time.perf_counter() - t
     size = sum(p.stat().st_size for p in bag.rglob("*")) if bag.is_dir() else bag.stat().st_size
     print(f"{label:42s} {size / 1e6:8.2f} MB {r.frames:7d} msgs {r.seconds:8.1f} s  {wall:6.2f} s wall  "
-          f"{r.frames / wall:8.0f} msgs/s  {r.seconds / wall:7.1f}x real time")
+          f"{r.frames / wall:8.0f} msgs/s  {r.seconds / wall:7.1f}x real time"
+          + (f" [target >= {target:g}x]" if target else ""))
 
 
 def main():
@@ -83,7 +87,7 @@ def main():
             t = time.perf_counter()
             bag = write_bag(tmp / f"take-{storage}", storage, take(storage, args.seconds))
             print(f"(wrote the {storage} take in {time.perf_counter() - t:.1f} s)")
-            measure(f"synthetic {args.seconds:g} s take ({storage})", bag, tmp)
+            measure(f"synthetic {args.seconds:g} s take ({storage})", bag, tmp, target=1.0)
         for name in REAL:
             measure(name, ROOT / "tests" / "data" / name, tmp)
     print(f"numpy {np.__version__}; one process, the machine's cores as available")

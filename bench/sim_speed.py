@@ -1,6 +1,9 @@
 """Real-time factor of the simulator (sim seconds per wall second), all default sensors, one process.
 
     python bench/sim_speed.py [--quick]
+
+Target: >= 1x real time with every default sensor rendered, so keyboard teleoperation (which runs the simulator at
+wall-clock pace) never waits for it.
 """
 import argparse
 import statistics
@@ -32,7 +35,7 @@ def main():
     for task in sim.TASKS:
         r = [rtf(task, s, seconds) for s in range(runs)]
         print(f"{task:14s} real-time factor {statistics.median(r):5.2f}  (median of {runs}: "
-              + ", ".join(f"{x:.2f}" for x in r) + ")")
+              + ", ".join(f"{x:.2f}" for x in r) + ")  [target >= 1]")
 
 
 if __name__ == "__main__":

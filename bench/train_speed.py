@@ -6,7 +6,7 @@ set, augmentation, forward, loss, backward, Adam step) on this machine, small co
     .venv/bin/python bench/train_speed.py --side-by-side        # one run on every core against one per core at once
 
 The training set is built once from simulated demonstrations (2 per task) at the default preprocessing (images
-140x105, six 64x48 log-mel pieces). Target (issue 16): >= 4x the baseline for MS-Bot small. Figures are medians of
+140x105, six 64x48 log-mel pieces). Target: >= 4x the baseline for MS-Bot small. Figures are medians of
 --repeats timed runs of --batches batches of 32, after two warm-up batches, each run in its own process;
 with --baseline-src the runs alternate with the baseline's and the ratio is the median of the paired ratios.
 --side-by-side times what bench/paper_table.py chooses between: one process on --threads threads, against --threads
@@ -139,7 +139,8 @@ def main():
         sets = build_trainset(Path(tmp))
         if args.side_by_side:
             return side_by_side(sets, args)
-        print(f"{args.batches} batches of 32 x {args.repeats} runs per method, {args.threads} threads, small config")
+        print(f"{args.batches} batches of 32 x {args.repeats} runs per method, {args.threads} threads, small config"
+              + ("" if args.baseline_src else " (the target, MS-Bot small >= 4x a baseline, needs --baseline-src)"))
         for task, ts in sets.items():
             for method in args.methods.split(","):
                 # One timed run per process, ours and the baseline's alternating, so that a spell of load on this
@@ -155,6 +156,8 @@ def main():
                 if args.baseline_src:
                     line += f"; baseline {statistics.median(base):.1f} samples/s, {statistics.median(ratios):.2f}x " \
                             f"(paired runs {', '.join(f'{x:.2f}' for x in ratios)})"
+                    if method == "msbot":
+                        line += " [target >= 4x]"
                 print(line, flush=True)
 
 if __name__ == "__main__":

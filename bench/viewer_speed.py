@@ -11,7 +11,7 @@ keys.
     .venv/bin/python bench/viewer_speed.py            # 300 episodes, 60 s long one, 100 scrubs
     .venv/bin/python bench/viewer_speed.py --quick    # 40 episodes, 10 s, 20 scrubs (checks the bench works)
 
-Targets (issues 6 and 17): list <= 1 s, open <= 1 s, image update <= 100 ms p95, correction <= 10 browser actions.
+Targets: list <= 1 s, open <= 1 s, image update <= 100 ms p95, correction <= 10 browser actions.
 """
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ Trains a small CNN (the small configuration's encoder and a linear readout) to r
 the peg's lateral offset, pose axis 1) from the newest frame of one modality, prepared exactly as the policy's input
 (crop, downsampling, depth window), on the training split, and reports the root-mean-square error on the validation
 split beside the value's own spread (a probe that learned nothing scores about `std`). Used by the peg observability
-test, bench/peg_probe.py and bench/pour_probe.py.
+test, research/peg_probe.py and research/pour_probe.py.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Where a trained policy loses the peg's position: linear probes on what each part of its model holds.
 
-    python bench/fusion_probe.py RUN [RUN ...] [--samples N]
+    python research/fusion_probe.py RUN [RUN ...] [--samples N]
 
 For each run, its model (best checkpoint) encodes samples of its training set's training and validation splits,
 prepared as at inference (centre crop, no jitter). A ridge regression then reads the peg tip's offset from the hole

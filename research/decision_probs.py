@@ -1,6 +1,6 @@
 """Teacher-forced: how likely a trained run finds a rare action within one stage, and the stop before it is due.
 
-    .venv/bin/python bench/decision_probs.py RUN [RUN ...] [--stage holding_still] [--action phi-] [--stop phi+]
+    .venv/bin/python research/decision_probs.py RUN [RUN ...] [--stage holding_still] [--action phi-] [--stop phi+]
 
 On the validation samples of RUN's training set whose label is STAGE (pouring: holding_still), with the
 demonstrator's own history: the mean probability of ACTION (pouring's nudge, one more tilt when the stream dries) at

@@ -1,6 +1,6 @@
 """Does a trained MS-Bot act by repeating its own moves? Its closed-loop score with and without its action history.
 
-    python bench/history_check.py RUN [RUN ...] [--keep K] [--episodes N]
+    python research/history_check.py RUN [RUN ...] [--keep K] [--episodes N]
 
 Each run is evaluated in distribution on the episodes bench/paper_table.py and bench/variants.py give its training
 seed (seed 10000 + 100 x seed), once with the policy reading only its last K actions (default 0: none, the padding
@@ -18,7 +18,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))   # paper_table.py
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from paper_table import eval_seed  # noqa: E402

@@ -1,6 +1,6 @@
 """Where closed-loop pours go wrong, read from the simulator's truth in the episodes an evaluation recorded.
 
-    .venv/bin/python bench/pour_diagnosis.py RESULTS_OR_DATASET [...]
+    .venv/bin/python research/pour_diagnosis.py RESULTS_OR_DATASET [...]
 
 Each argument is an evaluation's results.json (RUN/eval/NAME/results.json) or a dataset of pouring episodes (the
 demonstrations, e.g. runs/t20/data/pouring: the baseline a policy imitates). Per argument, one row:

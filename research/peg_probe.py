@@ -8,7 +8,7 @@ x from the newest colour frame, at the policy's input resolution (64x48, the cro
 full 128x96. (x is the arm's absolute position; the base's place along x, a second read from the same image, adds to
 what a policy must get right.)
 
-    .venv/bin/python bench/peg_probe.py [--episodes 12] [--steps 400] [--seeds 3] [--trainset DIR]
+    .venv/bin/python research/peg_probe.py [--episodes 12] [--steps 400] [--seeds 3] [--trainset DIR]
 
 Prints the probes' validation RMSE (median over seeds) beside the spread of the axis itself.
 """

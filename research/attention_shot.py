@@ -1,7 +1,7 @@
 """Screenshot of the viewer on a trained MS-Bot's closed-loop episode: its streams beside the action and stage
 timelines and the model's attention-per-modality and stage-score (gate) timelines, in headless Chromium.
 
-    .venv/bin/python bench/attention_shot.py EVAL_DATASET [--episode ID] [--step N] [--out docs/msbot-attention.png]
+    .venv/bin/python research/attention_shot.py EVAL_DATASET [--episode ID] [--step N] [--out docs/msbot-attention.png]
 
 EVAL_DATASET is the dataset `msbot eval` writes (RUN/eval/<name>/dataset); the first episode is shown by default,
 scrubbed to the middle of its holding stage when it has one.

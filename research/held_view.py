@@ -1,6 +1,6 @@
 """Which view drives a decision: replay a closed-loop episode through its policy with one modality held still.
 
-    python bench/held_view.py RUN [--episode K | --failed K] [--steps N] [--eval in]
+    python research/held_view.py RUN [--episode K | --failed K] [--steps N] [--eval in]
 
 Replays episode K of RUN's evaluation (RUN/eval/NAME/dataset), or its K-th failed one, through the policy once as
 recorded and once per modality with that modality's frames replaced by the episode's first frame (the view before

@@ -1,6 +1,6 @@
 """Does MS-Bot's state token already know the stage? A linear probe on it, beside the gate's own reading.
 
-    .venv/bin/python bench/stage_probe.py RUN [RUN ...] [--hidden]
+    .venv/bin/python research/stage_probe.py RUN [RUN ...] [--hidden]
 
 For each run (MS-Bot or an ablation that keeps the state tokenizer), its model (best checkpoint) computes the state
 token z on its training set's samples, prepared as at inference. A multinomial logistic regression fitted on the
