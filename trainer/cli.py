@@ -49,7 +49,7 @@ def register(sub):
                                                      "(default 1)")
     p.add_argument("--history-dropout", type=float,
                    help="MS-Bot: share of training samples whose action history is hidden, so the policy cannot "
-                        "act by repeating its last moves (default 0; peg, in the paper table: see README)")
+                        "act by repeating its last moves (default 0; peg, in the paper table: see docs/training.md)")
     p.add_argument("--residual", action="store_true", default=None,
                    help="MS-Bot: the head reads the attention's query (state token: history and newest tokens) "
                         "beside the attended tokens, as a transformer block's residual (not in the paper)")

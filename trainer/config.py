@@ -23,7 +23,7 @@ class TrainConfig:
     warmup_epochs: int = 1        # then the stage tokens are set to the per-stage mean state token
     stage_samples: int | None = None  # that mean over at most this many training samples per stage, evenly spread
     #   (None: all). 512 is within ~1 % of the full mean and 6x quicker, but pouring MS-Bot seed 1 erred 13.34 g
-    #   with it against 7.70 g with all (README, "stage tokens")
+    #   with it against 7.70 g with all (docs/training.md, the deviations table: "stage tokens")
     seed: int = 0
     device: str = "cpu"
     threads: int = 0              # torch CPU threads; 0: all cores this process may use
@@ -75,7 +75,7 @@ PRESETS = {
     # paper: ResNet-18 encoders, 75 epochs (a GPU job)
     "paper": {"model": {"encoder": "resnet18"}, "train": {"epochs": 75}},
     # small: a small CNN with keypoints at half resolution, a few epochs, a faster learning rate and the rare
-    # stage-ending decisions weighted and sampled more often: a CPU stand-in (README, "deviates from the paper")
+    # stage-ending decisions weighted and sampled more often: a CPU stand-in (docs/training.md, "Where this deviates from the paper")
     "small": {"model": {"encoder": "small", "downsample": 2, "keypoints": True},
               "train": {"epochs": 8, "lr": 5e-4, "balance": 0.5}, "loss": {"onset_weight": 10.0}},
 }

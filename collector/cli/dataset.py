@@ -13,12 +13,12 @@ from ..errors import UserError
 def register(sub):
     p = sub.add_parser("info", help="describe a dataset or one episode file")
     p.add_argument("path", help="dataset directory or episode .mcap file")
-    p.add_argument("--json", action="store_true", help="print JSON (keys documented in the README)")
+    p.add_argument("--json", action="store_true", help="print JSON (keys: docs/formats.md, msbot info --json)")
     p.add_argument("--sort", choices=("score", "recorded", "duration"), default="score",
                    help="dataset: order of the episodes (score: the ones needing a look first; recorded: oldest "
                         "first; duration: longest first)")
     p.add_argument("--flag", metavar="NAME",
-                   help="dataset: only the episodes with this quality flag raised (see the README for the names)")
+                   help="dataset: only the episodes with this quality flag raised (the names: docs/annotating.md, Quality flags)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("recover", help="make a valid indexed copy of an episode whose writer died")

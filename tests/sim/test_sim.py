@@ -134,7 +134,7 @@ def run_experts(task, seeds, params=None, **common):
 
 def test_pouring_expert_accuracy():
     """The scripted expert pours to within a few grams in every setting (3 seeds each, measured 3.0, 2.3, 3.0 and
-    1.8 g; the README's figures are over 10: 1.65-2.70 g per setting)."""
+    1.8 g; the docs' figures (Benchmarks) are over 10: 1.65-2.70 g per setting)."""
     settings, seeds = [(90, 40), (90, 60), (120, 40), (120, 60)], 3
     runs = [(s, {"initial_mass_g": i, "target_mass_g": t}) for i, t in settings for s in range(seeds)]
     results = run_experts("pouring", [s for s, _ in runs], [p for _, p in runs])
