@@ -140,7 +140,7 @@ def main():
         if args.side_by_side:
             return side_by_side(sets, args)
         print(f"{args.batches} batches of 32 x {args.repeats} runs per method, {args.threads} threads, small config"
-              + ("" if args.baseline_src else " (the target, MS-Bot small >= 4x a baseline, needs --baseline-src)"))
+              + ("" if args.baseline_src else " (the target, MS-Bot small >= 4x a baseline, takes --baseline-src)"))
         for task, ts in sets.items():
             for method in args.methods.split(","):
                 # One timed run per process, ours and the baseline's alternating, so that a spell of load on this

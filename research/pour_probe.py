@@ -7,7 +7,8 @@ resolution (the crop pooled by 2), trained there on randomly cropped and colour-
 default, and at the crop's full size; the colour view, which cannot see inside the cups,
 as a control. The demonstrator stops within ~2 g and the target is 5 g, so a policy needs the held mass to ~2 g.
 
-    .venv/bin/python research/pour_probe.py [--trainset runs/variants-pouring/trainsets/pouring] [--steps 600] [--seeds 3]
+    .venv/bin/python research/pour_probe.py [--trainset runs/variants-pouring/trainsets/pouring] [--steps 600]
+        [--seeds 3]
 
 Prints the probes' validation RMSE (median over seeds) beside the spread of the held mass itself.
 """

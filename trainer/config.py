@@ -75,7 +75,8 @@ PRESETS = {
     # paper: ResNet-18 encoders, 75 epochs (a GPU job)
     "paper": {"model": {"encoder": "resnet18"}, "train": {"epochs": 75}},
     # small: a small CNN with keypoints at half resolution, a few epochs, a faster learning rate and the rare
-    # stage-ending decisions weighted and sampled more often: a CPU stand-in (docs/training.md, "Where this deviates from the paper")
+    # stage-ending decisions weighted and sampled more often: a CPU stand-in (docs/training.md, "Where this deviates
+    # from the paper")
     "small": {"model": {"encoder": "small", "downsample": 2, "keypoints": True},
               "train": {"epochs": 8, "lr": 5e-4, "balance": 0.5}, "loss": {"onset_weight": 10.0}},
 }

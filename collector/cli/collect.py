@@ -32,7 +32,7 @@ def register(sub):
     p.add_argument("--encode", action="append", metavar="STREAM=ENCODING",
                    help="how a camera or depth stream is stored (repeatable): h264[:crf=23] or jpeg[:quality=90] for "
                         "images, delta[:step_mm=1] (lossless; 3: within 1 mm, 5: within 2 mm) or raw for depth. "
-                        "Default: rgb h264:crf=23, tactile h264:crf=12, depth delta:step_mm=5 (docs/formats.md: Encodings)")
+                        "Default: rgb h264:crf=23, tactile h264:crf=12, depth delta:step_mm=5 (docs/formats.md)")
     p.add_argument("--display", choices=["foxglove", "none"], default=None,
                    help="live view of the take's streams: foxglove serves them on loopback for the Foxglove app "
                         "(Open connection, the URL on the status line; over SSH forward the port: ssh -L "

@@ -18,7 +18,7 @@ def register(sub):
                    help="dataset: order of the episodes (score: the ones needing a look first; recorded: oldest "
                         "first; duration: longest first)")
     p.add_argument("--flag", metavar="NAME",
-                   help="dataset: only the episodes with this quality flag raised (the names: docs/annotating.md, Quality flags)")
+                   help="dataset: only the episodes with this quality flag raised (names: docs/annotating.md)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("recover", help="make a valid indexed copy of an episode whose writer died")
