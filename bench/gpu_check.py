@@ -98,9 +98,11 @@ def main(argv=None) -> int:
         phase("build")
 
         plan, run = pt.Plan(), out / "run"
+        table = pt.run_config(plan, pt.Job("pouring", "msbot", None, 0), 1)   # the table's weighting and options
         overrides = dict(train__device=args.device, train__seed=0, train__select="onset",
-                         train__max_batches=2 if args.smoke else None, train__balance=plan.balance,
-                         loss__onset_weight=plan.onset_weight, **plan.options("pouring", "msbot", None))
+                         train__max_batches=2 if args.smoke else None, train__balance=table.train.balance,
+                         loss__onset_weight=table.loss.onset_weight, train__ema=table.train.ema,
+                         **{f"model__{k}": getattr(table.model, k) for k in ("history_dropout", "residual", "progress")})
         started = time.perf_counter()
         train(out / "trainset", run, make_config("msbot", None, "paper", train__epochs=1, **overrides), quiet=True)
         per_epoch = time.perf_counter() - started
@@ -115,7 +117,7 @@ def main(argv=None) -> int:
 
         r = evaluate(run, EvalConfig(episodes=args.episodes, device=args.device, name="in",
                                      max_seconds=10.0 if args.smoke else None, seed=pt.eval_seed(0),
-                                     **plan.decoding("pouring", "msbot")), quiet=True)
+                                     **plan.decoding_of("pouring", "msbot")), quiet=True)
         report["closed_loop"] = {"overall": r["overall"], "settings": r.get("settings")}
         phase("eval")
     except UserError as e:

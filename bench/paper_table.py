@@ -29,7 +29,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -81,94 +81,34 @@ COST = {"record": {"pouring": 6.1, "peg_insertion": 1.3},     # per scripted epi
         "calibration_s": 0.058 / 0.33}
 
 
-# what a plan.json written before a field of Plan existed did in that field's place
+# what a plan.json written before a field of Plan existed did in that field's place (a plan.json of before the
+# configurations were files, which names them as fields: see legacy_view)
 LEGACY = {"rollouts": {t: 0 for t in TASKS}, "checkpoint": {t: "best" for t in TASKS}}
 
 
 @dataclass
 class Plan:
+    """What the table runs. How each run trains and acts is not here but in files, so one command repeats any run
+    (commands(); `--commands` prints them): the training configuration per task, trainer/configs/NAME.toml (every
+    choice there is commented with what it measured), and the decoding, trainer/configs/decoding/NAME.toml."""
     # demonstrations per setting, (train, validation): the paper's 20 / 10 for pouring, whose model pools its four
     # settings (80 / 40); the peg's one setting gets 110 / 20 (over 15 epochs MS-Bot inserted 4/10 with 20 training
     # demonstrations, 8/10 with 110)
     split: dict = field(default_factory=lambda: {"pouring": (20, 10), "peg_insertion": (110, 20)})
-    # best.pt by (trainer/train.py select): pouring by the onset error of its stage-ending decisions; the peg by
-    # validation accuracy, since its onsets (first turn, the drop) are met from the first epoch, whose model cannot
-    # align yet (x+ recall 0.09): over 5 epochs the onset error chose epoch 1's model, 0/10; accuracy chose epoch 3's,
-    # 3/10 (over 15 epochs 8/10)
-    select: dict = field(default_factory=lambda: {"pouring": "onset", "peg_insertion": "acc"})
-    # closed-loop rollouts per setting after every epoch past the warm-up (trainer TrainConfig.rollouts), acting with
-    # the method's decoding below; with select "rollout" they choose best.pt. 0: none (the table's runs)
-    rollouts: dict = field(default_factory=lambda: {"pouring": 0, "peg_insertion": 0})
-    # the weights each task's runs are evaluated with: best.pt (chosen by `select`) or the last epoch's. Pouring takes
-    # the last: best.pt came from the onset error of 12 noisy validation episodes, and over ten training seeds on the
-    # table's episodes MS-Bot poured 5.33 +- 0.79 g with it against 3.92 +- 0.25 with the last epoch (the weight
-    # average of the longest training; seeds 4, 7, 9: 7.28, 6.60, 11.32 -> 2.64, 4.26, 4.74), the model without stage
-    # comprehension 5.99 +- 1.29 against 5.03 +- 0.99 (seed 7 13.38 -> 4.04; seed 9 fails at every epoch); best.pt
-    # by closed-loop rollouts (8 an epoch) scored MS-Bot 4.41 +- 0.37 in 1.6x the time (docs/policy-log.md,
-    # "2026-12-24: the last epoch, not the noisy validation's choice")
+    # msbot train --config, per task
+    configs: dict = field(default_factory=lambda: {t: f"paper-table-{t}" for t in TASKS})
+    # msbot train --set, over every task's configuration: --quick's, --epochs', --rollouts' (with --rollouts the
+    # runs also take the decoding below for their rollouts, train.rollout_decoding: they act as evaluated)
+    sets: tuple = ()
+    decoding: str = "table"               # msbot eval --decoding: how each method acts on each task
+    # the weights each task's runs are evaluated with: best.pt (chosen by the configuration's train.select) or the
+    # last epoch's. Pouring takes the last: best.pt came from the onset error of 12 noisy validation episodes, and
+    # over ten training seeds on the table's episodes MS-Bot poured 5.33 +- 0.79 g with it against 3.92 +- 0.25 with
+    # the last epoch (the weight average of the longest training; seeds 4, 7, 9: 7.28, 6.60, 11.32 -> 2.64, 4.26,
+    # 4.74), the model without stage comprehension 5.99 +- 1.29 against 5.03 +- 0.99 (seed 7 13.38 -> 4.04; seed 9
+    # fails at every epoch); best.pt by closed-loop rollouts (8 an epoch) scored MS-Bot 4.41 +- 0.37 in 1.6x the time
+    # (docs/policy-log.md, "2026-12-24: the last epoch, not the noisy validation's choice")
     checkpoint: dict = field(default_factory=lambda: {"pouring": "last", "peg_insertion": "best"})
-    # per task: the warm-up epoch (stage tokens set after it) and the rest; the peg's 110 demonstrations need more
-    # (MS-Bot inserted 3/10 after 5 epochs, 8/10 after 15; after 10, in the paper table, 6, 8 and 8 over three seeds)
-    epochs: dict = field(default_factory=lambda: {"pouring": 5, "peg_insertion": 10})
-    batches: int = 150                    # per epoch, batch 32: a fresh random subset of the training set each epoch
-    lr: float = 5e-4                      # the small CNN learns from scratch (the paper's 1e-4 is for ResNet-18)
-    onset_weight: float = 10.0            # loss weight of the stage-ending decisions (trainer/model.py LossConfig)
-    balance: float = 0.5                  # action-balanced sampling exponent (trainer/train.py TrainConfig)
-    # both tasks: MS-Bot hides its action history from half its training samples (model.history_dropout), and every
-    # method validates and acts with a moving average of its weights (train.ema). Peg, seeds 0-4 on the same data and
-    # episodes: MS-Bot inserted 1, 7, 7, 8, 3 of 10 with neither, 4, 8, 7, 7, 9 with the dropout alone and 8, 8, 8, 9,
-    # 10 with both (docs/policy-log.md, "The action history, and averaging the weights"); with the average MULSA
-    # inserted 8, 7, 9 (seeds 0-2; 10 and 10 without, seeds 0, 1), Du et al. 10 (10), Concat 10 (7 on the earlier
-    # table's data). Pouring, seed 0, 20 episodes: 25.9 g off with neither, 14.4 with the average, 7.5 with both (seed 1
-    # with both: 17.2): without the dropout MS-Bot held 16-21 steps whatever the target (docs/policy-log.md, "Pouring on
-    # the current code")
-    history_dropout: dict = field(default_factory=lambda: {"pouring": 0.5, "peg_insertion": 0.5})
-    ema: dict = field(default_factory=lambda: {"pouring": 0.995, "peg_insertion": 0.995})
-    # pouring: MS-Bot's fused output adds its query (model.residual) and every method acts by drawing from
-    # softmax(logits) (EvalConfig.temperature 1) with the gel uncropped (the spec's fixed_cameras): with the argmax
-    # the policy with the best-timed stop never takes the demonstrator's nudge (p ~0.1 a step) and holds; seeds 1-3,
-    # 20 episodes: 8.57, 5.17, 8.75 g against the plan before's 10.82, 11.88, 11.40 (both with a pour ending two
-    # tilt-back steps in; docs/policy-log.md, "The argmax never nudges"). The peg draws too: by argmax a
-    # policy can cycle x+/x- over the hole for good. Held-out episodes (msbot eval --seed 70000 + 100 x seed, 10
-    # each; runs/t28-peg's models), argmax / drawn: MS-Bot 10 / 10, 10 / 10, 5 / 9 (seeds 0-2), Du et al. 7 / 10,
-    # MULSA 7 / 10, Concat 9 / 10 (seed 0; docs/policy-log.md, "Aiming by argmax"); and MS-Bot's fused output adds
-    # its query there too: held-out, 20 episodes a seed, drawn, 20 / 20 / 20 inserted against 20 / 20 / 18 without
-    residual: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": True})
-    # pouring: every method adds the progress head (model.progress: the steps until the stage ends, regressed from the
-    # action head's last hidden layer), a target at every step for where the cup must stop and how much is still to
-    # pour. MS-Bot, held-out episodes (bench/variants.py eval_seed), seeds 0-2: 7.92, 12.68, 8.28 g against the
-    # plan before's 15.62, 17.35, 7.95 (docs/policy-log.md, "Where the pours go wrong")
-    progress: dict = field(default_factory=lambda: {"pouring": True, "peg_insertion": False})
-    temperature: dict = field(default_factory=lambda: {"pouring": 1.0, "peg_insertion": 1.0})
-    # pouring: every method draws from logits - TAU * log(loss-weighted / demonstrated action frequency)
-    # (EvalConfig.prior_correction): the onset weight taught a tilt back ~10 times likelier than the demonstrator's
-    # while holding, so a drawn pour stopped early. MS-Bot, held-out episodes, seeds 0-2: TAU 2.4 3.40, 6.65, 4.50 g
-    # against 7.92, 12.68, 8.28 without (docs/policy-log.md, "Drawn too early"). Counted per stage the decision is taken
-    # in (prior_by "stage"), TAU 1 is the exact adjustment and also takes the weight off the aligning's first phi-,
-    # which over all samples weighs ~1x. Each method gets the one its seed 0 scores better with on held-out episodes
-    # (bench/variants.py eval_seed 70000): MS-Bot (seeds 0-2 of runs/t23) 6.00, 2.55, 3.85 g per stage against 6.58,
-    # 5.92, 4.25 over all samples; Du et al. 4.40 against 4.83; Concat 5.83 against 5.05 and MULSA 5.08 against 4.73, so
-    # those two keep TAU 2.4 over all samples (docs/policy-log.md, "Drawn too early, per stage"). The ablations take
-    # MS-Bot's.
-    prior: dict = field(default_factory=lambda: {
-        "pouring": {"msbot": (1.0, "stage"), "concat": (2.4, "all"), "du": (1.0, "stage"), "mulsa": (2.4, "all")},
-        "peg_insertion": {}})
-    # pouring, per method, the stages acted in at another temperature (EvalConfig.stage_temperature) and with another
-    # prior correction (EvalConfig.stage_prior), each method with what its seed 0 scores best with on held-out episodes
-    # (bench/variants.py eval_seed 70000; runs/t28's models; 20 episodes): drawn everywhere as above, aiming by argmax
-    # (aligning T 0), or aiming by argmax on the logits as trained (and aligning TAU 0: the onset weight's bias toward
-    # the stop is what makes the argmax stop where the demonstrator does; with MS-Bot's per-stage correction in aligning
-    # its argmax never stops). MS-Bot 6.15 / 3.67 g drawn / argmax as trained (seeds 1, 2: 4.55 / 4.08, 3.92 / 3.33; the
-    # aim's spread 0.90-1.42 cm drawn, 0.49-0.70 by argmax), Concat 6.50 / 4.85 (argmax with its correction) / 5.55,
-    # MULSA 5.45 / 4.90 / 4.45, Du et al. 7.28 / 32.50 / 9.00 (docs/policy-log.md, "Aiming by argmax"). The
-    # ablations take MS-Bot's. The peg draws throughout (temperature)
-    stage_temperature: dict = field(default_factory=lambda: {
-        "pouring": {"msbot": {"aligning": 0.0}, "concat": {"aligning": 0.0}, "mulsa": {"aligning": 0.0}},
-        "peg_insertion": {}})
-    stage_prior: dict = field(default_factory=lambda: {
-        "pouring": {"msbot": {"aligning": 0.0}, "mulsa": {"aligning": 0.0}}, "peg_insertion": {}})
-    val_episodes: int = 12                # validation episodes per epoch (evenly spread; all 40 would cost more
-    #   than the epoch's training)
     eval_episodes: int = 10               # per setting and distribution
     seeds: int = 3                        # MS-Bot and the best baseline of each task; the others get seed 0
     ablations: tuple = ("no_blur", "no_stage", "no_state")   # on pouring, in distribution
@@ -179,36 +119,26 @@ class Plan:
     # paper Table 3: every method's trained seeds evaluated again in distribution with a visual distractor that no
     # demonstration shows (the simulators' `distractor`: pouring's cups red; the peg's base green, or clutter by it)
     distractors: dict = field(default_factory=lambda: {"pouring": ("color",), "peg_insertion": ("color", "clutter")})
-    config: str = "small"
     tasks: tuple = TASKS                  # --tasks: one task alone (its columns; the other's are "-")
 
     @classmethod
     def quick(cls) -> "Plan":
-        return cls(split={t: (2, 1) for t in TASKS}, epochs={t: 1 for t in TASKS}, batches=3, eval_episodes=1, seeds=2,
-                   ablations=("no_state",), ablation_seeds=1, eval_max_seconds=10.0)
+        return cls(split={t: (2, 1) for t in TASKS}, sets=("train.epochs=1", "train.max_batches=3"), eval_episodes=1,
+                   seeds=2, ablations=("no_state",), ablation_seeds=1, eval_max_seconds=10.0)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Plan":
         """The plan as plan.json (asdict through JSON) holds it: lists back to tuples."""
-        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k != "resolved"}
         d = {**LEGACY, **d}   # a plan from before a field existed did what LEGACY says
+        d = {k: v for k, v in d.items() if k in {f.name for f in fields(cls)}}
         return cls(**dict(d, split={t: tuple(v) for t, v in d["split"].items()},
                           distractors={t: tuple(v) for t, v in d["distractors"].items()}))
 
-    def options(self, task: str, method: str, ablate: str | None) -> dict:
-        """The task's per-method training options, as make_config overrides."""
-        reads_history = method == "msbot" and ablate != "no_state"
-        return {"model__history_dropout": self.history_dropout[task] if reads_history else 0.0,
-                "model__residual": self.residual[task] and method == "msbot", "model__progress": self.progress[task],
-                "train__ema": self.ema[task]}
-
-    def decoding(self, task: str, method: str) -> dict:
-        """How a method acts on a task, as EvalConfig fields: the temperature, the prior correction and its
-        counting, and the per-stage replacements of both (none where the plan names none)."""
-        tau, by = self.prior[task].get(method, (0.0, "all"))
-        return {"temperature": self.temperature[task], "prior_correction": float(tau), "prior_by": by,
-                "stage_temperature": dict(self.stage_temperature.get(task, {}).get(method, {})),
-                "stage_prior": dict(self.stage_prior.get(task, {}).get(method, {}))}
+    def decoding_of(self, task: str, method: str) -> dict:
+        """How a method acts on a task, as EvalConfig fields (the decoding file's, for a run of that method)."""
+        from trainer.evaluate import read_decoding
+        return read_decoding(self.decoding, task, method)[0]
 
     def demos(self, task: str) -> int:
         return sum(self.split[task])
@@ -301,16 +231,17 @@ def estimate(plan: Plan, speed: float = 1.0) -> dict:
         est["collect"] += demos * COST["record"][task]
         est["label"] += demos * 0.05
         est["build"] += demos * steps * COST["build"]
-        val = min(plan.val_episodes, n_set * plan.split[task][1]) * steps
         eval_steps = steps * 1.2 if plan.eval_max_seconds is None else plan.eval_max_seconds * 5
         stage_tokens = n_set * plan.split[task][0] * steps   # every training sample (TrainConfig.stage_samples)
         for m in METHODS:
-            train_s = plan.epochs[task] * (plan.batches * COST["batch"][m] + val * COST["val"])
+            tc = run_config(plan, Job(task, m, None, 0), 1).train
+            val = min(tc.val_episodes or math.inf, n_set * plan.split[task][1]) * steps
+            train_s = tc.epochs * (tc.max_batches * COST["batch"][m] + val * COST["val"])
             if m == "msbot":
                 train_s += stage_tokens * COST["val"]   # the stage tokens
             eval_s = n_set * plan.eval_episodes * eval_steps * COST["eval_step"][task]
-            epochs_rolled = max(plan.epochs[task] - 1, 1)   # every epoch past the warm-up
-            train_s += epochs_rolled * n_set * plan.rollouts[task] * eval_steps * COST["eval_step"][task]
+            epochs_rolled = max(tc.epochs - 1, 1)   # every epoch past the warm-up
+            train_s += epochs_rolled * n_set * tc.rollouts * eval_steps * COST["eval_step"][task]
             per_job[(task, m)] = (train_s, eval_s)
     for phase, jobs in (("first", first_jobs(plan)), ("seeds", seed_jobs(plan, {t: "mulsa" for t in plan.tasks}))):
         for j in jobs:   # WORKERS at a time
@@ -370,10 +301,10 @@ def run_dir(out: Path, job: Job) -> Path:
     return out / "runs" / job.name
 
 
-def trained(run: Path, plan: Plan, task: str) -> bool:
-    m = run / "metrics.jsonl"
-    return m.exists() and any(json.loads(x)["epoch"] >= plan.epochs[task]
-                              for x in m.read_text().splitlines() if x.strip())
+def trained(out: Path, plan: Plan, job: Job) -> bool:
+    m = run_dir(out, job) / "metrics.jsonl"
+    epochs = run_config(plan, job, 1).train.epochs
+    return m.exists() and any(json.loads(x)["epoch"] >= epochs for x in m.read_text().splitlines() if x.strip())
 
 
 def results(out: Path, job: Job, dist: str) -> dict | None:
@@ -381,18 +312,48 @@ def results(out: Path, job: Job, dist: str) -> dict | None:
     return json.loads(f.read_text()) if f.exists() else None
 
 
+def train_sets(plan: Plan, job: Job) -> list[str]:
+    """The `msbot train --set` texts of a job over its task's configuration: the plan's; with rollouts, they act
+    as the job's evaluation will (the decoding for its task and method)."""
+    from trainer.config import make_config, toml_value
+    sets = list(plan.sets)
+    if make_config(job.method, job.ablate, plan.configs[job.task], sets).train.rollouts:
+        sets.append(f"train.rollout_decoding={toml_value(plan.decoding_of(job.task, job.method))}")
+    return sets
+
+
 def run_config(plan: Plan, job: Job, threads: int):
-    """The RunConfig a job trains with: the plan's options for its task and method."""
+    """The RunConfig a job trains with: `msbot train --config` its task's file, as commands() prints it."""
     from trainer.config import make_config
-    cfg = make_config(job.method, job.ablate, plan.config, train__epochs=plan.epochs[job.task],
-                      train__max_batches=plan.batches, train__seed=job.seed, train__lr=plan.lr,
-                      train__balance=plan.balance, train__threads=threads,
-                      train__val_episodes=plan.val_episodes, train__select=plan.select[job.task],
-                      loss__onset_weight=plan.onset_weight, train__rollouts=plan.rollouts[job.task],
-                      **plan.options(job.task, job.method, job.ablate))
-    if cfg.train.rollouts:   # the rollouts act as the table's evaluation will
-        cfg.train.rollout_decoding = plan.decoding(job.task, job.method)
-    return cfg
+    return make_config(job.method, job.ablate, plan.configs[job.task], train_sets(plan, job), train__seed=job.seed,
+                       train__threads=threads)
+
+
+def commands(out: Path, plan: Plan, job: Job, threads: int | None = None) -> list[str]:
+    """The commands that repeat a job: its training, then each of its evaluations (as its phases run them, on the
+    training set the build phase wrote)."""
+    import shlex
+    threads = threads or worker_threads()
+    q = shlex.quote
+    run = run_dir(out, job)
+    train = (f"msbot train {q(str(out / 'trainsets' / job.task))} {q(str(run))} --method {job.method}"
+             + (f" --ablate {job.ablate}" if job.ablate else "")
+             + f" --config {plan.configs[job.task]} --seed {job.seed} --threads {threads}"
+             + "".join(f" --set {q(t)}" for t in train_sets(plan, job)))
+    evals = []
+    for dist in distributions(job.task, job) + distractor_runs(plan, job.task, job):
+        cfg = eval_config(plan, job, dist)
+        evals.append(f"msbot eval {q(str(run))} --decoding {plan.decoding} --checkpoint {cfg.checkpoint} "
+                     f"--episodes {cfg.episodes} --seed {cfg.seed}" + (" --test-range" if cfg.test_range else "")
+                     + (f" --distractor {cfg.distractor}" if cfg.distractor else "")
+                     + (f" --set max_seconds={cfg.max_seconds:g}" if cfg.max_seconds else "") + f" --name {cfg.name}")
+    return [train, *evals]
+
+
+def worker_threads() -> int:
+    """Each worker's share of the cores' torch threads (run_jobs)."""
+    import os
+    return max(1, len(os.sched_getaffinity(0)) // WORKERS)
 
 
 def train_job(out: Path, plan: Plan, job: Job, threads: int) -> str:
@@ -421,7 +382,7 @@ def eval_config(plan: Plan, job: Job, dist: str):
     return EvalConfig(episodes=plan.eval_episodes, test_range=dist == "test", name=dist,
                       distractor=dist if dist not in ("in", "test") else None, max_seconds=plan.eval_max_seconds,
                       seed=eval_seed(job.seed), checkpoint=plan.checkpoint[job.task],
-                      **plan.decoding(job.task, job.method))
+                      decoding=plan.decoding, **plan.decoding_of(job.task, job.method))
 
 
 def eval_one(out: str, plan_d: dict, job: Job, dist: str, threads: int) -> str:
@@ -456,10 +417,9 @@ def run_jobs(out: Path, plan: Plan, jobs: list[Job], dists=distributions):
     evaluations (dists(task, job)) when its training ends, so the last tasks are evaluations, which share out
     evenly."""
     import multiprocessing
-    import os
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    threads = max(1, len(os.sched_getaffinity(0)) // WORKERS)
-    to_train = [j for j in jobs if not trained(run_dir(out, j), plan, j.task)]
+    threads = worker_threads()
+    to_train = [j for j in jobs if not trained(out, plan, j)]
     to_eval = [(j, d) for j in jobs for d in dists(j.task, j) if results(out, j, d) is None]
     if not to_train and not to_eval:
         return
@@ -583,32 +543,41 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
 
     def seeds_of(row, task):
         return stats.get((row, task, "in"), {}).get("seeds", 0)
+    cfg = {t: run_config(plan, Job(t, "msbot", None, 0), 1) for t in plan.tasks}   # MS-Bot's, seed 0
+    how = {t: {m: plan.decoding_of(t, m) for m in METHODS} for t in plan.tasks}
     lines = ["# MS-Bot's Tables 1-3 on the simulator", "",
-             "Small configuration: " + ", ".join(f"{t} {plan.epochs[t]}" for t in plan.tasks)
-             + f" epochs x {plan.batches} batches of 32 (lr {plan.lr}, stage-ending "
-             f"decisions weighted x{plan.onset_weight:g}), demonstrations per setting (train/validation) "
+             "Small configuration (" + ", ".join(f"`--config {plan.configs[t]}`" for t in plan.tasks)
+             + "".join(f" `--set {x}`" for x in plan.sets) + f", `msbot eval --decoding {plan.decoding}`): "
+             + ", ".join(f"{t} {cfg[t].train.epochs}" for t in plan.tasks)
+             + " epochs x " + ", ".join(sorted({f"{cfg[t].train.max_batches}" for t in plan.tasks}))
+             + " batches of 32 (lr " + ", ".join(sorted({f"{cfg[t].train.lr:g}" for t in plan.tasks}))
+             + ", stage-ending decisions weighted x" + ", ".join(sorted({f"{cfg[t].loss.onset_weight:g}"
+                                                                         for t in plan.tasks}))
+             + "), demonstrations per setting (train/validation) "
              + ", ".join(f"{t} {plan.split[t][0]}/{plan.split[t][1]}" for t in plan.tasks)
              + ", evaluated with " + ", ".join(f"{t} the last epoch's weights" if plan.checkpoint[t] == "last"
-                                               else f"{t} best.pt (by {plan.select[t]})" for t in plan.tasks)
-             + "".join(f", {t}: MS-Bot's history hidden from {plan.history_dropout[t]:g} of its samples"
-                       for t in plan.tasks if plan.history_dropout[t])
-             + "".join(f", {t}: every method acts with its weights' moving average ({plan.ema[t]:g})"
-                       for t in plan.tasks if plan.ema[t])
-             + "".join(f", {t}: MS-Bot's fused output adds its query" for t in plan.tasks if plan.residual[t])
+                                               else f"{t} best.pt (by {cfg[t].train.select})" for t in plan.tasks)
+             + "".join(f", {t}: MS-Bot's history hidden from {cfg[t].model.history_dropout:g} of its samples"
+                       for t in plan.tasks if cfg[t].model.history_dropout)
+             + "".join(f", {t}: every method acts with its weights' moving average ({cfg[t].train.ema:g})"
+                       for t in plan.tasks if cfg[t].train.ema)
+             + "".join(f", {t}: MS-Bot's fused output adds its query" for t in plan.tasks if cfg[t].model.residual)
              + "".join(f", {t}: every method regresses the steps until its stage ends (progress head)"
-                       for t in plan.tasks if plan.progress[t])
-             + "".join(f", {t}: actions drawn from softmax(logits / {plan.temperature[t]:g}), not the argmax"
-                       for t in plan.tasks if plan.temperature[t])
+                       for t in plan.tasks if cfg[t].model.progress)
+             + "".join(f", {t}: actions drawn from softmax(logits / {T:g}), not the argmax"
+                       for t in plan.tasks for T in sorted({d["temperature"] for d in how[t].values()}) if T)
              + "".join(f", {t}: the loss weights' share taken out of the logits (prior correction "
-                       + ", ".join(f"{LABELS[m]} {tau:g}" + (" per stage" if by == "stage" else "")
-                                   for m, (tau, by) in plan.prior[t].items() if tau) + ")"
-                       for t in plan.tasks if any(tau for tau, _ in plan.prior[t].values()))
+                       + ", ".join(f"{LABELS[m]} {d['prior_correction']:g}"
+                                   + (" per stage" if d["prior_by"] == "stage" else "")
+                                   for m, d in how[t].items() if d["prior_correction"]) + ")"
+                       for t in plan.tasks if any(d["prior_correction"] for d in how[t].values()))
              + "".join(f", {t}: {LABELS[m]} acts " + ", ".join(
-                 f"by {f'softmax(logits / {v:g})' if v else 'argmax'} while {s}" for s, v in st.items())
-                       for t in plan.tasks for m, st in plan.stage_temperature.get(t, {}).items() if st)
+                 f"by {f'softmax(logits / {v:g})' if v else 'argmax'} while {s}"
+                 for s, v in d["stage_temperature"].items())
+                       for t in plan.tasks for m, d in how[t].items() if d["stage_temperature"])
              + "".join(f", {t}: {LABELS[m]} takes no prior correction while " + ", ".join(
-                 s for s, v in st.items() if not v) for t in plan.tasks
-                       for m, st in plan.stage_prior.get(t, {}).items() if any(not v for v in st.values()))
+                 s for s, v in d["stage_prior"].items() if not v) for t in plan.tasks
+                       for m, d in how[t].items() if any(not v for v in d["stage_prior"].values()))
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "
@@ -638,6 +607,13 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
                          + f" | {m} |")
         lines.append("")
     lines += distractor_lines(stats, plan)
+    lines += ["## Repeat a run", "",
+              "Each row's seed 0, as its phases ran it (another seed: `--seed S` and the evaluation's "
+              "`--seed 10000 + 100 x S`; `python bench/paper_table.py --commands` prints every run's):", "", "```"]
+    for job in first_jobs(plan):
+        lines += [" \\\n  && ".join(commands(out, plan, job))]
+    lines += ["```", ""]
+    doc["commands"] = {j.name: commands(out, plan, j) for j in all_jobs}
     doc["targets"] = targets(stats, plan)
     lines += ["## Targets (issue 16, in distribution)", "", *[f"- {t}" for t in doc["targets"]], "",
               "| phase | wall time |", "|---|---|",
@@ -729,6 +705,84 @@ def expert_row(out: Path, plan: Plan) -> str:
             + (f" | {sum(peg)}/{len(peg)} |" if peg else " | - |"))
 
 
+def print_commands(out: Path, plan: Plan):
+    """Every run's commands; the seeds phase's once seed 0 has chosen each task's best baseline."""
+    jobs = first_jobs(plan)
+    try:
+        jobs += seed_jobs(plan, best_baselines(out, plan))
+    except (TypeError, KeyError, FileNotFoundError):   # seed 0 not evaluated yet
+        print(f"# the seeds phase's runs follow once seed 0 is evaluated in {out}")
+    for job in jobs:
+        print(f"# {job.name}")
+        print(" \\\n  && ".join(commands(out, plan, job)))
+
+
+# ---------------------------------------------------------------- plan.json: the same plan, or another
+
+def plan_json(plan: Plan) -> dict:
+    """What plan.json holds: the plan, and every row's configuration and decoding as its files give them (a file
+    changed between two runs into one --out is another plan)."""
+    return json.loads(json.dumps({**asdict(plan), "resolved": resolved(plan)}))
+
+
+def resolved(plan: Plan) -> dict:
+    rows = [(t, m, None) for t in TASKS for m in METHODS] + [("pouring", "msbot", a) for a in plan.ablations]
+    return {f"{t}/{a or m}": {**run_config(plan, Job(t, m, a, 0), 1).to_dict(), "decoding": plan.decoding_of(t, m)}
+            for t, m, a in rows}
+
+
+def same_plan(saved: dict, plan: Plan) -> bool:
+    """Whether plan.json says the run in its directory was made with this plan. A plan.json from before a field
+    existed reads as LEGACY says; from before the configurations were files, in its own vocabulary (legacy_view);
+    a configuration field it lacks must be at its default today (a field added since changed nothing)."""
+    from trainer.config import RunConfig
+    as_json = lambda x: json.loads(json.dumps(x))   # noqa: E731 (tuples and lists alike)
+    if "lr" in saved:
+        return as_json({**LEGACY, **saved}) == as_json(legacy_view(plan))
+    if as_json(asdict(Plan.from_dict(saved))) != as_json(asdict(plan)):
+        return False
+    default = flat(RunConfig().to_dict())
+    then = saved.get("resolved", {})
+    for row, now in resolved(plan).items():
+        was, now = flat(then.get(row, {})), flat(as_json(now))
+        if any(was.get(k, default.get(k)) != v for k, v in now.items()):
+            return False
+    return True
+
+
+def flat(d: dict, prefix: str = "") -> dict:
+    """{"train": {"epochs": 5}} -> {"train.epochs": 5} (a table field, such as train.rollout_decoding, kept whole)."""
+    return {f"{prefix}{s}.{k}": v for s, part in d.items() if isinstance(part, dict) and s != "decoding"
+            for k, v in part.items()} | ({f"{prefix}decoding": d["decoding"]} if "decoding" in d else {})
+
+
+def legacy_view(plan: Plan) -> dict:
+    """The plan as plan.json said it before the configurations were files: the files' values under the fields
+    that held them then (MS-Bot's configuration for its history dropout and residual, each method's decoding)."""
+    cfg = {t: run_config(plan, Job(t, "msbot", None, 0), 1) for t in TASKS}
+    how = {t: {m: plan.decoding_of(t, m) for m in METHODS} for t in TASKS}
+    batches = {cfg[t].train.max_batches for t in TASKS}
+    same = lambda values: values.pop() if len(values) == 1 else None   # noqa: E731 (one value then for both)
+    return {"split": plan.split, "select": {t: cfg[t].train.select for t in TASKS},
+            "rollouts": {t: cfg[t].train.rollouts for t in TASKS}, "checkpoint": plan.checkpoint,
+            "epochs": {t: cfg[t].train.epochs for t in TASKS}, "batches": same(batches),
+            "lr": same({cfg[t].train.lr for t in TASKS}), "onset_weight": same({cfg[t].loss.onset_weight for t in TASKS}),
+            "balance": same({cfg[t].train.balance for t in TASKS}),
+            "history_dropout": {t: cfg[t].model.history_dropout for t in TASKS},
+            "ema": {t: cfg[t].train.ema for t in TASKS}, "residual": {t: cfg[t].model.residual for t in TASKS},
+            "progress": {t: cfg[t].model.progress for t in TASKS},
+            "temperature": {t: same({d["temperature"] for d in how[t].values()}) for t in TASKS},
+            "prior": {t: {m: (d["prior_correction"], d["prior_by"]) for m, d in how[t].items()
+                          if d["prior_correction"] or d["prior_by"] != "all"} for t in TASKS},
+            "stage_temperature": {t: {m: d["stage_temperature"] for m, d in how[t].items() if d["stage_temperature"]}
+                                  for t in TASKS},
+            "stage_prior": {t: {m: d["stage_prior"] for m, d in how[t].items() if d["stage_prior"]} for t in TASKS},
+            "val_episodes": same({cfg[t].train.val_episodes for t in TASKS}), "eval_episodes": plan.eval_episodes,
+            "seeds": plan.seeds, "ablations": plan.ablations, "ablation_seeds": plan.ablation_seeds,
+            "eval_max_seconds": plan.eval_max_seconds, "distractors": plan.distractors, "config": "small",
+            "tasks": plan.tasks}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/paper_table", help="output directory (default runs/paper_table)")
@@ -742,6 +796,9 @@ def main(argv=None) -> int:
                     help="best.pt by N closed-loop rollouts per setting after every epoch past the warm-up, acting "
                          "as the evaluation does (default: by the validation metrics, no rollouts)")
     ap.add_argument("--tasks", help=f"comma-separated subset of {','.join(TASKS)} (default both)")
+    ap.add_argument("--commands", action="store_true",
+                    help="print the msbot commands that repeat each run (its training, then its evaluations), run "
+                         "nothing")
     a = ap.parse_args(argv)
     plan = Plan.quick() if a.quick else Plan()
     for k, v in (("eval_episodes", a.episodes), ("seeds", a.seeds), ("epochs", a.epochs)):
@@ -749,13 +806,15 @@ def main(argv=None) -> int:
             if v < 1:
                 print(f"paper_table: error: --{k.split('_')[-1]} must be at least 1", file=sys.stderr)
                 return 2
-            setattr(plan, k, {t: v for t in TASKS} if k == "epochs" else v)
+            if k == "epochs":
+                plan.sets += (f"train.epochs={v}",)
+            else:
+                setattr(plan, k, v)
     if a.rollouts is not None:
         if a.rollouts < 1:
             print("paper_table: error: --rollouts must be at least 1", file=sys.stderr)
             return 2
-        plan.rollouts = {t: a.rollouts for t in TASKS}
-        plan.select = {t: "rollout" for t in TASKS}
+        plan.sets += (f"train.rollouts={a.rollouts}", "train.select=rollout")
     if a.tasks:
         tasks = tuple(t.strip() for t in a.tasks.split(",") if t.strip())
         bad = [t for t in tasks if t not in TASKS]
@@ -765,11 +824,16 @@ def main(argv=None) -> int:
         plan.tasks = tuple(t for t in TASKS if t in tasks)
     out = Path(a.out)
     saved = out / "plan.json"
-    # compared as JSON (tuples and lists alike); a plan.json from before a field existed reads as LEGACY says
-    as_json = lambda p: json.loads(json.dumps(asdict(p)))   # noqa: E731
-    if saved.exists() and as_json(Plan.from_dict(json.loads(saved.read_text()))) != as_json(plan):
-        print(f"paper_table: error: {out} holds a run with another plan ({saved}); choose another --out",
-              file=sys.stderr)
+    try:
+        if a.commands:
+            print_commands(out, plan)
+            return 0
+        if saved.exists() and not same_plan(json.loads(saved.read_text()), plan):
+            print(f"paper_table: error: {out} holds a run with another plan ({saved}); choose another --out",
+                  file=sys.stderr)
+            return 2
+    except UserError as e:   # a configuration file that does not read
+        print(f"paper_table: error: {e}", file=sys.stderr)
         return 2
     here = calibration_s()
     est = estimate(plan, here / COST["calibration_s"])
@@ -782,7 +846,7 @@ def main(argv=None) -> int:
     if a.plan:
         return 0
     out.mkdir(parents=True, exist_ok=True)
-    write_text(saved, json.dumps(asdict(plan), indent=1))
+    write_text(saved, json.dumps(plan_json(plan), indent=1))
     phases_path = out / "phases.json"
     phases = json.loads(phases_path.read_text()) if phases_path.exists() else {}
     try:

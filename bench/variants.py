@@ -8,19 +8,21 @@ evaluates each in distribution (the episodes of bench/paper_table.py for the var
 scores and, per episode, the score and the action sequence run-length compressed ("x-x15 phi-x82 holdx20 phi+x5"),
 which shows whether a pour tilts back too early or never, or whether a peg cycles over the hole.
 
-A variant is NAME:key=value,...; keys: method (msbot, concat, du, mulsa), epochs, batches, balance, onset, seed,
-fixed (a modality trained without crop or jitter), ablate (no_blur, no_stage, no_state), temperature (the evaluation
-draws each action from softmax(logits / T); a variant already trained is only evaluated again; the plan's: 1
-on both tasks), stage_temperature (evaluation only: per stage a temperature replacing T there, as
-aligning:0+holding_still:0.5; the plan's for the method), stage_prior (evaluation only: per stage a prior correction
-replacing the method's there, as aligning:0; the plan's), prior and prior_by (evaluation only:
-EvalConfig.prior_correction and prior_by; the plan's for the method), eval_seed (evaluate on other episodes than the
-table's, e.g. to choose T), and any config field as section.field (model.downsample=1, model.blur_p=0.5;
+A variant is NAME:key=value,... over the paper table's run of the task: its configuration
+(trainer/configs/paper-table-TASK.toml) and its decoding (`msbot eval --decoding table`, the method's). Keys:
+method (msbot, concat, du, mulsa), ablate (no_blur, no_stage, no_state), seed, and any config field as
+section.field, as `msbot train --set` takes it (model.downsample=1, model.blur_p=0.5, train.stage_samples=null;
 train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after every epoch, which act as the
-variant's evaluation does; null sets None; a field
-that does not exist stops the run before it trains). Unset keys take the paper table's plan for the task. Default
-variants: pouring, the table's setting, without its history dropout, without its progress head, and without its
-weighting (balance 0, onset weight 1); peg, the table's setting and no_state.
+variant's evaluation does; a field that does not exist, or a value of another type, stops the run before it
+trains), with the shorthands epochs, batches, balance, onset (loss.onset_weight) and fixed (a modality trained
+without crop or jitter, as tactile or tactile+depth: augment.fixed). Evaluation only (a variant already trained is
+only evaluated again): temperature (draw each action from softmax(logits / T)), prior and prior_by
+(prior_correction, prior_by), stage_temperature and stage_prior (per stage, as aligning:0+holding_still:0.5), each
+the table's for the method unless given, and eval_seed (evaluate on other episodes than the table's, e.g. to choose
+T). Each variant's result comes with the two commands that repeat it (`msbot train ... --config ... --set ...`,
+`msbot eval ... --decoding table --set ...`). Default variants: pouring, the table's setting, without its history
+dropout, without its progress head, and without its weighting (balance 0, onset weight 1); peg, the table's setting
+and no_state.
 """
 from __future__ import annotations
 
@@ -50,27 +52,27 @@ def parse(variant: str) -> tuple[str, dict]:
     return name, dict(kv.split("=", 1) for kv in rest.split(",") if kv)
 
 
-def value(text: str):
-    try:
-        return json.loads(text)
-    except ValueError:
-        return text
-
-
 def configure(task: str, variant: str, quick: bool):
-    """(name, RunConfig, evaluation settings) of a variant: a bad key is a UserError before anything trains."""
-    from trainer.config import make_config, override
+    """(name, RunConfig, how it is evaluated) of a variant: a bad key is a UserError before anything trains. The
+    variant is its task's paper-table configuration with `msbot train --set`s and the table's decoding with
+    `msbot eval --set`s, so commands() can print the two commands that repeat it."""
+    from trainer.config import make_config, toml_value
     from trainer.evaluate import parse_per_stage, per_stage
     name, o = parse(variant)
     plan = pt.Plan.quick() if quick else pt.Plan()
-    epochs = int(o.pop("epochs", plan.epochs[task]))
     seed = int(o.pop("seed", 0))
-    fixed = o.pop("fixed", None)
     method, ablate = o.pop("method", "msbot"), o.pop("ablate", None)
-    batches, balance = int(o.pop("batches", plan.batches)), float(o.pop("balance", plan.balance))
-    onset = float(o.pop("onset", plan.onset_weight))
-    # evaluation only: how the policy acts, the plan's for the method unless the variant says otherwise
-    decode = plan.decoding(task, method)
+    sets = list(plan.sets)
+    for key, where in (("epochs", "train.epochs"), ("batches", "train.max_batches"), ("balance", "train.balance"),
+                       ("onset", "loss.onset_weight")):   # shorthands
+        if key in o:
+            v = o.pop(key)
+            sets.append(f"{where}={min(int(v), 2) if quick and key == 'epochs' else v}")
+    if "fixed" in o:   # trained without crop or jitter, as "tactile" or "tactile+depth"
+        sets.append(f"augment.fixed={toml_value(o.pop('fixed').split('+'))}")
+    # evaluation only: how the policy acts, the table's decoding for the method unless the variant says otherwise
+    table = plan.decoding_of(task, method)
+    decode = dict(table)
     decode["temperature"] = float(o.pop("temperature", decode["temperature"]))   # draw from softmax(logits / T)
     decode["prior_correction"] = float(o.pop("prior", decode["prior_correction"]))
     decode["prior_by"] = o.pop("prior_by", decode["prior_by"])                   # all | stage
@@ -80,19 +82,45 @@ def configure(task: str, variant: str, quick: bool):
         per_stage(pt.load_task(task), decode[key], key)   # a stage the task lacks, or no number: not after training
         decode[key] = {k: float(v) for k, v in decode[key].items()}
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
-    ev = {"decoding": decode, "seed": int(o.pop("eval_seed", pt.eval_seed(seed))), "default_seed": pt.eval_seed(seed)}
-    options = dict(train__epochs=min(epochs, 2) if quick else epochs, train__max_batches=batches, train__seed=seed,
-                   train__lr=plan.lr, train__balance=balance, train__threads=1, train__val_episodes=plan.val_episodes,
-                   train__select=plan.select[task], loss__onset_weight=onset, **plan.options(task, method, ablate))
-    cfg = make_config(method, ablate, plan.config, **options)
-    for k, v in o.items():   # the variant's own settings win, null included (make_config skips None)
-        override(cfg, k, value(v))
+    ev = {"decoding": decode, "seed": int(o.pop("eval_seed", pt.eval_seed(seed))), "default_seed": pt.eval_seed(seed),
+          "eval_sets": [f"{k}={toml_value(v)}" for k, v in decode.items() if v != table[k]],
+          "method": method, "ablate": ablate, "train_seed": seed}
+    sets += [f"{k}={v}" for k, v in o.items()]   # any config field as section.field, the variant's last
+    cfg = make_config(method, ablate, plan.configs[task], sets, train__seed=seed, train__threads=1)
     if cfg.train.rollouts and "train.rollout_decoding" not in o:   # rollouts act as the evaluation will
-        cfg.train.rollout_decoding = decode
-    cfg.model.check()
-    if fixed:
-        cfg.augment.fix(fixed.split("+"))
+        sets.append(f"train.rollout_decoding={toml_value(decode)}")
+        cfg = make_config(method, ablate, plan.configs[task], sets, train__seed=seed, train__threads=1)
+    ev["train_sets"] = sets
     return name, cfg, ev
+
+
+def eval_name(how: dict) -> str:
+    """A variant's evaluation directory: its decoding and episodes where they are not the table's."""
+    d, prior = how["decoding"], how["decoding"]["prior_correction"]
+    return (f"in-t{d['temperature']:g}" if d["temperature"] else "in") + (
+        f"-e{how['seed']}" if how["seed"] != how["default_seed"] else "") + (f"-p{prior:g}" if prior else "") + (
+        "-by-stage" if prior and d["prior_by"] == "stage" else "") + "".join(
+        f"-{s}{letter}{v:g}" for key, letter in (("stage_temperature", "T"), ("stage_prior", "P"))
+        for s, v in sorted(d[key].items()))
+
+
+def commands(out: str, task: str, variant: str, episodes: int, quick: bool) -> list[str]:
+    """The two commands that repeat a variant: its training and its evaluation."""
+    import shlex
+    q = shlex.quote
+    plan = pt.Plan.quick() if quick else pt.Plan()
+    name, _, how = configure(task, variant, quick)
+    run_dir = Path(out) / "variants" / task / name
+    train = (f"msbot train {q(str(Path(out) / 'trainsets' / task))} {q(str(run_dir))} --method {how['method']}"
+             + (f" --ablate {how['ablate']}" if how["ablate"] else "")
+             + f" --config {plan.configs[task]} --seed {how['train_seed']} --threads 1"
+             + "".join(f" --set {q(t)}" for t in how["train_sets"]))
+    evaluate = (f"msbot eval {q(str(run_dir))} --decoding {plan.decoding}"
+                + "".join(f" --set {q(t)}" for t in how["eval_sets"])
+                + (f" --set max_seconds={plan.eval_max_seconds:g}" if plan.eval_max_seconds else "")
+                + f" --episodes {plan.eval_episodes if quick else episodes} --seed {how['seed']} "
+                  f"--name {eval_name(how)}")
+    return [train, evaluate]
 
 
 def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
@@ -103,19 +131,15 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     from trainer.train import train
     plan = pt.Plan.quick() if quick else pt.Plan()
     name, cfg, how = configure(task, variant, quick)
-    d, eval_seed = how["decoding"], how["seed"]
     run_dir = Path(out) / "variants" / task / name
     train(Path(out) / "trainsets" / task, run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(), quiet=True)
-    prior = d["prior_correction"]
-    ev = (f"in-t{d['temperature']:g}" if d["temperature"] else "in") + (
-        f"-e{eval_seed}" if eval_seed != how["default_seed"] else "") + (f"-p{prior:g}" if prior else "") + (
-        "-by-stage" if prior and d["prior_by"] == "stage" else "") + "".join(
-        f"-{s}{letter}{v:g}" for key, letter in (("stage_temperature", "T"), ("stage_prior", "P"))
-        for s, v in sorted(d[key].items()))
+    ev = eval_name(how)
     done = run_dir / "eval" / ev / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
-        run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name=ev, seed=eval_seed,
-                            max_seconds=plan.eval_max_seconds, **d), quiet=True)
+        run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name=ev, seed=how["seed"],
+                            max_seconds=plan.eval_max_seconds,
+                            decoding=plan.decoding + "".join(f" --set {t}" for t in how["eval_sets"]),
+                            **how["decoding"]), quiet=True)
     names = [a.name for a in pt.load_task(task).actions]
     rows = []
     for e in r["episodes"]:
@@ -123,7 +147,8 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
             acts = ep.actions()
         rows.append({"setting": e["setting"], "scores": e["scores"],
                      "actions": " ".join(f"{names[k]}x{len(list(g))}" for k, g in itertools.groupby(acts))})
-    return {"variant": variant, "scores": {k: v["mean"] for k, v in r["overall"]["scores"].items()}, "episodes": rows}
+    return {"variant": variant, "scores": {k: v["mean"] for k, v in r["overall"]["scores"].items()}, "episodes": rows,
+            "commands": commands(out, task, variant, episodes, quick)}
 
 
 def main() -> int:
@@ -155,6 +180,7 @@ def main() -> int:
                                 [args.quick] * n))
     for r in results:
         print(f"\n{r['variant']}: " + ", ".join(f"{k} {v:.2f}" for k, v in r["scores"].items()))
+        print("  repeat: " + " \\\n    && ".join(r["commands"]))
         for e in r["episodes"]:
             setting = " ".join(f"{k}={v}" for k, v in e["setting"].items())
             scores = " ".join(f"{k} {v:.2f}" for k, v in e["scores"].items())

@@ -3,7 +3,12 @@ read back (load_run). trainer/train.py trains; trainer/infer.py and trainer/eval
 module, so the training loop may call the closed loop (its rollouts) without an import cycle."""
 from __future__ import annotations
 
+import difflib
 import json
+import math
+import tomllib
+import types
+import typing
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -11,7 +16,7 @@ import torch
 
 from collector import UserError
 
-from .model import Augment, LossConfig, ModelConfig, build_model
+from .model import ABLATIONS, METHODS, Augment, LossConfig, ModelConfig, build_model
 
 @dataclass
 class TrainConfig:
@@ -71,38 +76,264 @@ class RunConfig:
                            tuple(aug.get("default", Augment().default)), tuple(aug.get("fixed") or ())))
 
 
-PRESETS = {
-    # paper: ResNet-18 encoders, 75 epochs (a GPU job)
-    "paper": {"model": {"encoder": "resnet18"}, "train": {"epochs": 75}},
-    # small: a small CNN with keypoints at half resolution, a few epochs, a faster learning rate and the rare
-    # stage-ending decisions weighted and sampled more often: a CPU stand-in (README, "deviates from the paper")
-    "small": {"model": {"encoder": "small", "downsample": 2, "keypoints": True},
-              "train": {"epochs": 8, "lr": 5e-4, "balance": 0.5}, "loss": {"onset_weight": 10.0}},
-}
+CONFIGS = Path(__file__).with_name("configs")   # the presets, shipped with the package: NAME.toml
+# keys of a run's config.json beside its configuration: what it was trained on, not how
+RUN_RECORD = {"format", "trainset", "task", "info", "preprocess", "spec", "action_prior", "episodes"}
+SECTIONS = ("model", "train", "loss", "augment")
 
 
-def make_config(method="msbot", ablate=None, preset="small", **overrides) -> RunConfig:
-    """A preset with overrides given as section__field=value, e.g. train__epochs=3, model__dim=32."""
-    if preset not in PRESETS:
-        raise UserError(f"--config {preset!r}: choose one of {', '.join(PRESETS)}")
-    cfg = RunConfig(ModelConfig(method=method, ablate=ablate))
-    for section, values in PRESETS[preset].items():
-        for k, v in values.items():
-            setattr(getattr(cfg, section), k, v)
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in CONFIGS.glob("*.toml"))
+
+
+def read_config(source: str | Path) -> tuple[dict, str]:
+    """(its sections, its name in messages) of `--config`: a preset's name, a TOML file, or a run's config.json
+    (or the run's directory), whose configuration repeats that run."""
+    path = Path(source)
+    if path.is_dir() and (path / "config.json").is_file():
+        path = path / "config.json"
+    elif not path.suffix and not path.exists():
+        path = CONFIGS / f"{source}.toml"
+        if not path.is_file():
+            raise UserError(f"--config {source}: no such preset (presets: {', '.join(preset_names())}; or a .toml "
+                            "file, or a run's config.json)")
+    if not path.is_file():
+        raise UserError(f"--config {source}: no such file")
+    where = path.name if path.parent == CONFIGS else str(path)
+    try:
+        if path.suffix == ".json":
+            values = json.loads(path.read_text())
+            values = {k: v for k, v in values.items() if k not in RUN_RECORD}
+        else:
+            values = tomllib.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:   # JSONDecodeError and TOMLDecodeError are ValueErrors
+        raise UserError(f"{where}: not a configuration ({e})") from None
+    return values, where
+
+
+def make_config(method: str | None = "msbot", ablate: str | None = None, preset: str | Path = "small",
+                sets=(), **overrides) -> RunConfig:
+    """A configuration: the preset or file `preset` (trainer/configs/NAME.toml, a TOML file, a run's config.json)
+    over the defaults (the paper's), then its [method.NAME] tables for the method and ablation, then `overrides`
+    as section__field=value (e.g. train__epochs=3; None: left unset, as the CLI's options), then `sets`, the
+    command line's "section.field=value" texts. method, ablate None: the file's."""
+    values, where = read_config(preset)
+    per_method = values.pop("method", {})
+    cfg = RunConfig()
+    apply(cfg, values, where)
+    if method is not None:
+        cfg.model.method = method
+    if ablate is not None:
+        cfg.model.ablate = ablate
+    if not isinstance(per_method, dict):
+        raise UserError(f"{where}: 'method' holds a table per method or ablation ([method.msbot.model])")
+    for name, values in per_method.items():
+        if name not in METHODS + ABLATIONS:
+            raise UserError(f"{where}: [method.{name}]: not a method or an ablation "
+                            f"({', '.join(METHODS + ABLATIONS)})")
+    for name in (cfg.model.method, cfg.model.ablate):   # the method's, then its ablation's
+        if name in per_method:
+            apply(cfg, per_method[name], f"{where} [method.{name}]")
     for key, v in overrides.items():
-        if v is not None:   # None: an option left unset (the CLI's defaults); to set a field to None use override()
+        if v is not None:
             override(cfg, key.replace("__", "."), v)
-    cfg.model.check()
+    for text in sets:
+        set_text(cfg, text)
+    if cfg.augment.fixed is not None:   # a fixed camera is neither cropped nor jittered (train() fixes the
+        cfg.augment.fix(cfg.augment.fixed)   # spec's fixed cameras where none are named)
+    check(cfg)
     return cfg
 
 
-def override(cfg: RunConfig, key: str, value):
-    """Set one field named section.field, None included; a name that is not a field is an error, not a no-op."""
-    section, _, name = key.partition(".")
-    part = getattr(cfg, section, None) if section in {f.name for f in fields(RunConfig)} else None
-    if part is None or name not in {f.name for f in fields(part)}:
-        raise UserError(f"config field {key!r} does not exist (sections: {', '.join(f.name for f in fields(cfg))})")
-    setattr(part, name, value)
+def apply(cfg: RunConfig, values: dict, where: str):
+    """A file's sections onto cfg, every name and type checked."""
+    for section, part in values.items():
+        if section not in SECTIONS or not isinstance(part, dict):
+            raise UserError(f"{where}: {section!r} is not a section of the configuration (sections: "
+                            f"{', '.join(SECTIONS)})")
+        for name, v in part.items():
+            override(cfg, f"{section}.{name}", v, where)
+
+
+def override(cfg: RunConfig, key: str, value, where: str = "config"):
+    """Set the field section.field, None included; key.k sets the key k of a table field (train.rollout_decoding,
+    augment.jitter). A name that is not a field, or a value of another type, is an error naming it."""
+    section, _, rest = key.partition(".")
+    if section not in SECTIONS:
+        raise UserError(f"{where}: no config field {key!r} (sections: {', '.join(SECTIONS)})")
+    assign(getattr(cfg, section), rest, value, where, f"{section}.")
+
+
+def assign(obj, key: str, value, where: str, prefix: str = "", allowed=None):
+    """Set obj's field `key` (or `field.k`, a key of a table field) to value, checked against its annotation;
+    `allowed`: the only field names taken (the others are errors, as unknown ones)."""
+    name, _, item = key.partition(".")
+    hints = typing.get_type_hints(type(obj))
+    names = [n for n in hints if allowed is None or n in allowed]
+    if name not in names:
+        close = difflib.get_close_matches(name, names, 1)
+        raise UserError(f"{where}: no config field {prefix + key!r} ("
+                        + (f"did you mean {prefix + close[0]}?" if close else
+                           f"{prefix.rstrip('.') or 'the'} fields: {', '.join(names)}") + ")")
+    hint = hints[name]
+    if item:
+        inner, _ = _unwrap(hint)
+        if (typing.get_origin(inner) or inner) is not dict:
+            raise UserError(f"{where}: {prefix + name} is not a table, so {prefix + key!r} names nothing")
+        args = typing.get_args(inner)   # dict[str, X]: (str, X); a plain dict: ()
+        table = dict(getattr(obj, name) or {})
+        table[item] = coerce(value, args[1] if len(args) == 2 else typing.Any, prefix + key, where)
+        value = table
+    else:
+        value = coerce(value, hint, prefix + key, where)
+    setattr(obj, name, value)
+
+
+def _unwrap(hint) -> tuple[object, bool]:
+    """(the annotation without its None, whether it may be None): `int | None` -> (int, True)."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint):
+        return next(a for a in typing.get_args(hint) if a is not type(None)), True
+    return hint, False
+
+
+def coerce(value, hint, key: str, where: str):
+    """value as the field annotated `hint` holds it (a list as a tuple, an integer as a float), or a UserError."""
+    if hint is typing.Any:
+        return value
+    inner, optional = _unwrap(hint)
+    if optional and (value is None or (isinstance(value, str) and value.lower() in ("none", "null"))):
+        return None
+    base, args = typing.get_origin(inner) or inner, [a for a in typing.get_args(inner) if a is not Ellipsis]
+    ok = {bool: lambda v: isinstance(v, bool),
+          int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+          float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+          str: lambda v: isinstance(v, str),
+          tuple: lambda v: isinstance(v, (list, tuple)),
+          dict: lambda v: isinstance(v, dict)}[base]
+    if not ok(value):
+        raise UserError(f"{where}: {key} takes {describe(hint)}, not {toml_value(value)}")
+    if base is float:
+        return float(value)
+    if base is tuple:
+        return tuple(coerce(v, args[0], key, where) for v in value) if args else tuple(value)
+    if base is dict and len(args) == 2:
+        return {k: coerce(v, args[1], f"{key}.{k}", where) for k, v in value.items()}
+    return value
+
+
+def describe(hint) -> str:
+    inner, optional = _unwrap(hint)
+    base = typing.get_origin(inner) or inner
+    words = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+             tuple: "a list, e.g. [\"tactile\"]", dict: "a table, e.g. {aligning = 0.0}"}[base]
+    return words + (" or none" if optional else "")
+
+
+def parse_value(text: str):
+    """A --set value as TOML reads it (3, 5e-4, true, "x", [1, 2], {a = 1}); a bare word or a number TOML would
+    not take (.5) as what it plainly is."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def split_set(text: str, form: str = "SECTION.FIELD=VALUE") -> tuple[str, object]:
+    """`--set KEY=VALUE` -> (KEY, the value parsed)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise UserError(f"--set {text}: expected {form}")
+    return key.strip(), parse_value(value.strip())
+
+
+def set_text(cfg: RunConfig, text: str):
+    """One `--set section.field=value` onto cfg."""
+    key, value = split_set(text)
+    override(cfg, key, value, f"--set {text}")
+
+
+def check(cfg: RunConfig):
+    """Every value in range: one line naming the field, before anything is read or trained."""
+    cfg.model.check()
+    tc, lc = cfg.train, cfg.loss
+    for name in ("epochs", "batch_size", "eval_batch_size", "max_batches", "val_episodes", "lr_step"):
+        v = getattr(tc, name)
+        if v is not None and v < 1:
+            raise UserError(f"train.{name} {v}: must be at least 1")
+    for key, v in (("train.lr", tc.lr), ("train.lr_gamma", tc.lr_gamma), ("model.heads", cfg.model.heads)):
+        if v <= 0:
+            raise UserError(f"{key} {v}: must be positive")
+    for key, v in (("train.balance", tc.balance), ("train.threads", tc.threads), ("train.warmup_epochs",
+                   tc.warmup_epochs), ("loss.onset_weight", lc.onset_weight), ("loss.stop_weight", lc.stop_weight),
+                   ("loss.logit_adjust", lc.logit_adjust), ("loss.progress_weight", lc.progress_weight),
+                   ("loss.gate_lambda", lc.gate_lambda)):
+        if v < 0:
+            raise UserError(f"{key} {v}: must not be negative")
+    if not 0 <= tc.ema < 1:
+        raise UserError(f"train.ema {tc.ema}: must be at least 0 and below 1 (0: off)")
+    if tc.precision not in ("auto", "fp32", "bf16"):
+        raise UserError(f"train.precision {tc.precision!r}: choose auto, fp32 or bf16")
+    if tc.select not in ("onset", "decisions", "acc", "rollout"):
+        raise UserError(f"train.select {tc.select!r}: choose onset, decisions, acc or rollout")
+    if tc.balance_by not in ("action", "stage_action"):
+        raise UserError(f"train.balance_by {tc.balance_by!r}: choose action or stage_action")
+    if tc.stage_samples is not None and tc.stage_samples < 1:
+        raise UserError(f"train.stage_samples {tc.stage_samples}: must be at least 1")
+    if tc.rollouts < 0:
+        raise UserError(f"train.rollouts {tc.rollouts}: must not be negative")
+    if tc.select == "rollout" and tc.rollouts < 1:
+        raise UserError("train.select rollout: needs train.rollouts, at least 1 episode per setting")
+    if tc.rollout_decoding and tc.rollouts < 1:
+        raise UserError("train.rollout_decoding: how the rollouts act; needs train.rollouts")
+    from .evaluate import DECODING, EvalConfig
+    unknown = sorted(set(tc.rollout_decoding) - set(DECODING))
+    if unknown:
+        raise UserError(f"train.rollout_decoding: {unknown[0]!r} is not a decoding field; choose from "
+                        + ", ".join(DECODING))
+    hints = typing.get_type_hints(EvalConfig)
+    tc.rollout_decoding = {k: coerce(v, hints[k], f"train.rollout_decoding.{k}", "config")
+                           for k, v in tc.rollout_decoding.items()}
+
+
+def to_toml(cfg: RunConfig, header: str = "") -> str:
+    """The configuration as a TOML file `--config` reads back, every field written (one that is None, unset, as a
+    comment: TOML has no null). Written here, not with tomli-w, for the inline tables and the comments."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    for section in SECTIONS:
+        part = getattr(cfg, section)
+        lines += ["", f"[{section}]"]
+        for f in fields(part):
+            v = getattr(part, f.name)
+            if v is None:
+                lines.append(f"# {f.name} = none")
+            else:
+                lines.append(f"{f.name} = {toml_value(v)}")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v) if not isinstance(v, float) or math.isfinite(v) else ("nan" if v != v else
+                                                                             ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)   # a JSON string is a TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_key(k)} = {toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"no TOML for {type(v).__name__}")
+
+
+def _key(k: str) -> str:
+    return k if k and all(c.isalnum() or c in "_-" for c in k) and k.isascii() else json.dumps(k)
 
 
 def check_device(device: str):

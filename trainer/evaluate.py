@@ -22,6 +22,7 @@ import fcntl
 import itertools
 import json
 import time
+import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -55,10 +56,13 @@ class EvalConfig:
     prior_by: str = "all"              # those frequencies over every sample, or per stage the decision is taken in
     # per stage the decision is taken in (the stage the spec's rules give the actions so far), a temperature that
     # replaces `temperature` there: {"aligning": 0} aims by argmax and still draws the pour's nudges
-    stage_temperature: dict = field(default_factory=dict)
+    stage_temperature: dict[str, float] = field(default_factory=dict)
     # ... and a prior correction that replaces `prior_correction` there: {"aligning": 0} aims on the logits as
     # trained (the onset weight's bias toward stopping left in) and corrects the rest
-    stage_prior: dict = field(default_factory=dict)
+    stage_prior: dict[str, float] = field(default_factory=dict)
+    # where the five decoding fields above came from, written into the results: a preset (argmax, table), a file,
+    # and any --set after it; None: set one by one (the API, training's rollouts)
+    decoding: str | None = None
 
     def default_name(self) -> str:
         parts = ["last" if self.checkpoint == "last" else "", self.distractor or "",
@@ -84,12 +88,16 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     run = Path(run)
     if cfg.episodes < 1:
         raise UserError("--episodes must be at least 1")
+    if cfg.max_seconds is not None and cfg.max_seconds <= 0:
+        raise UserError(f"max_seconds {cfg.max_seconds}: must be positive")
+    if cfg.precision not in ("auto", "fp32", "bf16"):
+        raise UserError(f"precision {cfg.precision!r}: choose auto, fp32 or bf16")
     if cfg.distractor is not None and cfg.distractor not in DISTRACTORS:
         raise UserError(f"--distractor {cfg.distractor!r}: choose one of {', '.join(DISTRACTORS)}")
     from .config import check_device
     check_device(cfg.device)
     if cfg.history_keep is not None and cfg.history_keep < 0:
-        raise UserError(f"--history-keep {cfg.history_keep}: must not be negative")
+        raise UserError(f"history_keep {cfg.history_keep}: must not be negative")
     policy = policy or Policy.load(run, cfg.checkpoint, cfg.device, precision=cfg.precision)
     policy.stage_temperature, policy.stage_prior = check_decoding(cfg, policy.spec)
     policy.history_keep, policy.temperature = cfg.history_keep, cfg.temperature
@@ -132,6 +140,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
         results = {"format": FORMAT, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                    "run": str(run.resolve()), "name": name, "task": spec.name, "method": run_cfg["model"]["method"],
                    "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "precision": policy.precision,
+                   "decoding": {"source": cfg.decoding, **{k: getattr(cfg, k) for k in DECODING}},
                    "sim_params": sim_params,
                    "time_limit_s": limit, "dataset": str((out / "dataset").resolve()),
                    "wall_s": time.perf_counter() - started,
@@ -208,23 +217,82 @@ def save_analysis(root, episode_id: str, policy, spec, model: str) -> str | None
 DECODING = ("temperature", "prior_correction", "prior_by", "stage_temperature", "stage_prior")
 
 
+DECODINGS = Path(__file__).with_name("configs") / "decoding"   # the decoding presets: NAME.toml
+
+
+def decoding_names() -> list[str]:
+    return sorted(p.stem for p in DECODINGS.glob("*.toml"))
+
+
+def read_decoding(source: str | Path, task: str, method: str) -> tuple[dict, str]:
+    """(the decoding fields, where they came from) of `msbot eval --decoding`: a preset's name
+    (trainer/configs/decoding/NAME.toml) or a TOML file, for a run of `task` trained with `method`. A file's top-level
+    fields apply to every run, a table named after a task to that task's runs, and one named after a method within
+    it to that method's (an ablation's run is MS-Bot's); each over the one before, all over argmax's defaults. A file
+    that names tasks, but not this one, and has no fields of its own, is an error: it does not say how."""
+    from .config import assign
+    from .model import METHODS
+    path = Path(source)
+    if not path.suffix and not path.exists():
+        path = DECODINGS / f"{source}.toml"
+        if not path.is_file():
+            raise UserError(f"--decoding {source}: no such preset (presets: {', '.join(decoding_names())}; or a "
+                            ".toml file)")
+    if not path.is_file():
+        raise UserError(f"--decoding {source}: no such file")
+    where = path.name if path.parent == DECODINGS else str(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise UserError(f"{where}: not a decoding file ({e})") from None
+
+    def layer(values: dict, at: str, names) -> tuple[dict, dict]:
+        """(its decoding fields, type-checked; its tables by name). names: the names a table here may take
+        (None: any, the tasks; (): none, a method's table holds fields only)."""
+        scratch, tables = EvalConfig(), {}
+        for k, v in values.items():
+            if isinstance(v, dict) and k not in DECODING:
+                if names is not None and k not in names:
+                    raise UserError(f"{where}{at}: {k!r} is not a decoding field ({', '.join(DECODING)})"
+                                    + (f" nor a method ({', '.join(names)})" if names else ""))
+                tables[k] = v
+            else:
+                assign(scratch, k, v, f"{where}{at}", allowed=DECODING)
+        return {k: getattr(scratch, k) for k in DECODING if k in values}, tables
+
+    fields, tasks = layer(doc, "", None)
+    out = {k: getattr(EvalConfig(), k) for k in DECODING} | fields
+    for name, table in tasks.items():   # every table checked, not only the run's: a typo is not a silent argmax
+        own, methods = layer(table, f" [{name}]", METHODS)
+        for m, values in methods.items():
+            layer(values, f" [{name}.{m}]", ())
+    if tasks and task not in tasks and not fields:
+        raise UserError(f"--decoding {where}: says nothing for task {task} (tasks: {', '.join(tasks)})")
+    if task in tasks:
+        own, methods = layer(tasks[task], f" [{task}]", METHODS)
+        out |= own
+        if method in methods:
+            out |= layer(methods[method], f" [{task}.{method}]", ())[0]
+    return out, (path.stem if path.parent == DECODINGS else str(path))
+
+
 def check_decoding(cfg: EvalConfig, spec) -> tuple[dict[int, float], dict[int, float]]:
     """How the policy acts, checked: a UserError naming the option; returns the per-stage temperatures and prior
     corrections by the stage's index."""
-    for option, value in (("--stage-temperature", cfg.stage_temperature), ("--stage-prior", cfg.stage_prior)):
+    for option, value in (("stage_temperature", cfg.stage_temperature), ("stage_prior", cfg.stage_prior)):
         if not isinstance(value, dict):   # a config file's value, not the command line's
             raise UserError(f"{option} {value!r}: expected a mapping stage -> number")
     if cfg.temperature < 0:
-        raise UserError(f"--temperature {cfg.temperature}: must not be negative")
+        raise UserError(f"temperature {cfg.temperature}: must not be negative")
     if cfg.prior_correction < 0:
-        raise UserError(f"--prior-correction {cfg.prior_correction}: must not be negative")
+        raise UserError(f"prior_correction {cfg.prior_correction}: must not be negative")
     if cfg.prior_by not in ("all", "stage"):
-        raise UserError(f"--prior-by {cfg.prior_by!r}: choose all or stage")
-    return per_stage(spec, cfg.stage_temperature), per_stage(spec, cfg.stage_prior, "--stage-prior")
+        raise UserError(f"prior_by {cfg.prior_by!r}: choose all or stage")
+    return per_stage(spec, cfg.stage_temperature), per_stage(spec, cfg.stage_prior, "stage_prior")
 
 
-def per_stage(spec, by_name: dict, option: str = "--stage-temperature") -> dict[int, float]:
-    """--stage-temperature or --stage-prior by stage name -> by the stage's index in the spec, each checked."""
+def per_stage(spec, by_name: dict, option: str = "stage_temperature") -> dict[int, float]:
+    """stage_temperature or stage_prior by stage name -> by the stage's index in the spec, each checked."""
     out = {}
     for name, value in by_name.items():
         if name not in spec.stages:
@@ -240,7 +308,7 @@ def per_stage(spec, by_name: dict, option: str = "--stage-temperature") -> dict[
     return out
 
 
-def parse_per_stage(text: str, option: str = "--stage-temperature") -> dict:
+def parse_per_stage(text: str, option: str = "stage_temperature") -> dict:
     """'aligning=0,start_pouring=0.5' (or ':' for '=' and '+' for ',', as bench/variants.py's values
     must be) -> {stage: value}."""
     out = {}

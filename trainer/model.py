@@ -71,20 +71,20 @@ class ModelConfig:
         if self.ablate and self.method != "msbot":
             raise UserError(f"--ablate applies to msbot only, not {self.method}")
         if self.encoder not in ("resnet18", "small"):
-            raise UserError(f"encoder {self.encoder!r}: choose resnet18 or small")
+            raise UserError(f"model.encoder {self.encoder!r}: choose resnet18 or small")
         if self.dim % self.heads:
-            raise UserError(f"dim {self.dim} is not divisible by heads {self.heads}")
+            raise UserError(f"model.dim {self.dim} is not divisible by model.heads {self.heads}")
         if not 0 <= self.history_dropout < 1:
-            raise UserError(f"--history-dropout {self.history_dropout}: must be at least 0 and below 1")
+            raise UserError(f"model.history_dropout {self.history_dropout}: must be at least 0 and below 1")
         if self.history_dropout and (self.method != "msbot" or not self.state):
-            raise UserError("--history-dropout applies to MS-Bot with its state tokenizer (no other model reads "
-                            "the action history)")
+            raise UserError("model.history_dropout applies to MS-Bot with its state tokenizer (no other model "
+                            "reads the action history)")
         if self.state_window < 1:
-            raise UserError(f"state_window {self.state_window}: must be at least 1")
+            raise UserError(f"model.state_window {self.state_window}: must be at least 1")
         if self.state_window != 1 and (self.method != "msbot" or not self.state):
-            raise UserError("state_window applies to MS-Bot with its state tokenizer")
+            raise UserError("model.state_window applies to MS-Bot with its state tokenizer")
         if self.residual and self.method != "msbot":
-            raise UserError(f"residual applies to MS-Bot's cross-attention, not {self.method}")
+            raise UserError(f"model.residual applies to MS-Bot's cross-attention, not {self.method}")
 
     # which MS-Bot parts are on
     @property
@@ -107,15 +107,17 @@ class Augment:
     """Colour jitter (brightness, contrast, saturation) per image modality; depth and audio are never jittered.
     Modalities named in `fixed` are centre-cropped in training too: a camera built into the sensor never moves, and
     where the signal is where the markers sit (gel shear), a random crop shifts them as far as the signal does."""
-    jitter: dict = field(default_factory=lambda: {"rgb": (0.2, 0.02, 0.02), "tactile": (0.2, 0.2, 0.2)})
-    default: tuple = (0.2, 0.02, 0.02)   # image modalities not named above
-    fixed: tuple | None = None           # None: the task's fixed cameras (spec fixed_cameras), set by train()
+    jitter: dict[str, tuple[float, ...]] = field(
+        default_factory=lambda: {"rgb": (0.2, 0.02, 0.02), "tactile": (0.2, 0.2, 0.2)})
+    default: tuple[float, ...] = (0.2, 0.02, 0.02)   # image modalities not named above
+    # trained without random crop or colour jitter; None: the task's fixed cameras (spec fixed_cameras), set by train()
+    fixed: tuple[str, ...] | None = None
 
     def of(self, modality: str) -> tuple:
         return tuple(self.jitter.get(modality, self.default))
 
     def fix(self, modalities) -> None:
-        """Train these camera modalities as they are seen: no random crop, no colour jitter (--fixed-view)."""
+        """Train these camera modalities as they are seen: no random crop, no colour jitter (augment.fixed)."""
         self.fixed = tuple(modalities)
         for m in self.fixed:
             self.jitter[m] = (0.0, 0.0, 0.0)

@@ -28,7 +28,7 @@ from collector import UserError
 from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
-from .config import RunConfig, TrainConfig, check_device
+from .config import RunConfig, TrainConfig, check, check_device
 from .model import build_model, loss_fn, prepare, progress_error, resolve_precision
 from .priors import action_priors, log_prior
 from .trainset import TrainSet
@@ -164,31 +164,12 @@ ROLLOUT_SEED = 50_000   # training seed s rolls out episodes 50_000 + 100 s + k:
 #   (1000 per setting) and from `msbot eval`'s (10_000 on)
 
 
-def check_train_options(tc: TrainConfig):
-    if tc.select not in ("onset", "decisions", "acc", "rollout"):
-        raise UserError(f"--select {tc.select!r}: choose onset, decisions, acc or rollout")
-    if tc.balance_by not in ("action", "stage_action"):
-        raise UserError(f"--balance-by {tc.balance_by!r}: choose action or stage_action")
-    if tc.stage_samples is not None and tc.stage_samples < 1:
-        raise UserError(f"--stage-samples {tc.stage_samples}: must be at least 1")
-    if tc.rollouts < 0:
-        raise UserError(f"--rollouts {tc.rollouts}: must not be negative")
-    if tc.select == "rollout" and tc.rollouts < 1:
-        raise UserError("--select rollout: needs --rollouts, at least 1 episode per setting")
-    if tc.rollout_decoding and tc.rollouts < 1:
-        raise UserError(f"--rollout-{next(iter(tc.rollout_decoding)).replace('_', '-')}: how the rollouts act; "
-                        "needs --rollouts")
-    from .evaluate import DECODING
-    unknown = sorted(set(tc.rollout_decoding) - set(DECODING))
-    if unknown:
-        raise UserError(f"rollout_decoding: {unknown[0]!r} is not a decoding field; choose from " + ", ".join(DECODING))
-
-
 def rollout_config(tc: TrainConfig, epoch: int = 0, device="cpu"):
     """The EvalConfig of an epoch's rollouts (closed_loop checks it; train() before the first epoch)."""
     from .evaluate import EvalConfig
     return EvalConfig(episodes=max(tc.rollouts, 1), seed=ROLLOUT_SEED + 100 * tc.seed, device=str(device),
-                      name=f"epoch-{epoch}", max_seconds=tc.rollout_seconds, **tc.rollout_decoding)
+                      name=f"epoch-{epoch}", max_seconds=tc.rollout_seconds, decoding="train.rollout_decoding",
+                      **tc.rollout_decoding)
 
 
 def rollout_scores(metrics: dict) -> dict:
@@ -259,7 +240,7 @@ class WeightAverage:
     def __init__(self, model: torch.nn.Module, decay: float):
         import copy
         if not 0 < decay < 1:
-            raise UserError(f"--ema {decay}: must be above 0 and below 1")
+            raise UserError(f"train.ema {decay}: must be above 0 and below 1")
         self.model, self.decay, self.updates = copy.deepcopy(model).eval(), decay, 0
         # (name, average, live) once: state-dict tensors share storage with the modules, and both models are
         # only ever updated in place (optimiser steps, load_state_dict)
@@ -314,17 +295,17 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     """Train (or resume) a run; returns the last epoch's metrics."""
     out = Path(out)
     check_device(cfg.train.device)
-    check_train_options(cfg.train)
+    check(cfg)
     ts = TrainSet(trainset)
     if cfg.train.rollouts:   # a decoding the task cannot take stops the run before it trains
         from .evaluate import check_decoding
         check_decoding(rollout_config(cfg.train), ts.spec)
     views = {m for m, kind, _ in ts.info.modalities if kind in ("image", "depth")}   # what the crop moves
-    if cfg.augment.fixed is None:   # the task's fixed cameras, unless --fixed-view named others (or none):
-        cfg.augment.fix(ts.info.fixed_cameras)   # no crop and, as --fixed-view, no colour jitter
+    # the task's fixed cameras unless augment.fixed names others (or none, []): no crop and no colour jitter
+    cfg.augment.fix(ts.info.fixed_cameras if cfg.augment.fixed is None else cfg.augment.fixed)
     for m in cfg.augment.fixed:
         if m not in views:
-            raise UserError(f"--fixed-view {m!r}: not a camera modality of {ts.root} ({', '.join(sorted(views))})")
+            raise UserError(f"augment.fixed {m!r}: not a camera modality of {ts.root} ({', '.join(sorted(views))})")
     ckpt_path = out / "checkpoint.pt"
     state = None
     if ckpt_path.exists():
