@@ -1,5 +1,6 @@
-"""What a training run is: its configuration (TrainConfig, RunConfig, the presets) and, once trained, its directory
-read back (load_run). trainer/train.py trains; trainer/infer.py and trainer/evaluate.py read runs through this
+"""What a training run is: its configuration (TrainConfig, RunConfig; the presets and files it is read from, the
+`--set` texts that change it, each checked against the dataclasses' fields and types; the TOML that --print-config
+writes) and, once trained, its directory read back (load_run). trainer/train.py trains; trainer/infer.py and trainer/evaluate.py read runs through this
 module, so the training loop may call the closed loop (its rollouts) without an import cycle."""
 from __future__ import annotations
 
@@ -161,6 +162,9 @@ def override(cfg: RunConfig, key: str, value, where: str = "config"):
     section, _, rest = key.partition(".")
     if section not in SECTIONS:
         raise UserError(f"{where}: no config field {key!r} (sections: {', '.join(SECTIONS)})")
+    if not rest:
+        raise UserError(f"{where}: no config field {key!r} (a field is section.field, e.g. {section}."
+                        f"{fields(getattr(cfg, section))[0].name})")
     assign(getattr(cfg, section), rest, value, where, f"{section}.")
 
 

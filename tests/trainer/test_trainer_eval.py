@@ -226,12 +226,15 @@ def test_bad_run_path_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
 def test_bad_options_are_one_line_exit_2(pouring_trainset, monkeypatch, capsys):
     run = msbot_run(pouring_trainset)
     for argv in (["--params", "target_mass_g=50"], ["--params", "colour=red"], ["--sim", "gravity=3"],
-                 ["--episodes", "0"], ["--history-keep", "-1"], ["--temperature", "-1"],
-                 ["--prior-correction", "-1"], ["--prior-by", "episode"], ["--stage-temperature", "pouring=0"],
-                 ["--stage-temperature", "aligning=cold"], ["--stage-temperature", "aligning=-1"],
-                 ["--stage-temperature", "aligning"],
-                 ["--stage-prior", "pouring=0"], ["--stage-prior", "aligning=-2"]):
-        assert msbot(["eval", str(run), *argv], monkeypatch) == 2
+                 ["--episodes", "0"], ["--set", "history_keep=-1"], ["--set", "temperature=-1"],
+                 ["--set", "prior_correction=-1"], ["--set", "prior_by=episode"],
+                 ["--set", "stage_temperature={pouring = 0}"], ["--set", 'stage_temperature={aligning = "cold"}'],
+                 ["--set", "stage_temperature={aligning = -1}"], ["--set", "stage_temperature=aligning"],
+                 ["--set", "stage_prior={pouring = 0}"], ["--set", "stage_prior={aligning = -2}"],
+                 ["--set", "temprature=1"], ["--set", "episodes=3"],   # misspelt; one with an option of its own
+                 ["--set", "max_seconds=0"], ["--set", "precision=fp16"], ["--set", "temperature"],
+                 ["--decoding", "greedy"], ["--decoding", "missing.toml"]):
+        assert msbot(["eval", str(run), *argv], monkeypatch) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
 
@@ -314,21 +317,26 @@ def test_rollouts_score_each_epoch_in_closed_loop_and_choose_best_pt(pouring_tra
 def test_select_rollout_needs_rollouts(pouring_trainset, tmp_path, monkeypatch, capsys):
     from trainer.train import selection_score
     ts = str(pouring_trainset / "ts")
-    for argv, word in ((["--select", "rollout"], "rollout"), (["--rollouts", "-1"], "rollout"),
-                       (["--select", "rollouts", "--rollouts", "2"], "rollout"), (["--stage-samples", "0"], "stage"),
+    rollouts = ["--set", "train.rollouts=1"]
+    for argv, word in ((["--set", "train.select=rollout"], "rollout"), (["--set", "train.rollouts=-1"], "rollout"),
+                       (["--set", "train.select=rollouts", "--set", "train.rollouts=2"], "rollout"),
+                       (["--set", "train.stage_samples=0"], "stage"),
                        # how the rollouts act: checked against the task before training, and only with rollouts
-                       (["--rollouts", "1", "--rollout-stage-temperature", "tilting=0"], "no such stage"),
-                       (["--rollouts", "1", "--rollout-temperature", "-1"], "negative"),
-                       (["--rollouts", "1", "--rollout-prior-by", "episode"], "all or stage"),
-                       (["--rollout-temperature", "1"], "needs --rollouts")):
+                       (rollouts + ["--set", "train.rollout_decoding.stage_temperature={tilting = 0}"],
+                        "no such stage"),
+                       (rollouts + ["--set", "train.rollout_decoding.temperature=-1"], "negative"),
+                       (rollouts + ["--set", "train.rollout_decoding.temperature=warm"], "takes a number"),
+                       (rollouts + ["--set", "train.rollout_decoding.prior_by=episode"], "all or stage"),
+                       (rollouts + ["--set", "train.rollout_decoding.temprature=1"], "not a decoding field"),
+                       (["--set", "train.rollout_decoding.temperature=1"], "needs train.rollouts")):
         # checked before anything is written: each try may use the same directory
-        assert msbot(["train", ts, str(tmp_path / "r"), "--max-batches", "1", "--epochs", "1", *argv],
+        assert msbot(["train", ts, str(tmp_path / "r"), "--set", "train.max_batches=1", "--epochs", "1", *argv],
                      monkeypatch) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("msbot: error: --") and word in err[0], err
+        assert len(err) == 1 and err[0].startswith("msbot: error: ") and word in err[0], err
     assert not (tmp_path / "r").exists()
     from trainer.evaluate import EvalConfig, check_decoding
-    with pytest.raises(UserError, match=r"^--stage-prior 0.5: expected a mapping"):   # as a config file may say
+    with pytest.raises(UserError, match=r"^stage_prior 0.5: expected a mapping"):   # as a config file may say
         check_decoding(EvalConfig(stage_prior=0.5), load_task("pouring"))
     # the simulator's error where it has one (lower is better), else its success rate; no rollouts never wins
     assert selection_score({"rollout_error_g": 3.0, "rollout_success": 0.0}, "rollout") > \

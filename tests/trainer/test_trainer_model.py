@@ -112,7 +112,7 @@ def test_history_dropout_hides_the_history_of_its_share_of_training_samples_only
         c = tiny().model
         for k, v in bad.items():
             setattr(c, k, v)
-        with pytest.raises(UserError, match="--history-dropout"):
+        with pytest.raises(UserError, match="model.history_dropout"):
             c.check()
 
 
@@ -276,7 +276,7 @@ def test_config_override_sets_none_and_refuses_unknown_fields():
     override(cfg, "model.blur_p", 0.25)
     assert cfg.model.blur_p == 0.25
     for bad in ("train.stage_smples", "bogus.epochs", "train", "to_dict.x"):
-        with pytest.raises(UserError, match=f"config field '{bad}' does not exist"):
+        with pytest.raises(UserError, match=f"no config field '{bad}'"):
             override(cfg, bad, 1)
     with pytest.raises(UserError, match="model.dimm"):
         make_config("msbot", None, "small", model__dimm=8)

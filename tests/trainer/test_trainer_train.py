@@ -83,7 +83,7 @@ def test_weight_average_is_what_inference_loads_and_resumes_exactly(pouring_ts, 
         lin.weight.fill_(1.0)
     avg.update()                                   # first update: decay (1 + 1) / (10 + 1), not 0.5
     assert torch.allclose(avg.model.weight, w0 * 2 / 11 + 9 / 11)
-    with pytest.raises(Exception, match="--ema 1.0"):
+    with pytest.raises(Exception, match="train.ema 1.0"):
         WeightAverage(lin, 1.0)
     full = train(pouring_ts / "ts", tmp_path / "full", tiny(train__epochs=2, train__ema=0.9), quiet=True)
     train(pouring_ts / "ts", tmp_path / "part", tiny(train__epochs=1, train__ema=0.9), quiet=True)
@@ -158,21 +158,25 @@ def test_policy_needs_the_conditioned_parameter_values_it_knows(pouring_ts, tmp_
 
 def test_cli_trains_and_bad_input_is_one_line(pouring_ts, tmp_path, capsys):
     assert msbot(["train", str(pouring_ts / "ts"), str(tmp_path / "r"), "--method", "du", "--epochs", "1",
-                  "--max-batches", "1", "--batch-size", "4", "--threads", "1"]) == 0
+                  "--set", "train.max_batches=1", "--set", "train.batch_size=4", "--threads", "1"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["epoch"] == 1
-    for argv in (["train", str(pouring_ts / "ts"), str(tmp_path / "r")],                      # run exists
-                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--method", "lstm"],
-                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--method", "concat", "--ablate", "no_blur"],
-                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--device", "cuda:7"],
-                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--fixed-view", "tactle"],
-                 ["train", str(pouring_ts / "ts"), str(tmp_path / "x"), "--fixed-view", "audio"],   # not a camera
-                 ["train", str(tmp_path / "nothing"), str(tmp_path / "x")],
+    ts, x = str(pouring_ts / "ts"), str(tmp_path / "x")
+    for argv in (["train", ts, str(tmp_path / "r")],                      # run exists
+                 ["train", ts, x, "--method", "lstm"],
+                 ["train", ts, x, "--method", "concat", "--ablate", "no_blur"],
+                 ["train", ts, x, "--device", "cuda:7"],
+                 ["train", ts, x, "--set", 'augment.fixed=["tactle"]'],
+                 ["train", ts, x, "--set", 'augment.fixed=["audio"]'],   # not a camera
+                 ["train", ts, x, "--config", "nonesuch"],
+                 ["train", ts],                                            # no OUT
+                 ["train", str(tmp_path / "nothing"), x],
                  ["trainset", "build", str(pouring_ts / "ds"), str(tmp_path / "t"), "--labels", "human,magic"],
                  ["trainset", "build", str(pouring_ts / "ds"), str(tmp_path / "t"), "--frames", "0"],
                  ["trainset", "build", str(tmp_path / "nothing"), str(tmp_path / "t")]):
         assert msbot(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("msbot: error: "), err
+    assert not (tmp_path / "x").exists()
 
 
 def test_trainset_frames_come_from_the_spec_unless_given(pouring_ts, tmp_path, capsys):
