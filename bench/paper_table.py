@@ -547,7 +547,7 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
     how = {t: {m: plan.decoding_of(t, m) for m in METHODS} for t in plan.tasks}
     lines = ["# MS-Bot's Tables 1-3 on the simulator", "",
              "Small configuration (" + ", ".join(f"`--config {plan.configs[t]}`" for t in plan.tasks)
-             + "".join(f" `--set {x}`" for x in plan.sets) + f", `msbot eval --decoding {plan.decoding}`): "
+             + "".join(f", `--set {x}`" for x in plan.sets) + f"; `msbot eval --decoding {plan.decoding}`): "
              + ", ".join(f"{t} {cfg[t].train.epochs}" for t in plan.tasks)
              + " epochs x " + ", ".join(sorted({f"{cfg[t].train.max_batches}" for t in plan.tasks}))
              + " batches of 32 (lr " + ", ".join(sorted({f"{cfg[t].train.lr:g}" for t in plan.tasks}))

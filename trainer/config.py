@@ -128,9 +128,9 @@ def make_config(method: str | None = "msbot", ablate: str | None = None, preset:
         cfg.model.ablate = ablate
     if not isinstance(per_method, dict):
         raise UserError(f"{where}: 'method' holds a table per method or ablation ([method.msbot.model])")
-    for name, values in per_method.items():
-        if name not in METHODS + ABLATIONS:
-            raise UserError(f"{where}: [method.{name}]: not a method or an ablation "
+    for name, table in per_method.items():
+        if name not in METHODS + ABLATIONS or not isinstance(table, dict):
+            raise UserError(f"{where}: [method.{name}]: not a table of a method or an ablation "
                             f"({', '.join(METHODS + ABLATIONS)})")
     for name in (cfg.model.method, cfg.model.ablate):   # the method's, then its ablation's
         if name in per_method:
