@@ -12,3 +12,4 @@ from .format.spec import TaskSpec, Action, load_task, parse_task, available_task
 from .format.episode import Episode, EpisodeWriter, Sample, recover  # noqa: E402,F401
 from .format.catalog import Catalog, Revision, SOURCES, DEFAULT_PREFERENCE  # noqa: E402,F401
 from .format.dataset import Dataset, Selected  # noqa: E402,F401
+from .format.steps import ControlSteps  # noqa: E402,F401

@@ -56,13 +56,14 @@ simulated demonstrations they add nothing (same accuracy at weight 0.1), so they
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from collector import Episode, EpisodeError
-from collector.format.primitives import direction, short_name, state_at_steps, velocity
+from collector import ControlSteps, Episode, EpisodeError
+from collector.format.primitives import direction, short_name, velocity
 from collector.format.stages import labels_from_boundaries
 
 from .store import label_each, load_target, select_rows
@@ -117,6 +118,42 @@ def _nll(counts: np.ndarray, prior: float) -> np.ndarray:
     """Negative log-likelihood of counts (..., K) under their own Dirichlet-smoothed frequencies."""
     total = counts.sum(-1, keepdims=True)
     return -(counts * np.log((counts + prior) / (total + prior * counts.shape[-1]))).sum(-1)
+
+
+TABLE_MAX = 1024   # whole counts up to this are looked up (a table of 8 MB at most)
+
+
+@functools.lru_cache(maxsize=8)
+def _terms(k: int, prior: float, size: int) -> np.ndarray:
+    """terms[c, t] = c * log((c + prior) / (t + prior * k)) for every count c and total t up to size: _nll's
+    summands, by the very same operations, so that a lookup gives the same bits."""
+    c = np.arange(size + 1, dtype=np.float64)
+    return c[:, None] * np.log((c[:, None] + prior) / (c[None, :] + prior * k))
+
+
+def _nll_of_counts(counts: list[np.ndarray], prior: float) -> np.ndarray:
+    """_nll of whole counts given as one array per category: each summand looked up instead of computed (a log per
+    count and segment was most of the labeller's time) and summed in _nll's order, left to right: the same values."""
+    total = counts[0].copy()
+    for row in counts[1:]:
+        total += row   # whole numbers: exact in any order
+    size = int(total.max(initial=0))
+    if size > TABLE_MAX:
+        return _nll(np.stack(counts, 1), prior)
+    width = 1 << max(size, 1).bit_length()   # a size shared by the episodes of a dataset
+    flat = _terms(len(counts), float(prior), width).ravel()
+    at = total.astype(np.intp)
+    out = flat[counts[0].astype(np.intp) * (width + 1) + at]
+    for row in counts[1:]:
+        out += flat[row.astype(np.intp) * (width + 1) + at]
+    return -out
+
+
+@functools.lru_cache(maxsize=64)
+def _segments(grid: bytes, min_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(start, end) grid indices of every segment at least min_size steps long (the grid as int64 bytes)."""
+    g = np.frombuffer(grid, np.int64)
+    return np.nonzero(g[None, :] - g[:, None] >= min_size)
 
 
 def _per_step(t_ns: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -181,19 +218,26 @@ def zscore(x: np.ndarray) -> np.ndarray:
 
 
 def segment_costs(actions, spec, cfg: ChangepointConfig, grid: np.ndarray, sensors: np.ndarray | None = None):
-    """cost[a, b]: the cost of one stage spanning steps grid[a]..grid[b]-1 (inf where b <= a)."""
+    """cost[a, b]: the cost of one stage spanning steps grid[a]..grid[b]-1 (inf where it is shorter than min_size).
+    The categorical cost is computed for those segments only, and not for a kind of motion of one action (its
+    NLL(action | kind) is exactly 0): the same values in under half the work."""
     a = np.asarray(actions, dtype=np.int64)
-    prefix = np.vstack([np.zeros((1, spec.num_actions)), np.cumsum(np.eye(spec.num_actions)[a], 0)])[grid]
-    counts = np.maximum(prefix[None, :, :] - prefix[:, None, :], 0)            # [start, end, action]
-    kind = motion_kinds(spec)
-    cost = np.zeros(counts.shape[:2])
+    length = grid[None, :] - grid[:, None]
+    cost = np.zeros(length.shape)
     if not cfg.moves:
-        cost += _nll(counts @ np.eye(len(MOTION_KINDS))[kind], cfg.prior)
+        start, end = _segments(grid.astype(np.int64).tobytes(), cfg.min_size)
+        prefix = np.vstack([np.zeros((1, spec.num_actions)), np.cumsum(np.eye(spec.num_actions)[a], 0)])[grid]
+        kind = motion_kinds(spec)
+
+        def counts(cumulative):   # one array of counts per category, each over the segments
+            return [np.maximum(c[end] - c[start], 0) for c in np.ascontiguousarray(cumulative.T)]
+        nll = _nll_of_counts(counts(prefix @ np.eye(len(MOTION_KINDS))[kind]), cfg.prior)
         for g in np.unique(kind):                                              # NLL(action | kind)
-            cost += cfg.within_weight * _nll(counts[..., kind == g], cfg.prior)
+            if np.count_nonzero(kind == g) > 1:   # a kind of one action: exactly 0
+                nll += cfg.within_weight * _nll_of_counts(counts(prefix[:, kind == g]), cfg.prior)
+        cost[start, end] = nll
     if sensors is not None and sensors.shape[1]:
         cost += cfg.sensor_weight * gaussian_costs(sensors, grid)
-    length = grid[None, :] - grid[:, None]
     return np.where(length >= cfg.min_size, cost, np.inf)
 
 
@@ -237,16 +281,16 @@ def segment(actions, spec, cfg: ChangepointConfig = ChangepointConfig(), sensors
 
 # ---------------------------------------------------------------- continuous action vectors
 
-def vector_features(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()
+def vector_features(steps: ControlSteps, spec, cfg: ChangepointConfig = ChangepointConfig()
                     ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
     """Per control step: the features (n, F) of a continuous action vector (and the state, where recorded), whether
     anything moves, the features' names and the speed (0 still .. 1 moving; see the module's docstring)."""
     vec = spec.action_vector
-    values = ep.action_values()
+    values = steps.action_values()
     if values.shape[1] != vec.size:
-        raise EpisodeError(f"{ep.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
+        raise EpisodeError(f"{steps.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
                            f"names {vec.size}")
-    states = state_at_steps(ep) if spec.state is not None and cfg.state_weight > 0 else None
+    states = steps.state() if spec.state is not None and cfg.state_weight > 0 else None   # at each step
     return features_of_vectors(spec, values, states, cfg)
 
 
@@ -319,21 +363,21 @@ def cut(n: int, num_stages: int, lo: int, hi: int, cost_of, cfg: ChangepointConf
     return [lo + int(grid[c]) for c in optimal_partition(cost_of(grid, cfg), s)]
 
 
-def step_moves(ep: Episode, spec, within_weight: float = 0.1) -> np.ndarray:
+def step_moves(steps: ControlSteps, spec, within_weight: float = 0.1) -> np.ndarray:
     """Each step's measured move (the /action message's `move`: continuous actions keep theirs) in units of the
     spec's own step per axis, as features factorised like the categorical cost: the kind of motion (how far it
     translates, how far and which way it rotates) at full weight, the direction of a translation down-weighted."""
-    moves = np.array([s.message["move"] for s in ep.read("action")], dtype=np.float64).reshape(-1, 4)
+    moves = steps.moves()
     unit = np.array([max((abs(m[k]) for m in (a.move() for a in spec.actions)), default=0.0) for k in range(4)])
     m = moves / np.where(unit > 0, unit, 1.0)
     return np.column_stack([np.linalg.norm(m[:, :3], axis=1), m[:, 3], within_weight ** 0.5 * m[:, :3]])
 
 
-def vector_labels(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig()):
+def vector_labels(steps: ControlSteps, spec, cfg: ChangepointConfig = ChangepointConfig()):
     """Labels of an episode whose actions are continuous vectors, and the revision's info."""
-    feats, moving, names, speed = vector_features(ep, spec, cfg)
+    feats, moving, names, speed = vector_features(steps, spec, cfg)
     if cfg.sensors:
-        extra, sens_names = sensor_features(ep, spec)
+        extra, sens_names = episode_sensor_features(steps, spec)
         if extra.shape[1] and len(extra) == len(feats):
             feats, names = np.hstack([feats, cfg.sensor_weight ** 0.5 * zscore(extra)]), names + sens_names
     bounds = segment_vectors(feats, moving, spec.num_stages, cfg, speed)
@@ -348,12 +392,20 @@ def vector_labels(ep: Episode, spec, cfg: ChangepointConfig = ChangepointConfig(
     return labels_from_boundaries(bounds, len(feats)), info
 
 
-def changepoint_labels(ep: Episode, spec, actions, cfg: ChangepointConfig = ChangepointConfig()):
+def episode_sensor_features(steps: ControlSteps, spec) -> tuple[np.ndarray, list[str]]:
+    """sensor_features of the episode file the steps come from (the one labelling path that reads media)."""
+    with Episode(steps.path) as ep:
+        return sensor_features(ep, spec)
+
+
+def changepoint_labels(steps: ControlSteps, spec, actions, cfg: ChangepointConfig = ChangepointConfig()):
+    """Labels of an episode from its control steps (Dataset.control_steps, Episode.control_steps), and the
+    revision's info."""
     if not spec.discrete:
-        return vector_labels(ep, spec, cfg)
-    names, sens = (["moves"], step_moves(ep, spec, cfg.within_weight)) if cfg.moves else (["actions"], None)
+        return vector_labels(steps, spec, cfg)
+    names, sens = (["moves"], step_moves(steps, spec, cfg.within_weight)) if cfg.moves else (["actions"], None)
     if cfg.sensors:
-        feats, sens_names = sensor_features(ep, spec)
+        feats, sens_names = episode_sensor_features(steps, spec)
         if feats.shape[1] and len(feats) == len(actions):
             feats = zscore(feats) * (cfg.sensor_weight ** 0.5 if cfg.moves else 1.0)
             sens, names = (feats if sens is None else np.hstack([sens, feats])), names + sens_names
@@ -374,7 +426,6 @@ def label_dataset(ds, cfg: ChangepointConfig = ChangepointConfig(), episodes=Non
 
     def label_one(row):
         target = load_target(ds, row, spec_override)
-        with Episode(ds.path_of(row)) as ep:
-            labels, info = changepoint_labels(ep, target.spec, target.actions, cfg)
+        labels, info = changepoint_labels(target.steps, target.spec, target.actions, cfg)
         return labels, cfg.author if target.spec.discrete else cfg.vector_author, info
     return label_each(ds, rows, label_one, "changepoint", {"episodes": len(rows)}, on_progress)

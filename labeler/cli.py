@@ -266,7 +266,7 @@ def cmd_primitives(args):
     path = _episode_file(Path(args.episode), args.episode_id)
     with Episode(path) as ep:
         spec = load_task(args.task) if args.task else ep.spec
-        prims = episode_primitives(spec, ep)
+        prims = episode_primitives(spec, ep.control_steps())
         times = ep.times("action").astype(np.int64)
         eid = ep.meta.get("episode_id") or path.stem
     t0 = int(times[0]) if len(times) else 0

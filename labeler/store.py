@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collector import Dataset, Episode, EpisodeError, SpecError, UserError, load_task
+from collector import ControlSteps, Dataset, EpisodeError, SpecError, UserError, load_task
 from collector.format.catalog import EpisodeRow, Revision
 from collector.format.primitives import Primitives, episode_primitives
 
@@ -15,11 +15,13 @@ BATCH = 200   # episodes whose revisions are stored in one commit (one journal f
 @dataclass
 class Target:
     """One episode to label: its catalog row, the spec to label it with, its action ids (None where the spec's
-    actions are continuous vectors) and its motion primitives (for named actions: the actions themselves)."""
+    actions are continuous vectors), its motion primitives (for named actions: the actions themselves) and what
+    else labelling reads of it (its control steps)."""
     row: EpisodeRow
     spec: object
     actions: np.ndarray | None
     primitives: Primitives | None = None
+    steps: ControlSteps | None = None
 
 
 def select_rows(ds: Dataset, episodes=None, task: str | None = None) -> list[EpisodeRow]:
@@ -35,13 +37,13 @@ def select_rows(ds: Dataset, episodes=None, task: str | None = None) -> list[Epi
 
 def load_target(ds: Dataset, row: EpisodeRow, spec_override: str | None = None) -> Target:
     """The episode's actions and primitives and the spec it was recorded with (stored in the file), unless
-    overridden."""
-    with Episode(ds.path_of(row)) as ep:   # no catalog query: safe from worker threads
-        spec = load_task(spec_override) if spec_override else ep.spec
-        prims = episode_primitives(spec, ep)
+    overridden: read from its control steps, never its media."""
+    steps = ds.control_steps(row)   # no catalog query: safe from worker threads
+    spec = load_task(spec_override) if spec_override else steps.spec
+    prims = episode_primitives(spec, steps)
     if spec.num_stages != row.num_stages:
         raise UserError(f"spec {spec.name}: {spec.num_stages} stages, but episode {row.id} has {row.num_stages}")
-    return Target(row, spec, prims.ids if spec.discrete else None, prims)
+    return Target(row, spec, prims.ids if spec.discrete else None, prims, steps)
 
 
 def check_specs(ds: Dataset, rows: list[EpisodeRow], check, spec_override: str | None = None):
@@ -54,11 +56,11 @@ def check_specs(ds: Dataset, rows: list[EpisodeRow], check, spec_override: str |
     seen = set()
     for row in rows:
         try:
-            with Episode(ds.path_of(row)) as ep:
-                text = ep.meta.get("spec")
-                if text in seen:
-                    continue
-                spec = ep.spec
+            steps = ds.control_steps(row)
+            text = steps.spec_text
+            if text in seen:
+                continue
+            spec = steps.spec
         except EpisodeError:
             continue
         seen.add(text)

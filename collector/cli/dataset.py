@@ -302,7 +302,7 @@ def cmd_catalog_rebuild(args):
     from ..format.dataset import Dataset
     from ..progress import track
     with Dataset(args.dataset, open_catalog=False) as ds:   # the old catalog may be garbage: never opened
-        r = ds.rebuild(progress=lambda xs: track(xs, "registering"))
+        r = ds.rebuild(progress=track)
     revs = ", ".join(f"{n} {s}" for s, n in r["revisions"].items()) or "none"
     print(f"catalog rebuilt from {r['journal_lines']} journal lines: {r['episodes']} episodes, {r['reviews']} "
           f"reviews, revisions {revs} ({r['parents']} with parents); {r['human_revisions']} human revisions restored"
@@ -310,6 +310,8 @@ def cmd_catalog_rebuild(args):
     if r["vocabularies"]:
         print("stage names: " + "; ".join(f"{t} at version {v}" for t, v in r["vocabularies"].items())
               + " (msbot stages show)")
+    if r["steps_made"]:
+        print(f"steps files made again: {r['steps_made']} (what labelling reads of an episode, without its media)")
     if r["torn_tail"]:
         print("left out: a torn last journal line (a write that never finished, so never acknowledged)")
     if r["legacy_human_revisions"]:

@@ -16,11 +16,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import CatalogError, UserError
+from ..errors import CatalogError, EpisodeError, UserError
 from .catalog import DEFAULT_PREFERENCE, Catalog, EpisodeRow, Revision
 from .episode import PARTIAL, Episode
 from .journal import JOURNAL, Journal
 from .stage_vocabulary import StageVocabulary, merged, renamed, restaged
+from .steps import ControlSteps, load_steps, read_steps, refresh_steps, steps_file, sweep, write_file
 
 CATALOG = "catalog.sqlite"
 LEGACY_HUMAN_LOG = "labels/human.jsonl"   # before the journal: human revisions only
@@ -92,21 +93,48 @@ class Dataset:
     def open(self, episode_id: str) -> Episode:
         return Episode(self.path_of(self.catalog.episode(episode_id)))
 
-    def register(self, path: str | Path, with_truth: bool = True) -> EpisodeRow:
+    def control_steps(self, row: EpisodeRow) -> ControlSteps:
+        """What labelling reads of an episode, without its media (collector.format.steps): from its steps file,
+        made again from the episode file where that is missing or stale."""
+        return load_steps(self.path_of(row), steps_file(self.root, row.path))
+
+    def ensure_steps(self, progress=None) -> int:
+        """Make every episode's steps file that is missing or stale; returns how many were made. An episode file
+        that is gone or unreadable is left to whoever reads it."""
+        sweep(self.root)
+        rows = self.catalog.episodes()
+        made = 0
+        for row in progress(rows, "steps files") if progress and rows else rows:
+            try:
+                made += refresh_steps(self.path_of(row), steps_file(self.root, row.path))
+            except UserError:
+                pass
+        return made
+
+    def register(self, path: str | Path, with_truth: bool = True, episode_id: str | None = None) -> EpisodeRow:
         """Add a finished episode file to the catalog with the labels it carries (its physics truth, and the
-        "msbot.labels" record an import or an MCAP export wrote), all in one catalog write."""
+        "msbot.labels" record an import or an MCAP export wrote), all in one catalog write, and write its steps
+        file. `episode_id`: the id to register it under instead of the one it records (a hard link of an episode
+        file kept as an episode of its own)."""
         path = Path(path)
         with Episode(path) as ep:
             meta, spec = ep.meta, ep.spec
             n_steps = ep.streams["action"].count if "action" in ep.streams else 0
-            row = {"id": meta.get("episode_id") or path.stem, "task": meta.get("task", spec.name),
+            row = {"id": episode_id or meta.get("episode_id") or path.stem, "task": meta.get("task", spec.name),
                    "parameters": meta.get("parameters", {}), "duration_s": ep.duration_s, "n_steps": n_steps,
                    "num_stages": spec.num_stages, "path": str(path.resolve().relative_to(self.root.resolve())),
                    "checksum": checksum(path), "recorded_at": meta.get("created_at"),
                    "operator": meta.get("operator"), "robot": meta.get("robot"),
                    "recording_status": ep.recording.get("status", "unknown")}
-            truth = [t["stage"] for t in ep.truth()] if with_truth else []
+            try:   # the truth and the steps in one pass over the chunks
+                steps, got = read_steps(ep, also=("truth",) if with_truth else ())
+                truth = [s.message["stage"] for s in got.get("truth", ())]
+            except EpisodeError:   # damaged data: registered as before, the steps are left to their reader
+                steps, truth = None, [t["stage"] for t in ep.truth()] if with_truth else []
             carried = carried_labels(ep)
+        sidecar = steps_file(self.root, row["path"])
+        if steps is not None and sidecar is not None:
+            write_file(sidecar, steps)
         with self.catalog.batch():
             new = self.catalog.register(row)
             if new and truth and len(truth) == n_steps:
@@ -145,7 +173,7 @@ class Dataset:
             files = [f for f in sorted(self.episodes_dir.glob("*.mcap"))
                      if str(f.resolve().relative_to(self.root.resolve())) not in known]
             with new.batch():
-                for f in (progress(files) if progress and files else files):
+                for f in (progress(files, "registering") if progress and files else files):
                     try:
                         self.register(f)
                     except UserError as e:
@@ -169,6 +197,7 @@ class Dataset:
             vocabularies={t: max(cat.stage_chain(t)) for t in cat.stage_vocabulary_tasks()},
             missing=[r.id for r in cat.episodes() if not self.path_of(r).exists()])
         report["human_revisions"] = report["revisions"].get("human", 0)
+        report["steps_made"] = self.ensure_steps(progress)
         return report
 
     def _set_aside(self, live: Path) -> str | None:

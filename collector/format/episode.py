@@ -526,6 +526,17 @@ class Episode:
         return _spec_of(text, f"{self.path}#spec")
 
     @property
+    def file_stamp(self) -> tuple[int, int]:
+        """The file's size and modification time (ns) as opened: what data derived from it is keyed by."""
+        st = os.fstat(self._file.fileno())
+        return st.st_size, st.st_mtime_ns
+
+    def control_steps(self):
+        """The control steps without the media (collector.format.steps.ControlSteps), in one read."""
+        from .steps import read_steps
+        return read_steps(self)[0]
+
+    @property
     def start_ns(self) -> int:
         return self._summary.statistics.message_start_time
 
@@ -749,26 +760,27 @@ class Episode:
         streams = list(streams or self._kind)
         return self.read_many(streams, t_ns - int(seconds * 1e9), t_ns)
 
-    def actions(self) -> np.ndarray:
-        """The action id of every control step, in order (a spec of named actions)."""
-        msgs = [s.message for s in self.read("action")]
+    def actions(self, samples: list[Sample] | None = None) -> np.ndarray:
+        """The action id of every control step, in order (a spec of named actions). `samples`: /action as read
+        already (one read for several views of it)."""
+        msgs = [s.message for s in (self.read("action") if samples is None else samples)]
         if msgs and "action" not in msgs[0]:
             raise EpisodeError(f"{self.path}: its actions are continuous vectors, not named actions")
         return np.array([m["action"] for m in msgs], dtype=np.int64)
 
-    def action_values(self) -> np.ndarray:
+    def action_values(self, samples: list[Sample] | None = None) -> np.ndarray:
         """Every control step's action as a vector (n, D): the continuous action vector, or a named action's move
-        [dx_m, dy_m, dz_m, dphi_rad]."""
-        msgs = [s.message for s in self.read("action")]
+        [dx_m, dy_m, dz_m, dphi_rad]. `samples`: /action as read already."""
+        msgs = [s.message for s in (self.read("action") if samples is None else samples)]
         rows = [m.get("values", m.get("move", ())) for m in msgs]
         width = max((len(r) for r in rows), default=0)
         if any(len(r) != width for r in rows):
             raise EpisodeError(f"{self.path}: /action vectors of different lengths")
         return np.array(rows, np.float64).reshape(len(rows), width)
 
-    def vectors(self, stream: str) -> tuple[np.ndarray, np.ndarray]:
-        """A vector stream whole: (log times, values (n, D))."""
-        samples = self.read(stream)
+    def vectors(self, stream: str, samples: list[Sample] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """A vector stream whole: (log times, values (n, D)). `samples`: the stream as read already."""
+        samples = self.read(stream) if samples is None else samples
         if self.kind(stream) != "vector":
             raise EpisodeError(f"{self.path}: /{stream} is a {self.kind(stream)} stream, not a vector")
         rows = [s.message["values"] for s in samples]

@@ -219,26 +219,18 @@ def direction(v: np.ndarray, still: float) -> tuple[np.ndarray, np.ndarray]:
 
 # ---------------------------------------------------------------- an episode's primitives
 
-def state_at_steps(ep) -> np.ndarray | None:
-    """The /state vector in force at each control step (the newest at or before it), or None without one."""
-    if "state" not in ep.streams or not ep.streams["state"].count:
-        return None
-    t_state, states = ep.vectors("state")
-    at = np.maximum(np.searchsorted(t_state, ep.times("action").astype(np.int64), side="right") - 1, 0)
-    return states[at]
-
-
-def episode_primitives(spec, ep, cfg: PrimitiveConfig = PrimitiveConfig()) -> Primitives:
-    """The primitives of an open episode under a spec: its named actions, or those of its action vectors."""
+def episode_primitives(spec, steps, cfg: PrimitiveConfig = PrimitiveConfig()) -> Primitives:
+    """The primitives of an episode's control steps (collector.format.steps: Dataset.control_steps,
+    Episode.control_steps) under a spec: its named actions, or those of its action vectors."""
     if spec.discrete:
-        return Primitives(ep.actions(), spec.vocabulary.names, spec.vocabulary.descriptions)
-    values = ep.action_values()
+        return Primitives(steps.actions(), spec.vocabulary.names, spec.vocabulary.descriptions)
+    values = steps.action_values()
     if values.shape[1] != spec.action_vector.size:
-        raise EpisodeError(f"{ep.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
+        raise EpisodeError(f"{steps.path}: /action vectors of {values.shape[1]} values; task {spec.name}'s [action] "
                            f"names {spec.action_vector.size}")
-    states = state_at_steps(ep) if spec.state is not None else None
+    states = steps.state() if spec.state is not None else None   # the state in force at each step
     if states is not None and states.shape[1] != spec.state.size:
-        raise EpisodeError(f"{ep.path}: /state vectors of {states.shape[1]} values; task {spec.name}'s [state] "
+        raise EpisodeError(f"{steps.path}: /state vectors of {states.shape[1]} values; task {spec.name}'s [state] "
                            f"names {spec.state.size}")
     return vector_primitives(spec, values, states, cfg)
 

@@ -75,7 +75,7 @@ def test_a_known_trajectory_gives_its_moves_as_runs(arm_ds, capsys):
     _, expected = known_trajectory()
     spec = load_task(SO101)
     with Episode(arm_ds.path_of(arm_ds.catalog.episode("known"))) as ep:
-        prims = episode_primitives(spec, ep)
+        prims = episode_primitives(spec, ep.control_steps())
     got = prims.runs()
     assert [name for name, _, _ in got] == [name for name, _ in expected], prims.text()
     # each run starts within a few steps of the truth: the slow start of a minimum-jerk move reads as still
