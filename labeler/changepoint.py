@@ -399,8 +399,8 @@ def episode_sensor_features(steps: ControlSteps, spec) -> tuple[np.ndarray, list
 
 
 def changepoint_labels(steps: ControlSteps, spec, actions, cfg: ChangepointConfig = ChangepointConfig()):
-    """Labels of an episode from its control steps (Dataset.control_steps, Episode.control_steps), and the
-    revision's info."""
+    """Labels of an episode from its control steps (Dataset.control_steps, or collector.format.steps.control_steps
+    of an open episode), and the revision's info."""
     if not spec.discrete:
         return vector_labels(steps, spec, cfg)
     names, sens = (["moves"], step_moves(steps, spec, cfg.within_weight)) if cfg.moves else (["actions"], None)

@@ -263,10 +263,11 @@ def cmd_primitives(args):
 
     from collector import Episode, load_task
     from collector.format.primitives import episode_primitives
+    from collector.format.steps import control_steps
     path = _episode_file(Path(args.episode), args.episode_id)
     with Episode(path) as ep:
         spec = load_task(args.task) if args.task else ep.spec
-        prims = episode_primitives(spec, ep.control_steps())
+        prims = episode_primitives(spec, control_steps(ep))
         times = ep.times("action").astype(np.int64)
         eid = ep.meta.get("episode_id") or path.stem
     t0 = int(times[0]) if len(times) else 0

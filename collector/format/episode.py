@@ -531,11 +531,6 @@ class Episode:
         st = os.fstat(self._file.fileno())
         return st.st_size, st.st_mtime_ns
 
-    def control_steps(self):
-        """The control steps without the media (collector.format.steps.ControlSteps), in one read."""
-        from .steps import read_steps
-        return read_steps(self)[0]
-
     @property
     def start_ns(self) -> int:
         return self._summary.statistics.message_start_time

@@ -220,8 +220,8 @@ def direction(v: np.ndarray, still: float) -> tuple[np.ndarray, np.ndarray]:
 # ---------------------------------------------------------------- an episode's primitives
 
 def episode_primitives(spec, steps, cfg: PrimitiveConfig = PrimitiveConfig()) -> Primitives:
-    """The primitives of an episode's control steps (collector.format.steps: Dataset.control_steps,
-    Episode.control_steps) under a spec: its named actions, or those of its action vectors."""
+    """The primitives of an episode's control steps (collector.format.steps: Dataset.control_steps, or control_steps
+    of an open episode) under a spec: its named actions, or those of its action vectors."""
     if spec.discrete:
         return Primitives(steps.actions(), spec.vocabulary.names, spec.vocabulary.descriptions)
     values = steps.action_values()

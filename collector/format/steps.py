@@ -100,6 +100,11 @@ class ControlSteps:
         return _spec_of(self.spec_text, f"{self.path}#spec")
 
 
+def control_steps(ep: Episode) -> ControlSteps:
+    """An open episode's control steps, read from its file (one read of /action and /state)."""
+    return read_steps(ep)[0]
+
+
 def read_steps(ep: Episode, also=()) -> tuple[ControlSteps, dict[str, list[Sample]]]:
     """An episode's control steps, and the samples of the streams named in `also` that it has, in one read."""
     stamp = ep.file_stamp

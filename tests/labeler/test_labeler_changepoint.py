@@ -8,6 +8,7 @@ import pytest
 from labeler_testkit import SIM_SMALL, ids, seq
 
 from collector import Dataset, Episode, load_task
+from collector.format.steps import control_steps
 from collector.record.synthetic import make_episode, pick_and_place
 from labeler.changepoint import (ChangepointConfig, changepoint_labels, direction, label_dataset, optimal_partition,
                                  segment, segment_vectors, velocity)
@@ -84,7 +85,7 @@ def test_changepoint_is_the_default_for_continuous_actions(tmp_path):
     # without a state, and without a named gripper, it still cuts (the joints' direction alone)
     plain = replace(spec, state=None, action_vector=replace(spec.action_vector, gripper=None))
     with Episode(ds.path_of(ds.catalog.episode("pick-1"))) as ep:
-        labels, info = changepoint_labels(ep.control_steps(), plain, None)
+        labels, info = changepoint_labels(control_steps(ep), plain, None)
     assert info["features"] == ["direction"] and sorted(set(labels.tolist())) == [0, 1, 2, 3]
     ds.close()
 

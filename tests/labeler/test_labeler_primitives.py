@@ -12,6 +12,7 @@ from labeler_testkit import POURING, ids
 from collector import Dataset, Episode, SpecError, load_task, parse_task
 from collector.cli import main
 from collector.format.primitives import PrimitiveConfig, episode_primitives, vector_primitives
+from collector.format.steps import control_steps
 from collector.format.spec import spec_text
 from collector.format.stages import rule_boundaries
 from collector.record.synthetic import make_episode, pick_and_place, pick_and_place_spec
@@ -75,7 +76,7 @@ def test_a_known_trajectory_gives_its_moves_as_runs(arm_ds, capsys):
     _, expected = known_trajectory()
     spec = load_task(SO101)
     with Episode(arm_ds.path_of(arm_ds.catalog.episode("known"))) as ep:
-        prims = episode_primitives(spec, ep.control_steps())
+        prims = episode_primitives(spec, control_steps(ep))
     got = prims.runs()
     assert [name for name, _, _ in got] == [name for name, _ in expected], prims.text()
     # each run starts within a few steps of the truth: the slow start of a minimum-jerk move reads as still

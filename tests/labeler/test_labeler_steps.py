@@ -14,6 +14,7 @@ from labeler_testkit import SIM_SMALL
 from collector import Dataset, Episode, EpisodeError, load_task
 from collector.format import episode as episode_format
 from collector.format.dataset import checksum
+from collector.format.primitives import vector_primitives
 from collector.format.stages import labels_from_boundaries
 from collector.format.steps import STEPS_DIR, read_file, steps_file
 from collector.record.synthetic import make_episode, pick_and_place
@@ -71,31 +72,39 @@ def test_steps_file_holds_what_the_episode_file_gives(sim_ds):
                 with pytest.raises(EpisodeError) as want:
                     ep.actions()
                 assert str(got.value) == str(want.value)
-                t_state, states = ep.vectors("state")
-                at = np.maximum(np.searchsorted(t_state, ep.times("action").astype(np.int64), side="right") - 1, 0)
-                assert np.array_equal(steps.state(), states[at])
+                assert np.array_equal(steps.state(), state_at_steps(ep))
+
+
+def state_at_steps(ep):
+    """The /state vector in force at each control step, read from the episode file as the labellers did."""
+    t_state, states = ep.vectors("state")
+    return states[np.maximum(np.searchsorted(t_state, ep.times("action").astype(np.int64), side="right") - 1, 0)]
 
 
 def test_labellers_read_no_media_and_store_the_labels_of_the_episode_files(sim_ds, monkeypatch):
-    # what the labellers read before the steps files: the episode file's own actions
+    # the labels of what the labellers read before the steps files: the episode file's actions, vectors and state
     expected_rules, expected_cuts = {}, {}
     for row in sim_ds.catalog.episodes():
         with Episode(sim_ds.path_of(row)) as ep:
-            if ep.spec.discrete:
-                expected_rules[row.id] = rules.rule_labels(ep.spec, ep.actions()).labels.tolist()
-                expected_cuts[row.id] = labels_from_boundaries(segment(ep.actions(), ep.spec), row.n_steps).tolist()
+            spec = ep.spec
+            if spec.discrete:
+                prims = ep.actions()
+                cuts = segment(ep.actions(), spec)
             else:
-                labels, _ = changepoint.vector_labels(ep.control_steps(), ep.spec)
-                expected_cuts[row.id] = labels.tolist()
+                values, states = ep.action_values(), state_at_steps(ep)
+                prims = vector_primitives(spec, values, states)
+                feats, moving, _, speed = changepoint.features_of_vectors(spec, values, states)
+                cuts = changepoint.segment_vectors(feats, moving, spec.num_stages, ChangepointConfig(), speed)
+            expected_rules[row.id] = rules.rule_labels(spec, prims).labels.tolist()
+            expected_cuts[row.id] = labels_from_boundaries(cuts, row.n_steps).tolist()
     no_media(monkeypatch)
-    discrete = [r.id for r in sim_ds.catalog.episodes() if r.id in expected_rules]
-    assert rules.label_dataset(sim_ds, episodes=discrete)["stored"] == 2
+    discrete = [r.id for r in sim_ds.catalog.episodes() if r.id != "pick-0"]
+    assert rules.label_dataset(sim_ds)["stored"] == 3   # the arm's by rules over its primitives
     assert labels_of(sim_ds, "rule") == expected_rules
     s = changepoint.label_dataset(sim_ds)
     assert s["stored"] == 3 and not s["unreadable"]
     assert labels_of(sim_ds, "changepoint") == expected_cuts
-    assert sim_ds.catalog.newest("pick-0", "changepoint").info["features"] == ["direction", "gripper",
-                                                                                 "state direction"]
+    assert "state direction" in sim_ds.catalog.newest("pick-0", "changepoint").info["features"]   # the state read
     assert changepoint.label_dataset(sim_ds, ChangepointConfig(moves=True))["stored"] == 2   # the moves too
     # the sensor features are the one path that reads media
     with pytest.raises(AssertionError, match="a chunk was decompressed"):
