@@ -290,8 +290,7 @@ def propose(ds, task: str, backend_cfg: BackendConfig, cfg: ProposeConfig = Prop
                 "runs": len(m.names), **{k: v for k, v in record.items() if k != "answer"}, "fallback": steps is None}
         if steps is None:
             from .changepoint import changepoint_labels
-            with Episode(ds.path_of(target.row)) as ep:
-                labels, cp = changepoint_labels(ep, replace(target.spec, stages=tuple(names)), target.actions)
+            labels, cp = changepoint_labels(target.steps, replace(target.spec, stages=tuple(names)), target.actions)
             info.update(fallback_method="changepoint", boundaries=cp["boundaries"])
         else:
             labels = labels_from_boundaries(steps, m.n_steps)
