@@ -52,6 +52,8 @@ VIEWS = ("t_ns", "actions", "values", "moves", "state")
 
 @dataclass(eq=False)
 class ControlSteps:
+    """What labelling reads of one episode, per control step (see the module's docstring). A view the episode cannot
+    give raises the Episode's own EpisodeError, naming the episode file."""
     path: Path                    # the episode file
     stamp: tuple[int, int]        # its size and modification time (ns) when read
     views: dict[str, np.ndarray]  # the VIEWS the episode gives
