@@ -10,7 +10,7 @@ synthetic source also the write speed (one thread, as fast as it goes: real-time
 different places, opening the file + reading a 1 s window of every stream (median) and decoding that window's
 images. Targets: total >= 4x smaller, colour >= 40 dB, depth within its bound (the default's: 2 mm),
 open + 1 s window <= 20 ms. The synthetic frames' per-pixel colour noise caps any 4:2:0 codec near 32 dB
-(bench/encodings.py), JPEG included, so the 40 dB figure is read on the simulator's frames.
+(bench/encoding_study.py), JPEG included, so the 40 dB figure is read on the simulator's frames.
 """
 from __future__ import annotations
 

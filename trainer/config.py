@@ -295,7 +295,6 @@ def check(cfg: RunConfig):
         raise UserError("train.select rollout: needs train.rollouts, at least 1 episode per setting")
     if tc.rollout_decoding and tc.rollouts < 1:
         raise UserError("train.rollout_decoding: how the rollouts act; needs train.rollouts")
-    from .evaluate import DECODING, EvalConfig
     unknown = sorted(set(tc.rollout_decoding) - set(DECODING))
     if unknown:
         raise UserError(f"train.rollout_decoding: {unknown[0]!r} is not a decoding field; choose from "
@@ -303,6 +302,52 @@ def check(cfg: RunConfig):
     hints = typing.get_type_hints(EvalConfig)
     tc.rollout_decoding = {k: coerce(v, hints[k], f"train.rollout_decoding.{k}", "config")
                            for k, v in tc.rollout_decoding.items()}
+
+
+# ---------------------------------------------------------------- evaluation (msbot eval, training's rollouts)
+
+@dataclass
+class EvalConfig:
+    episodes: int = 10                 # per setting
+    seed: int = 10_000                 # episode k of every setting uses seed + k (demonstrations use small seeds)
+    params: dict = field(default_factory=dict)      # task parameters to fix; the others take every allowed value
+    distractor: str | None = None      # color | clutter
+    test_range: bool = False           # initial conditions from the spec's [test_sim] (the paper's test distribution)
+    sim_params: dict = field(default_factory=dict)  # overrides of the demonstrations' simulator configuration
+    max_seconds: float | None = None   # time limit; None: 1.5 x the longest demonstration (at least 20 s)
+    name: str | None = None            # RUN/eval/<name>; None: from the options
+    checkpoint: str = "best"           # best | last
+    device: str = "cpu"
+    precision: str = "auto"            # encoders' arithmetic at inference: auto | fp32 | bf16 (trainer/infer.py)
+    history_keep: int | None = None    # MS-Bot reads only its last K actions (0: none); None: all, as trained
+    temperature: float = 0.0           # 0: act by argmax (the paper); T > 0: draw from softmax(logits / T)
+    prior_correction: float = 0.0      # tau: act on logits - tau * log(trained / raw action frequency) (infer.py)
+    prior_by: str = "all"              # those frequencies over every sample, or per stage the decision is taken in
+    # per stage the decision is taken in (the stage the spec's rules give the actions so far), a temperature that
+    # replaces `temperature` there: {"aligning": 0} aims by argmax and still draws the pour's nudges
+    stage_temperature: dict[str, float] = field(default_factory=dict)
+    # ... and a prior correction that replaces `prior_correction` there: {"aligning": 0} aims on the logits as
+    # trained (the onset weight's bias toward stopping left in) and corrects the rest
+    stage_prior: dict[str, float] = field(default_factory=dict)
+    # where the five decoding fields above came from, written into the results: a preset (argmax, table), a file,
+    # and any --set after it; None: set one by one (the API, training's rollouts)
+    decoding: str | None = None
+
+    def default_name(self) -> str:
+        parts = ["last" if self.checkpoint == "last" else "", self.distractor or "",
+                 "test-range" if self.test_range else "",
+                 f"history{self.history_keep}" if self.history_keep is not None else "",
+                 f"temperature{self.temperature:g}" if self.temperature else "",
+                 f"prior{self.prior_correction:g}" if self.prior_correction else "",
+                 "by-stage" if self.prior_correction and self.prior_by == "stage" else "",
+                 "-".join(f"{s}T{v:g}" for s, v in sorted(self.stage_temperature.items())),
+                 "-".join(f"{s}P{v:g}" for s, v in sorted(self.stage_prior.items())),
+                 "-".join(f"{k}{v}" for k, v in sorted(self.params.items()))]
+        return "-".join(p for p in parts if p) or "default"
+
+
+# EvalConfig's fields that say how the policy picks its action from the logits (TrainConfig.rollout_decoding's keys)
+DECODING = ("temperature", "prior_correction", "prior_by", "stage_temperature", "stage_prior")
 
 
 def to_toml(cfg: RunConfig, header: str = "") -> str:

@@ -10,7 +10,7 @@
            delta[:step_mm=1]        msbot.CompressedDepth        left-neighbour residuals + zstd (depth_codec);
                                                                  step_mm > 1 keeps every pixel within step_mm // 2
 
-The defaults (DEFAULTS) come from bench/encodings.py and bench/episode_io.py: colour and tactile as h264 (colour at
+The defaults (DEFAULTS) come from bench/encoding_study.py and bench/episode_io.py: colour and tactile as h264 (colour at
 crf 23 and tactile at crf 12 keep every frame >= 40 dB PSNR against the raw simulator frames; today's JPEG q90 keeps
 tactile at 39.3), depth in 5 mm steps (within 2 mm, below the few-mm noise of a RealSense at 1 m; 3 mm steps keep
 1 mm, `delta` alone is exact). A channel's metadata names its encoding ("msbot.encoding") and, for video, its GOP

@@ -2,7 +2,7 @@
 
 Each pixel is stored as its difference from its left neighbour (the first column: from the pixel above), plus 128
 so that small differences leave the high byte 0; the low bytes and then the high bytes go to zstd as two planes.
-On sensor noise that halves the bytes of plain zstd (bench/encodings.py: 4.9x vs 1.9x on the synthetic source).
+On sensor noise that halves the bytes of plain zstd (bench/encoding_study.py: 4.9x vs 1.9x on the synthetic source).
 `step_mm` > 1 stores depth in steps of that size, rounded: with 3 mm steps every pixel is within 1 mm of the
 original and the ratio rises to 7.8x. Frames stay independent (no keyframes needed).
 """

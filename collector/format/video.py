@@ -4,7 +4,7 @@ and Rerun's `VideoStream` takes it.
 
 Every GOP is closed and one second long: a reader decodes any frame from the nearest keyframe before it (at most one
 second of frames), and a file cut by a crash loses at most the GOP being written. x264 runs at preset ultrafast with
-zerolatency (one packet out per frame in, nothing held back) on one thread; bench/encodings.py has the figures.
+zerolatency (one packet out per frame in, nothing held back) on one thread; bench/encoding_study.py has the figures.
 """
 from __future__ import annotations
 

@@ -76,7 +76,7 @@ def units(kind: str, value) -> int:
 
 # ---------------------------------------------------------------- disk space
 
-# Bytes written per raw byte, measured and rounded up generously (bench/encodings.py): JPEG q90, h264 on a noisy
+# Bytes written per raw byte, measured and rounded up generously (bench/encoding_study.py): JPEG q90, h264 on a noisy
 # camera, depth through chunk zstd-1 alone and through the residual coding.
 BYTES_PER_UNIT = {"jpeg": 0.15, "h264": 0.05, "raw": 0.5, "delta": 0.35}
 

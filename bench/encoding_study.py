@@ -1,7 +1,7 @@
 """Per-stream encodings for smaller episode files: today's JPEG and raw depth vs x264 and predicted depth.
 One thread, medians of 3 repeats, on the synthetic source and on raw simulator frames (middle of a scripted episode).
 
-    python bench/encodings.py [--frames 60] [--quick] [--task peg_insertion]     # --quick: 20 frames, 1 repeat
+    python bench/encoding_study.py [--frames 60] [--quick] [--task peg_insertion]     # --quick: 20 frames, 1 repeat
 
 Colour (rgb 640x480 @30 Hz, tactile 400x300 @15 Hz): JPEG at IMAGE_QUALITY (today) vs libx264 ultrafast zerolatency
 crf 23/18 (yuv420p, closed 1 s GOPs, no B-frames): bytes per stream second, encode/decode ms per frame (RGB<->YUV
