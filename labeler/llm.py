@@ -1,5 +1,10 @@
 """The LLM labeler: prompt, ask, check, ask again with the error, or fall back to the rules (flagged).
 
+Two modes (PromptConfig.mode): `indices`, the model points at run (or step) indices; `candidates`, change points
+propose candidate boundaries (labeler/candidates.py) and the model picks the one where each stage begins. Backends
+constrain decoding to valid replies (prompt.Answer), so a reply out of range cannot be produced where the backend
+honours the constraint; every reply is still checked.
+
 An invalid labelling is never stored: every stored `llm` revision is either a checked answer expanded to steps or
 the rule labels with info {"fallback": true, "errors": [...]}. Replies are cached by prompt hash inside the dataset
 (labels/llm-cache/<sha256>.json), so a re-run costs nothing; token usage and cost go into each revision's info.
@@ -17,17 +22,19 @@ import numpy as np
 
 from collector import Episode, UserError
 from collector.format.atomic import write_text
+from collector.format.primitives import Primitives, episode_primitives
 from collector.format.stages import labels_from_boundaries
 
 from .backends import BackendConfig, BackendError, ModelCrashed, Reply, make_backend, price_of
+from .candidates import propose
 from .prompt import (
     Example,
     InvalidAnswer,
     Prompt,
     PromptConfig,
+    as_answer,
     build_prompt,
     example_usable,
-    parse_answer,
     retry_messages,
 )
 from .rules import rule_labels
@@ -54,8 +61,11 @@ class ReplyCache:
         self._lock = threading.Lock()
 
     @staticmethod
-    def key(backend_name: str, messages: list[dict], schema: dict, max_tokens: int) -> str:
-        doc = {"backend": backend_name, "messages": messages, "schema": schema, "max_tokens": max_tokens}
+    def key(backend_name: str, messages: list[dict], answer, max_tokens: int) -> str:
+        answer = as_answer(answer)
+        doc = {"backend": backend_name, "messages": messages, "schema": answer.schema, "max_tokens": max_tokens}
+        if answer.grammar is not None:
+            doc["grammar"] = answer.grammar
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
     def get(self, key: str) -> Reply | None:
@@ -90,12 +100,12 @@ def ask(prompt: Prompt, backend, cache: ReplyCache, retries: int) -> tuple[list[
              "billed_prompt_tokens": 0, "billed_completion_tokens": 0}
     first_key = None
     for attempt in range(1 + max(0, retries)):
-        key = cache.key(backend.name, messages, prompt.schema, backend.cfg.max_tokens)
+        key = cache.key(backend.name, messages, prompt.answer, backend.cfg.max_tokens)
         first_key = first_key or key
         reply = cache.get(key)
         if reply is None:
             try:
-                reply = backend.complete(messages, prompt.schema)
+                reply = backend.complete(messages, prompt.answer)
             except ModelCrashed as e:   # asking again would crash again: this episode falls back to the rules
                 errors.append(f"attempt {attempt + 1}: {e}")
                 return None, {"attempts": attempt + 1, "errors": errors, "usage": usage, "prompt_sha256": first_key,
@@ -116,16 +126,35 @@ def ask(prompt: Prompt, backend, cache: ReplyCache, retries: int) -> tuple[list[
                 raise InvalidAnswer(f"the model gave no answer ({(reply.refusal or 'empty reply')[:120]})")
             steps = prompt.steps(reply.text)
             return steps, {"attempts": attempt + 1, "errors": errors, "usage": usage, "prompt_sha256": first_key,
-                           "answer": parse_answer(reply.text)}
+                           "answer": prompt.answer.parse(reply.text)}
         except InvalidAnswer as e:
             errors.append(f"attempt {attempt + 1}: {e}")
-            messages = retry_messages(messages, reply.text, str(e))
+            messages = retry_messages(messages, reply.text, str(e), prompt.answer_form)
     return None, {"attempts": 1 + max(0, retries), "errors": errors, "usage": usage, "prompt_sha256": first_key}
 
 
+def symbols_of(target: Target) -> Primitives:
+    """The target's per-step symbols: its primitives (for a spec of named actions, the actions themselves)."""
+    return target.primitives
+
+
+def make_prompt(target: Target, example: Example, config: PromptConfig) -> Prompt:
+    """The prompt for a target; in candidates mode with the change points' candidates of it and of the example."""
+    sym = symbols_of(target)
+    cands = ex_cands = None
+    if config.mode == "candidates":
+        if not target.spec.discrete:
+            raise UserError(f"{target.spec.path}: candidates mode needs named actions for now (the change points "
+                            "it proposes from cut named actions); use --mode indices")
+        cands = propose(target.spec, sym.ids, config.extra_stages)
+        ex_cands = propose(target.spec, example.ids, config.extra_stages)
+    return build_prompt(target.spec, sym.ids, sym.names, sym.descriptions, example, config, cands, ex_cands)
+
+
 def label_target(target: Target, example: Example, backend, cfg: LLMConfig, cache: ReplyCache) -> Outcome:
-    spec, n = target.spec, len(target.actions)
-    prompt = build_prompt(spec, target.actions, example, cfg.prompt)
+    spec = target.spec
+    prompt = make_prompt(target, example, cfg.prompt)
+    n = prompt.n_steps
     steps, record = ask(prompt, backend, cache, cfg.retries)
     if cfg.price:
         price = cfg.price
@@ -135,9 +164,14 @@ def label_target(target: Target, example: Example, backend, cfg: LLMConfig, cach
         price = price_of(backend.model)
     u = record["usage"]
     cost = (u["billed_prompt_tokens"] * price[0] + u["billed_completion_tokens"] * price[1]) / 1e6 if price else 0.0
-    info = {"backend": backend.name, "compressed": cfg.prompt.compress, "numbered": cfg.prompt.numbered,
-            "items": prompt.n_items, "example": {"episode": example.episode_id, "source": example.source},
+    info = {"backend": backend.name, "mode": prompt.mode, "compressed": cfg.prompt.compress,
+            "numbered": cfg.prompt.numbered, "items": prompt.n_items,
+            "example": {"episode": example.episode_id, "source": example.source},
             **record, "cost_usd": round(cost, 6), "price_known": price is not None, "fallback": steps is None}
+    if prompt.mode == "candidates":   # what was proposed (steps and names), and which were chosen (numbered from 1)
+        info["candidates"] = prompt.candidates
+        info["candidate_names"] = list(prompt.answer.names)
+        info["choice"] = record.get("answer")
     if steps is None:
         fb = rule_labels(spec, target.actions, cfg.rules)
         info.update(fallback_rules=fb.rules, boundaries=fb.boundaries)
@@ -151,20 +185,22 @@ def label_target(target: Target, example: Example, backend, cfg: LLMConfig, cach
 def example_from_episode(ds, row, rules: str | None = None) -> Example:
     """An episode as an example: its newest human labels, else its newest rule labels, else rules computed now."""
     target = load_target(ds, row)
+    sym = symbols_of(target)
     for source in ("human", "rule"):
         rev = ds.catalog.newest(row.id, source)
         labels = ds.catalog.labels_in(rev, 0) if rev is not None else None   # in the spec's stages, or none
         if labels is not None:
-            return Example(row.id, target.actions, np.asarray(labels), source)
+            return Example(row.id, sym, np.asarray(labels), source)
     r = rule_labels(target.spec, target.actions, rules)
-    return Example(row.id, target.actions, r.labels, f"rules:{r.rules} (computed)")
+    return Example(row.id, sym, r.labels, f"rules:{r.rules} (computed)")
 
 
 def example_from_file(path, rules: str | None = None) -> Example:
     with Episode(path) as ep:
-        actions, spec, eid = ep.actions(), ep.spec, ep.meta.get("episode_id") or Path(path).stem
-    r = rule_labels(spec, actions, rules)
-    return Example(eid, actions, r.labels, f"rules:{r.rules} (computed)")
+        spec, eid = ep.spec, ep.meta.get("episode_id") or Path(path).stem
+        prims = episode_primitives(spec, ep)
+    r = rule_labels(spec, prims.ids, rules)
+    return Example(eid, prims, r.labels, f"rules:{r.rules} (computed)")
 
 
 class ExamplePicker:
@@ -199,7 +235,7 @@ class ExamplePicker:
                 continue
             if ex is None:
                 ex = item[1] = example_from_episode(self.ds, row, self.rules)
-            if len(ex.labels) == len(ex.actions) and example_usable(ex, target.spec.num_stages):
+            if len(ex.labels) == len(ex.ids) and example_usable(ex, target.spec.num_stages):
                 return ex
         raise UserError(f"{self.ds.root}: no other {target.row.task} episode with usable labels to show the model "
                         "as an example; record or label another one, or pass --example EPISODE.mcap")

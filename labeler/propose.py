@@ -34,7 +34,7 @@ from collector.format.stages import labels_from_boundaries
 
 from .backends import BackendConfig, BackendError, ModelCrashed, make_backend
 from .llm import CACHE_DIR, ReplyCache, ask
-from .prompt import InvalidAnswer, Prompt, PromptConfig, answer_schema
+from .prompt import Answer, InvalidAnswer, Prompt, PromptConfig, increasing_bounds
 from .store import load_target, select_rows, store
 
 SYSTEM = "You name the stages of robot demonstrations and find where they begin. You answer with JSON only."
@@ -189,7 +189,9 @@ def boundary_prompt(spec, text: str, motion: Motion, names) -> Prompt:
         f"between 1 and {n_items - 1}: the run where {', '.join(names[1:])} begin.",
     ])
     messages = [{"role": "system", "content": SYSTEM}, {"role": "user", "content": user}]
-    return Prompt(messages, answer_schema(S - 1), motion.starts, motion.n_steps, S, PromptConfig(numbered=True))
+    answer = Answer(increasing_bounds(1, n_items - 1, S - 1))   # each run index within its bounds
+    return Prompt(messages, answer, motion.starts, 0, motion.n_steps, S, PromptConfig(numbered=True), "indices",
+                  n_items)
 
 
 def ask_stages(messages, count, backend, cache: ReplyCache, retries: int) -> tuple[tuple[str, ...] | None, dict]:

@@ -1,6 +1,7 @@
-"""Run-length encoding of action sequences as the paper's `[action*num, ...]` text.
+"""Run-length encoding of per-step symbol sequences as the paper's `[name*num, ...]` text.
 
-A run is a maximal stretch of one repeated action. The compressed sequence lets a language model point at stage
+A sequence is any per-step symbol: a task's named actions, or the motion primitives of a task whose actions are
+continuous vectors (collector.format.primitives.Primitives): one id per step, and the name of each id. A run is a maximal stretch of one repeated symbol. The compressed sequence lets a language model point at stage
 boundaries by run index instead of counting hundreds of steps (the paper's 95.68% -> 99.65%).
 """
 from __future__ import annotations
@@ -15,15 +16,15 @@ from collector.errors import UserError
 
 @dataclass(frozen=True)
 class Run:
-    action: int   # action id
+    symbol: int   # symbol id
     count: int    # how many steps in a row
     start: int    # index of the run's first step
 
 
-def encode(actions, cuts=()) -> list[Run]:
-    """The runs of an action-id sequence. Steps in `cuts` always start a new run (used to keep an example's stage
+def encode(ids, cuts=()) -> list[Run]:
+    """The runs of a symbol-id sequence. Steps in `cuts` always start a new run (used to keep an example's stage
     boundaries on run starts)."""
-    a = np.asarray(actions, dtype=np.int64)
+    a = np.asarray(ids, dtype=np.int64)
     if len(a) == 0:
         return []
     starts = np.flatnonzero(np.r_[True, a[1:] != a[:-1]])
@@ -34,10 +35,10 @@ def encode(actions, cuts=()) -> list[Run]:
 
 
 def decode(runs) -> np.ndarray:
-    """The action ids the runs stand for."""
+    """The symbol ids the runs stand for."""
     if not runs:
         return np.zeros(0, np.int64)
-    return np.repeat([r.action for r in runs], [r.count for r in runs]).astype(np.int64)
+    return np.repeat([r.symbol for r in runs], [r.count for r in runs]).astype(np.int64)
 
 
 def run_starts(runs, n_steps: int) -> np.ndarray:
@@ -45,16 +46,18 @@ def run_starts(runs, n_steps: int) -> np.ndarray:
     return np.array([r.start for r in runs] + [n_steps], dtype=np.int64)
 
 
-def format_runs(runs, spec, numbered: bool = False) -> str:
-    """`[x-*12, hold*3, ...]` with the spec's action names (`[0:x-*12, 1:hold*3, ...]` when numbered)."""
-    items = [f"{spec.action(r.action).name}*{r.count}" for r in runs]
-    return _bracket(items, numbered)
+def run_text(run: Run, names) -> str:
+    return f"{names[run.symbol]}*{run.count}"
 
 
-def format_steps(actions, spec, numbered: bool = False) -> str:
-    """The uncompressed sequence: one action name per step."""
-    names = {a.id: a.name for a in spec.actions}
-    return _bracket([names[int(a)] for a in actions], numbered)
+def format_runs(runs, names, numbered: bool = False) -> str:
+    """`[x-*12, hold*3, ...]` with the symbols' names (`[0:x-*12, 1:hold*3, ...]` when numbered)."""
+    return _bracket([run_text(r, names) for r in runs], numbered)
+
+
+def format_steps(ids, names, numbered: bool = False) -> str:
+    """The uncompressed sequence: one name per step."""
+    return _bracket([names[int(a)] for a in ids], numbered)
 
 
 def _bracket(items, numbered: bool) -> str:
@@ -66,25 +69,25 @@ def _bracket(items, numbered: bool) -> str:
 _ITEM = re.compile(r"^(?:(\d+):)?(.+?)(?:\*(\d+))?$")
 
 
-def parse_runs(text: str, spec) -> list[Run]:
+def parse_runs(text: str, names) -> list[Run]:
     """Read `[name*num, ...]` (or plain names, numbered or not) back into runs; adjacent equal items merge."""
     body = text.strip()
     if not (body.startswith("[") and body.endswith("]")):
         raise UserError(f"action sequence {text[:40]!r}: expected [action*num, ...]")
     body = body[1:-1].strip()
-    ids = {a.name: a.id for a in spec.actions}
+    ids = {name: i for i, name in enumerate(names)}
     out: list[Run] = []
     step = 0
     for item in ([x.strip() for x in body.split(",")] if body else []):
         m = _ITEM.match(item)
         name, count = (m.group(2), int(m.group(3) or 1)) if m else (item, 1)
         if name not in ids:
-            raise UserError(f"action sequence: unknown action {name!r} (known: {', '.join(ids)})")
+            raise UserError(f"action sequence: unknown action {name!r} (known: {', '.join(names)})")
         if count < 1:
             raise UserError(f"action sequence: {item!r} repeats an action {count} times")
-        if out and out[-1].action == ids[name]:
+        if out and out[-1].symbol == ids[name]:
             last = out.pop()
-            out.append(Run(last.action, last.count + count, last.start))
+            out.append(Run(last.symbol, last.count + count, last.start))
         else:
             out.append(Run(ids[name], count, step))
         step += count

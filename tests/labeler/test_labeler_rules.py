@@ -78,18 +78,18 @@ def test_score_counts_frames_and_boundary_errors():
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.integers(0, 4), max_size=300), st.sets(st.integers(0, 300), max_size=5))
 def test_run_length_encoding_round_trips(actions, cuts):
-    spec = load_task("pouring")
+    names = load_task("pouring").vocabulary.names
     runs = encode(actions, cuts)
     assert decode(runs).tolist() == actions
     assert sum(r.count for r in runs) == len(actions)
     assert all(r.count >= 1 for r in runs)
     assert all(c in {r.start for r in runs} for c in cuts if 0 < c < len(actions))
     for numbered in (False, True):
-        assert decode(parse_runs(format_runs(runs, spec, numbered), spec)).tolist() == actions
-        assert decode(parse_runs(format_steps(actions, spec, numbered), spec)).tolist() == actions
+        assert decode(parse_runs(format_runs(runs, names, numbered), names)).tolist() == actions
+        assert decode(parse_runs(format_steps(actions, names, numbered), names)).tolist() == actions
     merged = encode(actions)
-    assert all(a.action != b.action for a, b in zip(merged, merged[1:]))
-    assert parse_runs(format_runs(runs, spec), spec) == merged
+    assert all(a.symbol != b.symbol for a, b in zip(merged, merged[1:]))
+    assert parse_runs(format_runs(runs, names), names) == merged
 
 
 @given(st.lists(st.integers(0, 50), min_size=3, max_size=3).map(sorted), st.integers(50, 80))
@@ -100,12 +100,14 @@ def test_boundaries_and_labels_invert_each_other(bounds, n):
 
 
 def test_run_text_format(pouring):
-    runs = encode(ids(pouring, seq(("x+", 3), ("hold", 1), ("phi-", 2))))
-    assert format_runs(runs, pouring) == "[x+*3, hold*1, phi-*2]"
-    assert format_runs(runs, pouring, numbered=True) == "[0:x+*3, 1:hold*1, 2:phi-*2]"
+    actions = ids(pouring, seq(("x+", 3), ("hold", 1), ("phi-", 2)))
+    names = pouring.vocabulary.names
+    runs = encode(actions)
+    assert format_runs(runs, names) == "[x+*3, hold*1, phi-*2]"
+    assert format_runs(runs, names, numbered=True) == "[0:x+*3, 1:hold*1, 2:phi-*2]"
     for bad in ("x+*3", "[jump*2]", "[x+*0]"):
         try:
-            parse_runs(bad, pouring)
+            parse_runs(bad, names)
         except UserError:
             continue
         raise AssertionError(f"{bad!r} parsed")
