@@ -2,13 +2,14 @@
 the symbols (a discrete spec's named actions, or the motion primitives of a continuous one), the stages, one
 labelled example demonstration and the target sequence, optionally run-length compressed.
 
-Two modes. `indices`: the model answers with stage boundaries as indices into the written sequence (runs when
-compressed, steps when not). `candidates`: change points propose numbered candidate boundaries, each shown with the
-runs before and after it, and the model answers which candidate starts each stage. Either way the answer is
-{"boundaries": [...]}, never a per-step list, and `Answer` says which replies are valid: per boundary the numbers
-allowed, and in candidates mode every increasing tuple. Each backend constrains decoding with it (a GBNF grammar
-for llama.cpp in process, a JSON schema with per-boundary bounds for servers and Anthropic, a strict schema for
-OpenAI), and `Prompt.steps` checks a reply all the same and maps it to step indices.
+Two modes. `indices`: the model answers {"boundaries": [...]}, stage boundaries as indices into the written
+sequence (runs when compressed, steps when not). `candidates`: change points propose candidate boundaries, each
+named by the symbol that starts there ("phi+ #1") and shown with its time and the runs before and after it, and the
+model answers {"<stage>": "<candidate>", ...} for each stage after the first. Never a per-step list. `Answer` and
+`Choice` say which replies are valid (per boundary the numbers allowed; in candidates mode every candidate tuple in
+time order), and each backend constrains decoding with them: a GBNF grammar for llama.cpp in process, a JSON schema
+with the bounds (or the candidates' names) for servers and Anthropic, a strict schema for OpenAI. `Prompt.steps`
+checks a reply all the same and maps it to step indices.
 """
 from __future__ import annotations
 
@@ -113,11 +114,15 @@ class Answer:
     def check(self, items: list[int]) -> None:
         if len(items) != self.count:
             raise InvalidAnswer(f"expected {self.count} boundaries, got {len(items)}")
-        for k, (b, (lo, hi)) in enumerate(zip(items, self.bounds)):
+        lo, hi = (min(b[0] for b in self.bounds), max(b[1] for b in self.bounds)) if self.bounds else (0, 0)
+        for b in items:   # the whole range first: the message a model can act on
             if not lo <= b <= hi:
-                raise InvalidAnswer(f"boundary {b} is outside {lo}..{hi} (boundary {k + 1} of {self.count})")
+                raise InvalidAnswer(f"boundary {b} is outside {lo}..{hi}")
         if not all(x < y if self.strict else x <= y for x, y in zip(items, items[1:])):
             raise InvalidAnswer(f"boundaries {items} must be {'strictly ' if self.strict else ''}increasing")
+        for k, (b, (a, z)) in enumerate(zip(items, self.bounds)):   # implied by the above where strict
+            if not a <= b <= z:
+                raise InvalidAnswer(f"boundary {b} is outside {a}..{z} (boundary {k + 1} of {self.count})")
 
 
 @dataclass(frozen=True)

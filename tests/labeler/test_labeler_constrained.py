@@ -15,7 +15,7 @@ from labeler.backends import BackendConfig, make_backend
 from labeler.candidates import propose
 from labeler.changepoint import segment
 from labeler.llm import ExamplePicker, LLMConfig, label_dataset, make_prompt
-from labeler.prompt import Answer, InvalidAnswer, PromptConfig, increasing_bounds, int_patterns
+from labeler.prompt import Answer, Choice, InvalidAnswer, PromptConfig, increasing_bounds, int_patterns
 from labeler.rules import label_dataset as rule_label_dataset
 from labeler.store import load_target
 from labeler_testkit import SIM_SMALL
@@ -70,7 +70,7 @@ def test_indices_grammar_bounds_each_boundary():
         assert all(lo <= b <= hi for b, (lo, hi) in zip(items, a.bounds)), r
     assert '{"boundaries": [25, 2, 3]}' not in replies
     a.check([1, 2, 22])
-    for bad, msg in (([25, 26, 27], "outside 1..20"), ([3, 2, 4], "strictly increasing"), ([1, 2], "expected 3")):
+    for bad, msg in (([25, 26, 27], "outside 1..22"), ([3, 2, 4], "strictly increasing"), ([1, 2], "expected 3")):
         with pytest.raises(InvalidAnswer, match=msg):
             a.check(bad)
     s = a.schema["properties"]["boundaries"]
@@ -80,12 +80,27 @@ def test_indices_grammar_bounds_each_boundary():
     assert strict["items"] == {"type": "integer", "minimum": 1, "maximum": 22} and strict["maxItems"] == 3
 
 
-def test_candidate_tuples_are_increasing_by_construction():
-    a = Answer(increasing_bounds(1, 7, 3), listed=True)
-    replies = {tuple(json.loads(r)["boundaries"]) for r in expand(a.grammar)}
+def test_candidate_choices_are_in_time_order_by_construction():
+    names = ("hold #1", "x+ #1", "phi- #1", "hold #2", "phi- #2", "phi+ #1", "hold #3")
+    c = Choice(("start_pouring", "holding_still", "end_pouring"), names)
+    replies = expand(c.grammar)
+    chosen = {tuple(names.index(json.loads(r)[s]) + 1 for s in c.stages) for r in replies}
     want = {(x, y, z) for x in range(1, 8) for y in range(1, 8) for z in range(1, 8) if x < y < z}
-    assert replies == want and len(want) == 35
-    assert [tuple(t) for t in a.schema["properties"]["boundaries"]["enum"]] == sorted(want)
+    assert chosen == want and len(replies) == 35
+    assert all(list(json.loads(r)) == list(c.stages) for r in replies)   # every stage, in order
+    assert c.parse('{"start_pouring": "phi- #1", "holding_still": "hold #2", "end_pouring": "phi+ #1"}') == [3, 4, 6]
+    for bad, msg in (('{"start_pouring": "phi- #1", "holding_still": "hold #1", "end_pouring": "phi+ #1"}',
+                      "time order"),
+                     ('{"start_pouring": "phi- #9", "holding_still": "hold #2", "end_pouring": "phi+ #1"}',
+                      "not one of"),
+                     ('{"start_pouring": "phi- #1"}', "no candidate for holding_still, end_pouring")):
+        with pytest.raises(InvalidAnswer, match=msg):
+            c.parse(bad)
+    schema = c.schema
+    assert schema["properties"]["start_pouring"]["enum"] == list(names[:5])   # two later stages follow it
+    assert schema["properties"]["end_pouring"]["enum"] == list(names[2:])
+    assert len(schema["enum"]) == 35 and schema["required"] == list(c.stages)
+    assert "enum" not in c.strict_schema and c.strict_schema["additionalProperties"] is False
     assert expand(Answer(()).grammar) == {'{"boundaries": []}'}
 
 
@@ -107,21 +122,22 @@ def test_candidates_prompt_shows_numbered_candidates_and_the_examples_choice(dat
     assert p.mode == "candidates" and p.candidates == propose(pouring, target.actions)
     user = p.messages[1]["content"]
     target_part = user.split("Target demonstration")[1]
-    lines = [ln for ln in target_part.splitlines() if re.match(r"^\d+\. step ", ln)]
-    assert len(lines) == len(p.candidates)
-    for k, (line, step) in enumerate(zip(lines, p.candidates), 1):
-        assert line.startswith(f"{k}. step {step} ({step / pouring.control_hz:.1f} s): ") and " | " in line
+    lines = [ln for ln in target_part.splitlines() if ln.startswith("- ") and " step " in ln]
+    assert len(lines) == len(p.candidates) == len(p.answer.names)
+    for name, line, step in zip(p.answer.names, lines, p.candidates):
+        assert line.startswith(f"- {name}: step {step} ({step / pouring.control_hz:.1f} s): ") and " | " in line
+        after = line.split(" | ")[1]
+        assert after.startswith(name.split(" #")[0] + "*")   # named by the action that starts there
     example_part = user.split("Example demonstration")[1].split("Target demonstration")[0]
-    assert example_part.count("begins here") == 3 and '"boundaries": [' in example_part
-    C = len(p.candidates)
-    assert f"between 1 and {C}" in user
-    # a valid reply maps candidate numbers to their steps; anything else is refused
-    assert p.steps('{"boundaries": [1, 2, 3]}') == p.candidates[:3]
-    for bad in ('{"boundaries": [0, 1, 2]}', f'{{"boundaries": [1, 2, {C + 1}]}}', '{"boundaries": [2, 1, 3]}'):
-        with pytest.raises(InvalidAnswer):
-            p.steps(bad)
+    assert example_part.count("begins here") == 3 and '"start_pouring": "' in example_part
+    assert 'Answer with a JSON object {"start_pouring": ..., "holding_still": ..., "end_pouring": ...}' in user
+    # a valid reply maps candidate names to their steps; anything else is refused
+    first = p.answer.reply([1, 2, 3])
+    assert p.steps(json.dumps(first)) == p.candidates[:3]
+    with pytest.raises(InvalidAnswer):
+        p.steps(json.dumps(p.answer.reply([2, 1, 3])))
     replies = expand(p.answer.grammar)
-    assert all(p.steps(r) for r in replies) and len(replies) == len(p.schema["properties"]["boundaries"]["enum"])
+    assert all(p.steps(r) for r in replies) and len(replies) == len(p.schema["enum"])
 
 
 def test_candidates_answer_through_a_server_is_stored_with_its_choice(dataset, pouring):
@@ -131,7 +147,7 @@ def test_candidates_answer_through_a_server_is_stored_with_its_choice(dataset, p
     cp = segment(target.actions, pouring)
     choice = [prompt.candidates.index(b) + 1 for b in cp]
     server = FakeServer(openai_shape)
-    server.replies = [{"content": json.dumps({"boundaries": choice})}]
+    server.replies = [{"content": json.dumps(prompt.answer.reply(choice))}]
     try:
         cfg = BackendConfig("openai", "local-model", f"http://127.0.0.1:{server.port}/v1")
         s = label_dataset(dataset, cfg, LLMConfig(prompt=CANDIDATES, retries=0), episodes=["pour-1"])
@@ -141,9 +157,10 @@ def test_candidates_answer_through_a_server_is_stored_with_its_choice(dataset, p
     rev = dataset.catalog.newest("pour-1", "llm")
     assert rev.info["mode"] == "candidates" and rev.info["candidates"] == prompt.candidates
     assert rev.info["choice"] == choice and rev.info["boundaries"] == cp
+    assert rev.info["candidate_names"] == list(prompt.answer.names)
     fmt = server.requests[0]["body"]["response_format"]
-    assert fmt["type"] == "json_object"   # llama.cpp's server: the schema with the bounds and the valid tuples
-    assert [choice] == [t for t in fmt["schema"]["properties"]["boundaries"]["enum"] if t == choice]
+    assert fmt["type"] == "json_object"   # llama.cpp's server: the schema with the names and the valid replies
+    assert prompt.answer.reply(choice) in fmt["schema"]["enum"]
 
 
 def test_openai_strict_and_anthropic_schemas_carry_the_bounds(dataset, monkeypatch):
@@ -152,7 +169,7 @@ def test_openai_strict_and_anthropic_schemas_carry_the_bounds(dataset, monkeypat
     openai = FakeServer(openai_shape)
     anthropic = FakeServer(anthropic_shape)
     openai.replies = [{"content": '{"boundaries": [1, 2, 3]}'}]
-    anthropic.replies = [{"input": {"boundaries": [1, 2, 3]}}]
+    anthropic.replies = [{"text": "no"}]
     try:
         label_dataset(dataset, BackendConfig("openai", "gpt-4o-mini", f"http://127.0.0.1:{openai.port}/v1",
                                              response_format="json_schema"),
@@ -167,8 +184,9 @@ def test_openai_strict_and_anthropic_schemas_carry_the_bounds(dataset, monkeypat
     assert strict["strict"] is True
     b = strict["schema"]["properties"]["boundaries"]
     assert b["items"]["minimum"] >= 0 and b["maxItems"] == 3 and "prefixItems" not in b
-    tool = anthropic.requests[0]["body"]["tools"][0]["input_schema"]["properties"]["boundaries"]
-    assert tool["prefixItems"][0]["minimum"] == 1 and "enum" in tool
+    tool = anthropic.requests[0]["body"]["tools"][0]["input_schema"]
+    assert list(tool["properties"]) == ["start_pouring", "holding_still", "end_pouring"]
+    assert all(p["type"] == "string" and p["enum"] for p in tool["properties"].values()) and tool["enum"]
     assert items > 0
 
 
@@ -191,11 +209,10 @@ def test_the_local_model_cannot_write_a_number_out_of_range(smollm2):
     a = Answer(increasing_bounds(1, 22, 3))
     items = json.loads(smollm2.complete(TEMPT, a).text)["boundaries"]
     assert len(items) == 3 and all(lo <= b <= hi for b, (lo, hi) in zip(items, a.bounds)), items
-    # the tuples of a candidates answer: told to copy a decreasing reply, it can only write an increasing one
-    c = Answer(increasing_bounds(1, 4, 3), listed=True)
-    down = [{"role": "user", "content": 'Copy this JSON object exactly: {"boundaries": [3, 2, 1]}'}]
-    items = json.loads(smollm2.complete(down, c).text)["boundaries"]
-    assert items in ([1, 2, 3], [1, 2, 4], [1, 3, 4], [2, 3, 4]), items
+    # a candidates answer: told to copy a reply out of time order, it can only write one in order
+    c = Choice(("a", "b"), ("x #1", "y #1", "z #1"))
+    back = [{"role": "user", "content": 'Copy this JSON object exactly: {"a": "z #1", "b": "x #1"}'}]
+    assert c.parse(smollm2.complete(back, c).text) in ([1, 2], [1, 3], [2, 3])
 
 
 def test_without_our_grammar_the_same_model_copies_the_number(smollm2):

@@ -17,8 +17,8 @@ from collector import Dataset
 from collector.format.stages import labels_from_boundaries
 from collector.record.synthetic import make_episode
 from labeler.backends import BackendConfig, make_backend, price_of
-from labeler.llm import CACHE_DIR, ExamplePicker, LLMConfig, label_dataset
-from labeler.prompt import PromptConfig, build_prompt
+from labeler.llm import CACHE_DIR, ExamplePicker, LLMConfig, label_dataset, make_prompt
+from labeler.prompt import PromptConfig
 from labeler.rules import label_dataset as rule_label_dataset
 from labeler.rules import rule_labels
 from labeler.store import load_target
@@ -96,9 +96,9 @@ def labelled(dataset):
 def right_items(ds, episode_id, compress=True):
     """The run (or step) indices of the rule boundaries: the answer a perfect model gives."""
     target = load_target(ds, ds.catalog.episode(episode_id))
-    prompt = build_prompt(target.spec, target.actions, ExamplePicker(ds)(target), PromptConfig(compress=compress))
+    prompt = make_prompt(target, ExamplePicker(ds)(target), PromptConfig(compress=compress))
     bounds = rule_labels(target.spec, target.actions).boundaries
-    return [int(np.searchsorted(prompt.starts, b)) for b in bounds], prompt
+    return [int(np.searchsorted(prompt.choices, b)) for b in bounds], prompt
 
 
 def run_openai(ds, server, retries=2, timeout=5.0, episode="pour-1", **kw):
@@ -139,7 +139,7 @@ def test_off_by_one_is_valid_and_kept(labelled, openai_server):
     run_openai(labelled, openai_server, episode="pour-0")
     rev = labelled.catalog.newest("pour-0", "llm")
     assert rev.info["fallback"] is False and rev.info["answer"] == shifted
-    assert rev.labels == labels_from_boundaries([int(prompt.starts[i]) for i in shifted], prompt.n_steps).tolist()
+    assert rev.labels == labels_from_boundaries([int(prompt.choices[i]) for i in shifted], prompt.n_steps).tolist()
     assert rev.labels != labelled.catalog.newest("pour-0", "rule").labels
 
 
