@@ -1,13 +1,13 @@
 """Chat backends that return a JSON stage division: any OpenAI-compatible server, Anthropic, or a GGUF model in
 process (SmolLM2-135M by default).
 
-Each backend takes the chat messages and the prompt's Answer (what a valid reply is) and returns a Reply, with
-decoding constrained as far as the backend allows: llama.cpp in process follows the Answer's GBNF grammar (every
-number within its bounds, candidates' tuples increasing by construction); a server given
-`response_format: {type: json_object, schema}` (llama.cpp's server) gets the JSON schema with each boundary's
-minimum/maximum (and the valid tuples as an enum where they are few); OpenAI's strict json_schema gets the bounds it
-accepts (minimum/maximum on the items, the count fixed); Anthropic's forced tool carries the schema as its
-input_schema.
+Each backend takes the chat messages and the prompt's answer (prompt.Answer or prompt.Choice: what a valid reply is;
+or a plain JSON schema) and returns a Reply, with decoding constrained as far as the backend allows: llama.cpp in
+process follows the answer's GBNF grammar (every number within its bounds; in candidates mode only the candidates'
+names, in time order); a server given `response_format: {type: json_object, schema}` (llama.cpp's server) gets the
+JSON schema with each boundary's minimum/maximum (in candidates mode each stage's names, and every valid reply as an
+enum where they are few); OpenAI's strict json_schema gets what it accepts (minimum/maximum on the items, the names
+as enums); Anthropic's forced tool carries the schema as its input_schema.
 
 Failures a retry may fix (timeouts, dropped connections, server errors) raise BackendError; failures no retry fixes
 (no API key, a rejected key, an unknown model) raise UserError and stop the whole run. Keys come only from the

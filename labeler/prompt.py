@@ -89,10 +89,10 @@ class Answer:
 
     @property
     def strict_schema(self) -> dict:
-        """The subset OpenAI's strict structured outputs accept: one bound for all items, the count fixed."""
+        """The subset OpenAI's strict structured outputs accept: one bound for all items, no length limits (the
+        count is checked)."""
         lo, hi = (min(b[0] for b in self.bounds), max(b[1] for b in self.bounds)) if self.bounds else (0, 0)
-        return _object({"boundaries": {"type": "array", "items": {"type": "integer", "minimum": lo, "maximum": hi},
-                                       "minItems": self.count, "maxItems": self.count}})
+        return _object({"boundaries": {"type": "array", "items": {"type": "integer", "minimum": lo, "maximum": hi}}})
 
     @property
     def grammar(self) -> str:

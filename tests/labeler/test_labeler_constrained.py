@@ -77,7 +77,7 @@ def test_indices_grammar_bounds_each_boundary():
     assert [(x["minimum"], x["maximum"]) for x in s["prefixItems"]] == [(1, 20), (2, 21), (3, 22)]
     assert s["items"] is False and s["minItems"] == s["maxItems"] == 3 and "enum" not in s
     strict = a.strict_schema["properties"]["boundaries"]
-    assert strict["items"] == {"type": "integer", "minimum": 1, "maximum": 22} and strict["maxItems"] == 3
+    assert strict == {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": 22}}
 
 
 def test_candidate_choices_are_in_time_order_by_construction():
@@ -183,7 +183,7 @@ def test_openai_strict_and_anthropic_schemas_carry_the_bounds(dataset, monkeypat
     strict = openai.requests[0]["body"]["response_format"]["json_schema"]
     assert strict["strict"] is True
     b = strict["schema"]["properties"]["boundaries"]
-    assert b["items"]["minimum"] >= 0 and b["maxItems"] == 3 and "prefixItems" not in b
+    assert b["items"]["minimum"] == 1 and b["items"]["maximum"] == items - 1 and "prefixItems" not in b
     tool = anthropic.requests[0]["body"]["tools"][0]["input_schema"]
     assert list(tool["properties"]) == ["start_pouring", "holding_still", "end_pouring"]
     assert all(p["type"] == "string" and p["enum"] for p in tool["properties"].values()) and tool["enum"]
