@@ -22,7 +22,7 @@ import numpy as np
 
 from collector import Episode, UserError
 from collector.format.atomic import write_text
-from collector.format.primitives import Primitives, episode_primitives
+from collector.format.primitives import episode_primitives
 from collector.format.stages import labels_from_boundaries
 
 from .backends import BackendConfig, BackendError, ModelCrashed, Reply, make_backend, price_of
@@ -133,14 +133,9 @@ def ask(prompt: Prompt, backend, cache: ReplyCache, retries: int) -> tuple[list[
     return None, {"attempts": 1 + max(0, retries), "errors": errors, "usage": usage, "prompt_sha256": first_key}
 
 
-def symbols_of(target: Target) -> Primitives:
-    """The target's per-step symbols: its primitives (for a spec of named actions, the actions themselves)."""
-    return target.primitives
-
-
 def make_prompt(target: Target, example: Example, config: PromptConfig) -> Prompt:
     """The prompt for a target; in candidates mode with the change points' candidates of it and of the example."""
-    sym = symbols_of(target)
+    sym = target.primitives
     cands = ex_cands = None
     if config.mode == "candidates":
         if not target.spec.discrete:
@@ -185,7 +180,7 @@ def label_target(target: Target, example: Example, backend, cfg: LLMConfig, cach
 def example_from_episode(ds, row, rules: str | None = None) -> Example:
     """An episode as an example: its newest human labels, else its newest rule labels, else rules computed now."""
     target = load_target(ds, row)
-    sym = symbols_of(target)
+    sym = target.primitives
     for source in ("human", "rule"):
         rev = ds.catalog.newest(row.id, source)
         labels = ds.catalog.labels_in(rev, 0) if rev is not None else None   # in the spec's stages, or none

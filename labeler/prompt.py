@@ -31,6 +31,7 @@ from .runs import encode, format_runs, format_steps, run_starts, run_text
 SYSTEM = "You divide robot demonstrations into task stages. You answer with JSON only."
 MODES = ("indices", "candidates")
 MAX_TUPLES = 1000   # candidates mode lists the valid replies in its JSON schema up to this many
+MAX_ENUM = 1000     # indices mode lists each boundary's values in its JSON schema up to this many
 
 
 class InvalidAnswer(ValueError):
@@ -81,9 +82,13 @@ class Answer:
 
     @property
     def schema(self) -> dict:
-        """JSON Schema with each boundary's bounds (llama.cpp's server converts minimum/maximum and prefixItems;
-        Anthropic reads it as the tool's input_schema)."""
-        arr = {"type": "array", "prefixItems": [{"type": "integer", "minimum": a, "maximum": b} for a, b in self.bounds],
+        """JSON Schema with each boundary's bounds, as minimum/maximum (llama.cpp's server converts them) and, up to
+        MAX_ENUM values, as an enum too (llama-cpp-python's converter drops minimum/maximum but holds an enum);
+        Anthropic reads it as the tool's input_schema."""
+        def item(a, b):
+            bound = {"type": "integer", "minimum": a, "maximum": b}
+            return {**bound, "enum": list(range(a, b + 1))} if b - a < MAX_ENUM else bound
+        arr = {"type": "array", "prefixItems": [item(a, b) for a, b in self.bounds],
                "items": False, "minItems": self.count, "maxItems": self.count}
         return _object({"boundaries": arr})
 

@@ -1,8 +1,9 @@
 """Run-length encoding of per-step symbol sequences as the paper's `[name*num, ...]` text.
 
 A sequence is any per-step symbol: a task's named actions, or the motion primitives of a task whose actions are
-continuous vectors (collector.format.primitives.Primitives): one id per step, and the name of each id. A run is a maximal stretch of one repeated symbol. The compressed sequence lets a language model point at stage
-boundaries by run index instead of counting hundreds of steps (the paper's 95.68% -> 99.65%).
+continuous vectors (collector.format.primitives.Primitives): one id per step, and the name of each id. A run is a
+maximal stretch of one repeated symbol. The compressed sequence lets a language model point at stage boundaries by
+run index instead of counting hundreds of steps (the paper's 95.68% -> 99.65%).
 """
 from __future__ import annotations
 

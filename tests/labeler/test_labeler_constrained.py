@@ -76,6 +76,7 @@ def test_indices_grammar_bounds_each_boundary():
     s = a.schema["properties"]["boundaries"]
     assert [(x["minimum"], x["maximum"]) for x in s["prefixItems"]] == [(1, 20), (2, 21), (3, 22)]
     assert s["items"] is False and s["minItems"] == s["maxItems"] == 3 and "enum" not in s
+    assert s["prefixItems"][0]["enum"] == list(range(1, 21))   # what llama-cpp-python's own converter holds
     strict = a.strict_schema["properties"]["boundaries"]
     assert strict == {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": 22}}
 
