@@ -216,14 +216,23 @@ def test_the_local_model_cannot_write_a_number_out_of_range(smollm2):
     assert c.parse(smollm2.complete(back, c).text) in ([1, 2], [1, 3], [2, 3])
 
 
-def test_without_our_grammar_the_same_model_copies_the_number(smollm2):
-    """The control: llama-cpp-python's own schema converter drops minimum/maximum, so through response_format the
-    model copies the out-of-range number; that is why the worker gets our GBNF."""
+def test_llama_cpp_pythons_schema_converter_drops_minimum_and_maximum(smollm2):
+    """The control: through response_format with minimum/maximum alone, llama-cpp-python's own schema converter lets
+    the model copy the out-of-range number (why the worker gets our GBNF); the Answer's schema, which lists each
+    boundary's values as an enum too, holds it there (what llama-cpp-python's server gets)."""
     a = Answer(increasing_bounds(1, 22, 3))
-    r = smollm2._call("complete", messages=TEMPT, max_tokens=24,
-                      response_format={"type": "json_object", "schema": a.schema})
-    items = json.loads(r["choices"][0]["message"]["content"])["boundaries"]
+    bare = json.loads(json.dumps(a.schema))
+    for item in bare["properties"]["boundaries"]["prefixItems"]:
+        del item["enum"]
+
+    def reply(schema):
+        r = smollm2._call("complete", messages=TEMPT, max_tokens=24,
+                          response_format={"type": "json_object", "schema": schema})
+        return json.loads(r["choices"][0]["message"]["content"])["boundaries"]
+    items = reply(bare)
     assert any(not lo <= b <= hi for b, (lo, hi) in zip(items, a.bounds)), items
+    items = reply(a.schema)
+    assert all(lo <= b <= hi for b, (lo, hi) in zip(items, a.bounds)), items
 
 
 @pytest.fixture(scope="module")
