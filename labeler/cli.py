@@ -202,9 +202,10 @@ def cmd_llm(args):
                     rules=args.rules, price=_price(args.price))
     bcfg = BackendConfig(args.backend, args.model, args.base_url, args.timeout, response_format=args.response_format)
     with _open(args.dataset) as ds:
-        from .store import check_specs, needs_named_actions, select_rows
+        from .llm import check_spec
+        from .store import check_specs, select_rows
         rows = select_rows(ds, args.episode)
-        check_specs(ds, rows, lambda spec: needs_named_actions(spec, "LLM labelling"))   # before a model loads
+        check_specs(ds, rows, lambda spec: check_spec(spec, cfg.prompt.mode))   # before a model loads
         n = len(rows)
         backend = make_backend(bcfg)
         bar, tick = _bar(n, f"llm labels ({backend.name})")
@@ -297,15 +298,14 @@ def cmd_prompt(args):
 
     from collector.format.primitives import episode_primitives
 
-    from .llm import ExamplePicker, example_from_file, make_prompt
-    from .store import Target, load_target, needs_named_actions
+    from .llm import ExamplePicker, check_spec, example_from_file, make_prompt
+    from .store import Target, load_target
     path = Path(args.episode)
     if path.is_dir():
         if not args.episode_id:
             raise UserError(f"{path}: a dataset; give the episode id after it")
         ds = Dataset(path)
         target = load_target(ds, ds.catalog.episode(args.episode_id))
-        needs_named_actions(target.spec, "an LLM prompt")
     else:
         if not path.is_file():
             raise UserError(f"{path}: no such episode file or dataset directory")
@@ -314,11 +314,11 @@ def cmd_prompt(args):
         home = path.resolve().parent.parent
         ds = Dataset(home) if path.resolve().parent.name == "episodes" and (home / "catalog.sqlite").exists() else None
         with Episode(path) as ep:
-            needs_named_actions(ep.spec, "an LLM prompt")
             eid = ep.meta.get("episode_id") or path.stem
             prims = episode_primitives(ep.spec, ep)
             target = Target(_row_for(ds, eid, ep), ep.spec, prims.ids, prims)
     try:
+        check_spec(target.spec, _prompt_config(args).mode)
         if ds is not None:
             example = ExamplePicker(ds, args.example, args.rules)(target)
         elif args.example:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collector import Episode, UserError
+from collector import Episode, SpecError, UserError
 from collector.format.atomic import write_text
 from collector.format.primitives import episode_primitives
 from collector.format.stages import labels_from_boundaries
@@ -38,7 +38,7 @@ from .prompt import (
     retry_messages,
 )
 from .rules import rule_labels
-from .store import Target, load_target, needs_named_actions, select_rows, store
+from .store import Target, load_target, select_rows, store
 
 CACHE_DIR = "labels/llm-cache"
 
@@ -168,11 +168,29 @@ def label_target(target: Target, example: Example, backend, cfg: LLMConfig, cach
         info["candidate_names"] = list(prompt.answer.names)
         info["choice"] = record.get("answer")
     if steps is None:
-        fb = rule_labels(spec, target.actions, cfg.rules)
-        info.update(fallback_rules=fb.rules, boundaries=fb.boundaries)
-        return Outcome(fb.labels, info)
+        labels, how = fallback_labels(target, cfg.rules)
+        info.update(how)
+        return Outcome(labels, info)
     info["boundaries"] = steps
     return Outcome(labels_from_boundaries(steps, n), info)
+
+
+def check_spec(spec, mode: str):
+    """One line before a model loads where the spec cannot be labelled in this mode."""
+    if mode == "candidates" and not spec.discrete:
+        raise SpecError(f"{spec.path}: candidates mode needs named actions for now (the change points it proposes "
+                        f"cut named actions); task {spec.name} has continuous vectors: use --mode indices")
+
+
+def fallback_labels(target: Target, rules: str | None = None) -> tuple[np.ndarray, dict]:
+    """What stands in for an answer that never checked out: the spec's rules (over its primitives), or change points
+    where the spec has no rules (an imported task). Returns the labels and what the revision's info says of them."""
+    if target.spec.rules:
+        fb = rule_labels(target.spec, target.primitives, rules)
+        return fb.labels, {"fallback_rules": fb.rules, "boundaries": fb.boundaries}
+    from .changepoint import changepoint_labels
+    labels, cp = changepoint_labels(target.steps, target.spec, target.actions)
+    return labels, {"fallback_changepoint": cp["method"], "boundaries": cp["boundaries"]}
 
 
 # ---------------------------------------------------------------- in-context examples
@@ -186,8 +204,9 @@ def example_from_episode(ds, row, rules: str | None = None) -> Example:
         labels = ds.catalog.labels_in(rev, 0) if rev is not None else None   # in the spec's stages, or none
         if labels is not None:
             return Example(row.id, sym, np.asarray(labels), source)
-    r = rule_labels(target.spec, target.actions, rules)
-    return Example(row.id, sym, r.labels, f"rules:{r.rules} (computed)")
+    labels, how = fallback_labels(target, rules)
+    made = f"rules:{how['fallback_rules']}" if "fallback_rules" in how else "changepoint"
+    return Example(row.id, sym, labels, f"{made} (computed)")
 
 
 def example_from_file(path, rules: str | None = None) -> Example:
@@ -246,7 +265,7 @@ def label_dataset(ds, backend_cfg: BackendConfig, cfg: LLMConfig = LLMConfig(), 
     picker = ExamplePicker(ds, example, cfg.rules)
     targets = [load_target(ds, r) for r in rows]
     for t in targets:
-        needs_named_actions(t.spec, "LLM labelling")
+        check_spec(t.spec, cfg.prompt.mode)
     jobs = [(t, picker(t)) for t in targets]   # examples are picked here, in this thread (catalog reads)
     cache = ReplyCache(ds.root / CACHE_DIR if cfg.use_cache else None)
     summary = {"episodes": len(jobs), "stored": 0, "unchanged": 0, "fallback": [], "prompt_tokens": 0,

@@ -101,17 +101,16 @@ def arm(tmp_path_factory):
 
 
 ARM_REFUSALS = [
-    (["label", "llm", "{ds}", "--backend", "openai", "--model", "m", "--base-url", "http://127.0.0.1:9/v1"],
-     "LLM labelling needs named actions for now"),
-    (["label", "prompt", "{ds}", "arm-0"], "an LLM prompt needs named actions for now"),
-    (["label", "prompt", "{ds}/episodes/arm-0.mcap"], "an LLM prompt needs named actions for now"),
+    (["label", "llm", "{ds}", "--mode", "candidates", "--backend", "openai", "--model", "m", "--base-url",
+      "http://127.0.0.1:9/v1"], "candidates mode needs named actions for now"),
+    (["label", "prompt", "{ds}", "arm-0", "--mode", "candidates"], "candidates mode needs named actions for now"),
     (["trainset", "build", "{ds}", "{ds}-ts"], "msbot train needs named discrete actions: task so101_pick's "
                                                "actions are continuous vectors (shoulder_pan.pos"),
     (["train", "{ds}", "{ds}-run"], "msbot train needs named discrete actions"),
 ]
 
 
-@pytest.mark.parametrize("cmd, needle", ARM_REFUSALS, ids=["llm", "prompt-dataset", "prompt-file", "trainset", "train"])
+@pytest.mark.parametrize("cmd, needle", ARM_REFUSALS, ids=["llm-candidates", "prompt-candidates", "trainset", "train"])
 def test_what_needs_named_actions_refuses_a_continuous_task(arm, cmd, needle):
     from collector import Dataset
     with Dataset(arm) as ds:

@@ -110,11 +110,7 @@ def test_rules_from_the_printed_spec_and_change_points_score_against_the_carried
         assert d.catalog.newest("so101_pick-000000", "rule").author == "rules:pick"
 
 
-# ---- LLM STEP: the third labeller of the chain. `msbot label llm` reads named actions only today; the llm branch
-# makes it read continuous specs over their motion primitives. This test is expected to fail until then (strict: it
-# turns red the day it passes, so the mark is removed and it joins the chain).
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="msbot label llm does not accept continuous specs yet (branch llm)")
+# The third labeller of the chain: the LLM reads the imported joint-space episodes as their motion primitives.
 def test_the_llm_labels_the_imported_dataset_over_its_primitives(chain):
     pytest.importorskip("llama_cpp", reason="llama-cpp-python is not installed")
     # the documented path for a spec with rules: import with it, so the LLM's rule fallback has its rules
@@ -127,3 +123,10 @@ def test_the_llm_labels_the_imported_dataset_over_its_primitives(chain):
     assert rc == 0
     r = json.loads(out)
     assert r["episodes"] == 1 and 0 <= r["accuracy"] <= 1   # a 135M model says nothing about accuracy
+    # the prompt shows the primitives, not joint values, and the stored revision says how it came about
+    rc, out = msbot("label", "prompt", ds, one)
+    assert rc == 0 and "gripper close" in out and "shoulder" in out, out[-500:]
+    with Dataset(ds) as d:
+        rev = d.catalog.newest(one, "llm")
+    assert rev.info["backend"].startswith("local:") and rev.info["items"] > 3
+    assert rev.info["fallback"] or len(rev.info["boundaries"]) == 3
