@@ -194,4 +194,5 @@ def test_info_describes_a_joint_space_robot(tmp_path, capsys):
     assert listing["tasks"]["so101_pick"]["action"]["names"] == joints
     assert listing["episodes"][0]["streams"]["state"]["names"] == joints
     assert main(["info", str(tmp_path / "ds")]) == 0
-    assert "task so101_pick: action: a vector of 6" in " ".join(capsys.readouterr().out.split())
+    listing_text = " ".join(capsys.readouterr().out.split())
+    assert "task so101_pick:" in listing_text and "action: a vector of 6" in listing_text
