@@ -86,7 +86,9 @@ def test_kill_9_loop_of_mixed_writes_loses_nothing_acknowledged(tmp_path):
         assert first, p.communicate()[1][-300:]
         time.sleep(rng.uniform(0.2, 0.9))
         p.send_signal(signal.SIGKILL)
-        out, err = p.communicate()
+        out = p.stdout.read()                  # through the same buffer as readline (communicate() would skip it)
+        p.stderr.read()
+        p.wait()
         kills += p.returncode == -signal.SIGKILL
         acked += acks(first + out)
     assert kills >= 10 and len(acked) >= 36, (kills, len(acked))
