@@ -49,12 +49,10 @@ def test_every_benchmark_and_diagnosis_is_listed():
 
 def test_docs_carry_no_issue_numbers_or_diary_dates():
     """Dates belong to a measurement (the benchmarks page) or to the research log's own history."""
-    for page in sorted((ROOT / "docs").glob("*.md")):
-        if page.name == "policy-log.md":
-            continue
+    for page in [*sorted((ROOT / "docs").glob("*.md")), ROOT / "README.md"]:
         text = page.read_text()
         assert not re.search(r"\bissues? #?\d+", text, re.I), f"{page.name}: an issue number"
-        if page.name != "benchmarks.md":
+        if page.name not in ("benchmarks.md", "policy-log.md"):
             assert not re.search(r"\b20\d\d-\d\d-\d\d\b", text), f"{page.name}: a dated line"
 
 
