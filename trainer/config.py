@@ -93,13 +93,8 @@ def read_config(source: str | Path) -> tuple[dict, str]:
     path = Path(source)
     if path.is_dir() and (path / "config.json").is_file():
         path = path / "config.json"
-    elif not path.suffix and not path.exists():
-        path = CONFIGS / f"{source}.toml"
-        if not path.is_file():
-            raise UserError(f"--config {source}: no such preset (presets: {', '.join(preset_names())}; or a .toml "
-                            "file, or a run's config.json)")
-    if not path.is_file():
-        raise UserError(f"--config {source}: no such file")
+    else:
+        path = preset_file(source, CONFIGS, "--config", preset_names(), "or a .toml file, or a run's config.json")
     where = path.name if path.parent == CONFIGS else str(path)
     try:
         if path.suffix == ".json":
@@ -348,6 +343,18 @@ class EvalConfig:
 
 # EvalConfig's fields that say how the policy picks its action from the logits (TrainConfig.rollout_decoding's keys)
 DECODING = ("temperature", "prior_correction", "prior_by", "stage_temperature", "stage_prior")
+
+
+def preset_file(source, folder: Path, option: str, names: list[str], otherwise: str) -> Path:
+    """The file a preset name (folder/NAME.toml) or a path names; one line where there is none."""
+    path = Path(source)
+    if not path.suffix and not path.exists():
+        path = folder / f"{source}.toml"
+        if not path.is_file():
+            raise UserError(f"{option} {source}: no such preset (presets: {', '.join(names)}; {otherwise})")
+    if not path.is_file():
+        raise UserError(f"{option} {source}: no such file")
+    return path
 
 
 def to_toml(cfg: RunConfig, header: str = "") -> str:

@@ -188,16 +188,9 @@ def read_decoding(source: str | Path, task: str, method: str) -> tuple[dict, str
     fields apply to every run, a table named after a task to that task's runs, and one named after a method within
     it to that method's (an ablation's run is MS-Bot's); each over the one before, all over argmax's defaults. A file
     that names tasks, but not this one, and has no fields of its own, is an error: it does not say how."""
-    from .config import assign
+    from .config import assign, preset_file
     from .model import METHODS
-    path = Path(source)
-    if not path.suffix and not path.exists():
-        path = DECODINGS / f"{source}.toml"
-        if not path.is_file():
-            raise UserError(f"--decoding {source}: no such preset (presets: {', '.join(decoding_names())}; or a "
-                            ".toml file)")
-    if not path.is_file():
-        raise UserError(f"--decoding {source}: no such file")
+    path = preset_file(source, DECODINGS, "--decoding", decoding_names(), "or a .toml file")
     where = path.name if path.parent == DECODINGS else str(path)
     try:
         doc = tomllib.loads(path.read_text())
