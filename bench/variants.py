@@ -10,7 +10,8 @@ which shows whether a pour tilts back too early or never, or whether a peg cycle
 
 A variant is NAME:key=value,... over the paper table's run of the task: its configuration
 (trainer/configs/paper-table-TASK.toml) and its decoding (`msbot eval --decoding table`, the method's). Keys:
-method (msbot, concat, du, mulsa), ablate (no_blur, no_stage, no_state), seed, and any config field as
+method (msbot, concat, du, mulsa), ablate (no_blur, no_stage, no_state), seed, precision (fp32 or bf16, of the
+training and of the evaluation both, where auto picks by the machine), and any config field as
 section.field, as `msbot train --set` takes it (model.downsample=1, model.blur_p=0.5, train.stage_samples=null;
 train.rollouts=2,train.select=rollout: best.pt by closed-loop rollouts after every epoch, which act as the
 variant's evaluation does; a field that does not exist, or a value of another type, stops the run before it
@@ -63,6 +64,10 @@ def configure(task: str, variant: str, quick: bool):
     seed = int(o.pop("seed", 0))
     method, ablate = o.pop("method", "msbot"), o.pop("ablate", None)
     sets = list(plan.sets)
+    # the arithmetic of training and of acting together, as --precision auto picks both on one machine
+    precision = o.pop("precision", None)
+    if precision is not None:
+        sets.append(f"train.precision={precision}")
     for key, where in (("epochs", "train.epochs"), ("batches", "train.max_batches"), ("balance", "train.balance"),
                        ("onset", "loss.onset_weight")):   # shorthands
         if key in o:
@@ -83,7 +88,8 @@ def configure(task: str, variant: str, quick: bool):
         decode[key] = {k: float(v) for k, v in decode[key].items()}
     # other episodes than the paper table's: to choose an evaluation setting on episodes the table does not report
     ev = {"decoding": decode, "seed": int(o.pop("eval_seed", pt.eval_seed(seed))), "default_seed": pt.eval_seed(seed),
-          "eval_sets": [f"{k}={toml_value(v)}" for k, v in decode.items() if v != table[k]],
+          "eval_sets": [f"{k}={toml_value(v)}" for k, v in decode.items() if v != table[k]]
+          + ([f"precision={precision}"] if precision else []), "precision": precision or "auto",
           "method": method, "ablate": ablate, "train_seed": seed}
     sets += [f"{k}={v}" for k, v in o.items()]   # any config field as section.field, the variant's last
     cfg = make_config(method, ablate, plan.configs[task], sets, train__seed=seed, train__threads=1)
@@ -137,7 +143,7 @@ def run(out: str, task: str, variant: str, episodes: int, quick: bool) -> dict:
     done = run_dir / "eval" / ev / "results.json"     # a variant run again: its evaluation is reused
     r = json.loads(done.read_text()) if done.exists() else evaluate(
         run_dir, EvalConfig(episodes=plan.eval_episodes if quick else episodes, name=ev, seed=how["seed"],
-                            max_seconds=plan.eval_max_seconds,
+                            max_seconds=plan.eval_max_seconds, precision=how["precision"],
                             decoding=plan.decoding + "".join(f" --set {t}" for t in how["eval_sets"]),
                             **how["decoding"]), quiet=True)
     names = [a.name for a in pt.load_task(task).actions]

@@ -20,7 +20,9 @@ no_state (no history either: the query is a learned token).
 from __future__ import annotations
 
 import copy
+import functools
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -307,11 +309,28 @@ def resolve_precision(precision: str, device: torch.device) -> torch.dtype:
         return torch.bfloat16
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
+    return torch.bfloat16 if cpu_bf16_native() else torch.float32
+
+
+@functools.cache
+def cpu_bf16_native() -> bool:
+    """Whether oneDNN computes bfloat16 natively here (AVX512-BF16 or AMX)."""
     try:
-        native = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
-        native = False
-    return torch.bfloat16 if native else torch.float32
+        return False
+
+
+def run_lstm(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
+    """The LSTM's outputs. Under CPU bf16 autocast without native bf16, oneDNN has no bf16 LSTM ("could not create
+    a primitive descriptor"): ATen's own LSTM runs it instead, its matmuls still in bf16 under the autocast."""
+    if (x.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+            and torch.get_autocast_dtype("cpu") == torch.bfloat16 and not cpu_bf16_native()):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")    # flags() warns about Intel-GPU TF32, which nothing here uses
+            with torch.backends.mkldnn.flags(enabled=False):
+                return lstm(x)[0]
+    return lstm(x)[0]
 
 
 def fold_batchnorm(module: nn.Module) -> nn.Module:
@@ -424,7 +443,7 @@ class MSBot(FusionModel):
         if self.training and self.cfg.history_dropout > 0:
             hidden = torch.rand(B, device=h.device) < self.cfg.history_dropout
             onehot = onehot * ~hidden.view(B, 1, 1)            # all padding: what a fresh episode shows
-        out, _ = self.lstm(onehot)
+        out = run_lstm(self.lstm, onehot)
         newest = tok[:, :, -self.window:].reshape(B, -1)
         return self.state_proj(torch.cat([out[:, -1], newest, cond], 1))
 
@@ -486,7 +505,7 @@ class Du(FusionModel):
         B, M, T, D = tok.shape
         pose = (batch["pose"].float() - self.pose_mean) / self.pose_std
         steps = torch.cat([tok.permute(0, 2, 1, 3).reshape(B, T, M * D), pose], -1)
-        out, _ = self.lstm(steps)
+        out = run_lstm(self.lstm, steps)
         return {**self.readout(torch.cat([out[:, -1], self.cond(batch, B, tok.device)], 1)),
                 "gate": None, "attn": None, "state": None}
 

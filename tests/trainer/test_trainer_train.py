@@ -113,6 +113,19 @@ def test_ddp_world_size_one_gloo(pouring_ts, tmp_path, monkeypatch):
     assert (tmp_path / "ddp" / "checkpoint.pt").exists()
 
 
+@pytest.mark.parametrize("method", ["msbot", "du"])
+def test_bf16_trains_on_any_cpu(pouring_ts, tmp_path, method):
+    """--precision bf16 trains where the CPU has no native bf16 too (oneDNN has no bf16 LSTM there: the two methods
+    with an LSTM run ATen's), and its losses are bf16's, not fp32's."""
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        m = train(pouring_ts / "ts", tmp_path / precision, tiny(method, train__epochs=1, train__max_batches=2,
+                                                                  train__precision=precision), quiet=True)
+        losses[precision] = m["train_loss"]
+        assert json.loads((tmp_path / precision / "config.json").read_text())["train"]["precision"] == precision
+    assert np.isfinite(losses["bf16"]) and losses["bf16"] != losses["fp32"]
+
+
 @pytest.mark.parametrize("trainset,new_audio", [("ts", 6), ("ts_anchored", 1)])
 def test_streaming_gives_the_same_actions_as_full_reencoding(pouring_ts, tmp_path, trainset, new_audio):
     train(pouring_ts / trainset, tmp_path / "run", tiny(train__epochs=1, train__max_batches=1), quiet=True)
