@@ -12,7 +12,8 @@ labelled by change points (`msbot label changepoint`; with named actions also `-
   rule   the spec's rule set: the MS-Bot code's own takes (real teleoperation of an xArm) are scored against the
          code's rule stages (`--rules code`), as the code labels them
 
-A sample with neither is labelled and listed without a score. An episode the LLM could not label gets the rule
+A sample with neither is labelled and listed without a score. Target: every sample comes in and is labelled with
+nothing written by hand, and change points score at least 90 % frame accuracy on every sample with a reference. An episode the LLM could not label gets the rule
 labels, flagged (its row counts the fallbacks): against the rules it scores what they do. Left out:
 rosbag1-ubiquity-fiducials-images (one camera frame, no topic to take steps from: it needs a map).
 
@@ -159,6 +160,20 @@ def print_tables(results: list[dict]):
         console.print()
 
 
+TARGET_ACCURACY = 90.0   # % of frames, the bar every labeller is held to on the simulator
+
+
+def target_line(results: list[dict], chosen: int) -> str:
+    """The target beside the figure: every sample imported and labelled with nothing written by hand, and change
+    points at least TARGET_ACCURACY % right on every sample that carries a reference."""
+    scored = [r["scores"]["changepoint"]["accuracy"] for r in results if "changepoint" in r["scores"]]
+    low = min(scored, default=float("nan"))
+    met = len(results) == chosen and scored and low >= TARGET_ACCURACY
+    return (f"target: every sample imported and labelled, change points >= {TARGET_ACCURACY:g} % frame accuracy "
+            f"where a reference exists: {'met' if met else 'NOT met'} ({len(results)} of {chosen} labelled; "
+            f"{len(scored)} with a reference, lowest {low:.2f} %)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--llm", action="store_true", help="also label with SmolLM2 where the spec has named actions")
@@ -178,6 +193,7 @@ def main(argv=None):
             print(f"[{k}/{len(chosen)}] {sample.name}: {sample.path.relative_to(ROOT)}", file=sys.stderr, flush=True)
             results.append(label_sample(sample, work / sample.name.replace(" ", "-"), work, args.llm))
     print_tables(results)
+    print(target_line(results, len(chosen)))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
