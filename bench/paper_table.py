@@ -23,6 +23,7 @@ printed, with a per-phase time estimate scaled to the machine it runs on (calibr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import math
@@ -581,7 +582,7 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
              + f", {plan.eval_episodes} closed-loop episodes per setting. "
              "Pouring: error in grams, each column pooling the two settings with that mass; insertion: successes "
              f"of {plan.eval_episodes}. Cells: mean ± standard error over training seeds (one seed: over its "
-             "episodes); the paper's real-robot means in parentheses.", ""]
+             "episodes); the paper's real-robot means in parentheses.", "", machine_line(out, all_jobs), ""]
     for dist, title in (("in", "In distribution (as demonstrated: pouring target 0-3 cm off)"),
                         ("test", "Test range (pouring target 0-6 cm off; the peg task has no other range)")):
         lines += [f"## {title}", "",
@@ -615,12 +616,34 @@ def table(out: Path, plan: Plan, phases: dict) -> tuple[str, dict]:
     lines += ["```", ""]
     doc["commands"] = {j.name: commands(out, plan, j) for j in all_jobs}
     doc["targets"] = targets(stats, plan)
-    lines += ["## Targets (issue 16, in distribution)", "", *[f"- {t}" for t in doc["targets"]], "",
+    lines += ["## Targets (in distribution)", "", *[f"- {t}" for t in doc["targets"]], "",
               "| phase | wall time |", "|---|---|",
               *[f"| {k} | {fmt_s(v['wall_s']).strip()}{' (over several runs)' if v.get('resumed') else ''} |"
                 for k, v in phases.items()],
               f"| total | {fmt_s(sum(v['wall_s'] for v in phases.values())).strip()} |", ""]
     return "\n".join(lines), doc
+
+
+def machine_line(out: Path, jobs) -> str:
+    """Where the table's runs computed and in what arithmetic, from their records (config.json's and the
+    evaluations' "machine"): bf16 and fp32 train the same plan to different weights, so a reader elsewhere needs it."""
+    train, infer = set(), set()
+    for job in jobs:
+        run = run_dir(out, job)
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            m = json.loads((run / "config.json").read_text())["machine"]
+            train.add((m["processor"], m["precision"]))
+        for results in run.glob("eval/*/results.json"):
+            with contextlib.suppress(OSError, ValueError, KeyError):
+                m = json.loads(results.read_text())["machine"]
+                infer.add((m["processor"], m["precision"]))
+    if not train:
+        return "Machine and arithmetic: not recorded by these runs."
+
+    def say(pairs):
+        return "; ".join(f"{p} on {cpu}" for cpu, p in sorted(pairs)) or "not recorded"
+    return (f"Machine and arithmetic (`train.precision` and `msbot eval`'s precision, auto: bf16 where the processor "
+            f"computes it natively): training {say(train)}; evaluation {say(infer)}.")
 
 
 def distractor_lines(stats: dict, plan: Plan) -> list[str]:

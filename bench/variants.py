@@ -20,7 +20,9 @@ without crop or jitter, as tactile or tactile+depth: augment.fixed). Evaluation 
 only evaluated again): temperature (draw each action from softmax(logits / T)), prior and prior_by
 (prior_correction, prior_by), stage_temperature and stage_prior (per stage, as aligning:0+holding_still:0.5), each
 the table's for the method unless given, and eval_seed (evaluate on other episodes than the table's, e.g. to choose
-T). Each variant's result comes with the two commands that repeat it (`msbot train ... --config ... --set ...`,
+T). Target: the paper table's for MS-Bot, in distribution (pouring error <= 5 g over the four settings; peg
+insertion >= 80 %), printed beside each variant's figure, and for variants named alike but for a trailing number
+(the seeds of one setting, f0 f1 f2) over the group too. Each variant's result comes with the two commands that repeat it (`msbot train ... --config ... --set ...`,
 `msbot eval ... --decoding table --set ...`). Default variants: pouring, the table's setting, without its history
 dropout, without its progress head, and without its weighting (balance 0, onset weight 1); peg, the table's setting
 and no_state.
@@ -191,8 +193,36 @@ def main() -> int:
             setting = " ".join(f"{k}={v}" for k, v in e["setting"].items())
             scores = " ".join(f"{k} {v:.2f}" for k, v in e["scores"].items())
             print(f"  {setting}  {scores}  {e['actions'][:240]}")
+    print()
+    for line in target_lines(task, results):
+        print(line)
     (out / f"variants-{task}.json").write_text(json.dumps(results, indent=1))
     return 0
+
+
+# the paper table's targets for MS-Bot, in distribution: pouring error (grams, over the four settings) and the
+# peg's insertion rate
+TARGETS = {"pouring": ("error_g", 5.0, "<="), "peg_insertion": ("success", 0.8, ">=")}
+
+
+def target_lines(task: str, results: list[dict]) -> list[str]:
+    """Each variant against the paper table's target; variants named alike but for a trailing number (the seeds
+    of one setting: s0 s1 s2) are summed up too: mean, standard error, median and how many seeds meet it."""
+    import statistics
+    key, bound, how = TARGETS[task]
+    meets = (lambda v: v <= bound) if how == "<=" else (lambda v: v >= bound)
+    lines, groups = [], {}
+    for r in results:
+        name, v = r["variant"].partition(":")[0], r["scores"][key]
+        lines.append(f"{name}: {key} {v:.2f}, target {how} {bound:g}: {'met' if meets(v) else 'NOT met'}")
+        groups.setdefault(name.rstrip("0123456789"), []).append(v)
+    for group, vs in groups.items():
+        if len(vs) > 1:
+            se = statistics.stdev(vs) / len(vs) ** 0.5
+            lines.append(f"{group}*: {len(vs)} runs, {key} {statistics.mean(vs):.2f} ± {se:.2f} "
+                         f"(median {statistics.median(vs):.2f}), target {how} {bound:g} met by {sum(map(meets, vs))} "
+                         f"of {len(vs)}, by the mean: {'met' if meets(statistics.mean(vs)) else 'NOT met'}")
+    return lines
 
 
 if __name__ == "__main__":

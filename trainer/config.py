@@ -79,7 +79,7 @@ class RunConfig:
 
 CONFIGS = Path(__file__).with_name("configs")   # the presets, shipped with the package: NAME.toml
 # keys of a run's config.json beside its configuration: what it was trained on, not how
-RUN_RECORD = {"format", "trainset", "task", "info", "preprocess", "spec", "action_prior", "episodes"}
+RUN_RECORD = {"format", "trainset", "task", "info", "preprocess", "spec", "action_prior", "episodes", "machine"}
 SECTIONS = ("model", "train", "loss", "augment")
 
 

@@ -47,6 +47,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
     from collector.record.recorder import Session
 
     from .infer import Policy
+    from .model import arithmetic
     run = Path(run)
     if cfg.episodes < 1:
         raise UserError("--episodes must be at least 1")
@@ -102,6 +103,7 @@ def evaluate(run: str | Path, cfg: EvalConfig, quiet: bool = False, policy=None,
         results = {"format": FORMAT, "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                    "run": str(run.resolve()), "name": name, "task": spec.name, "method": run_cfg["model"]["method"],
                    "ablate": run_cfg["model"].get("ablate"), "config": asdict(cfg), "precision": policy.precision,
+                   "machine": arithmetic(policy.dtype, policy.device),
                    "decoding": {"source": cfg.decoding, **{k: getattr(cfg, k) for k in DECODING}},
                    "sim_params": sim_params,
                    "time_limit_s": limit, "dataset": str((out / "dataset").resolve()),

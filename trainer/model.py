@@ -321,6 +321,27 @@ def cpu_bf16_native() -> bool:
         return False
 
 
+def cpu_name() -> str:
+    """This machine's processor as the OS names it (Linux: /proc/cpuinfo's model name), for the records of runs."""
+    import platform
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def arithmetic(dtype: torch.dtype, device: torch.device) -> dict:
+    """What a run computed on, for its records: the device (and CPU), its threads and the arithmetic chosen."""
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
+    return {"device": str(device), "processor": where, "threads": torch.get_num_threads(),
+            "precision": "bf16" if dtype == torch.bfloat16 else "fp32",
+            "native_bf16": device.type == "cuda" or cpu_bf16_native()}
+
+
 def run_lstm(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
     """The LSTM's outputs. Under CPU bf16 autocast without native bf16, oneDNN has no bf16 LSTM ("could not create
     a primitive descriptor"): ATen's own LSTM runs it instead, its matmuls still in bf16 under the autocast."""

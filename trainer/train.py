@@ -29,7 +29,7 @@ from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
 from .config import RunConfig, TrainConfig, check, check_device
-from .model import build_model, loss_fn, prepare, progress_error, resolve_precision
+from .model import arithmetic, build_model, loss_fn, prepare, progress_error, resolve_precision
 from .priors import action_priors, log_prior
 from .trainset import TrainSet
 
@@ -283,8 +283,9 @@ def rng_state() -> dict:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
 
 
-def run_config_json(cfg: RunConfig, ts: TrainSet) -> dict:
+def run_config_json(cfg: RunConfig, ts: TrainSet, device: torch.device) -> dict:
     return {"format": "msbot-run/1", **cfg.to_dict(), "trainset": str(ts.root.resolve()), "task": ts.info.name,
+            "machine": arithmetic(resolve_precision(cfg.train.precision, device), device),
             "info": asdict(ts.info), "preprocess": asdict(ts.pre), "spec": ts.manifest["spec"],
             "action_prior": action_priors(ts, ts.indices("train"), cfg),
             "episodes": [{k: e[k] for k in ("id", "checksum", "split", "label_revision", "label_source")}
@@ -351,7 +352,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                                           find_unused_parameters=True)   # stage tokens sit unused during warm-up
         if dist.main:
             out.mkdir(parents=True, exist_ok=True)
-            run_json = run_config_json(cfg, ts)
+            run_json = run_config_json(cfg, ts, device)
             write_text(out / "config.json", json.dumps(run_json, indent=1))
             _trim_metrics(out / "metrics.jsonl", start)
         train_idx, val_idx = ts.indices("train"), ts.indices("val")

@@ -10,6 +10,7 @@ import struct
 import subprocess
 import sys
 import termios
+from concurrent.futures import ThreadPoolExecutor
 from fcntl import ioctl
 
 import pytest
@@ -74,17 +75,20 @@ def eval_json(ds, source="rule", against="truth"):
     return json.loads(rc_out.stdout)
 
 
-@pytest.mark.parametrize("columns", [80, 60])
-def test_info_eval_and_agreement_fit_the_terminal(dataset, columns):
-    out = run("info", dataset, columns=columns)
-    assert_fits(out, columns, *POUR, ARM, "score", "issues", f"left out at {columns} columns")
-    r = eval_json(dataset)
-    out = run("label", "eval", dataset, "--source", "rule", "--against", "truth", columns=columns)
+def test_info_eval_and_agreement_fit_the_terminal(dataset):
+    commands = [(argv, columns) for columns in (80, 60) for argv in (
+        ("info", dataset), ("label", "eval", dataset, "--source", "rule", "--against", "truth"),
+        ("label", "agreement", dataset))]
+    with ThreadPoolExecutor(2) as pool:   # independent processes, two at a time
+        outs = pool.map(lambda c: run(*c[0], columns=c[1]), commands)
+        r = eval_json(dataset)
+    outs = dict(zip(((argv[0] if argv[0] == "info" else argv[1], columns) for argv, columns in commands), outs))
     values = [f"{100 * row['accuracy']:.2f}" for row in r["rows"]] + [f"{row['f1']['25']:.1f}" for row in r["rows"]]
-    assert_fits(out, columns, *POUR, ARM, "acc %", "F1@25", *values)
-    out = run("label", "agreement", dataset, columns=columns)
-    assert_fits(out, columns, "acc %", "F1@25", "human:benedikt", "truth",
-                *(["human:anastasia.kowalczyk"] if columns == 80 else []))   # at 60 the longest names fold
+    for columns in (80, 60):
+        assert_fits(outs["info", columns], columns, *POUR, ARM, "score", "issues", f"left out at {columns} columns")
+        assert_fits(outs["eval", columns], columns, *POUR, ARM, "acc %", "F1@25", *values)
+        assert_fits(outs["agreement", columns], columns, "acc %", "F1@25", "human:benedikt", "truth",
+                    *(["human:anastasia.kowalczyk"] if columns == 80 else []))   # at 60 the longest names fold
 
 
 def test_one_episode_and_the_queues_fit_80_columns(dataset):

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -271,16 +272,18 @@ def test_read_only_dataset_opens_for_reading(readonly_dataset):
     r = msbot("info", root, "--json", user=nobody)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["count"] == 2
-    for args in (["label", "eval", root, "--source", "human", "--against", "truth"],
-                 ["export", "mcap", root, out / "copy"], ["label", "prompt", root, "peg-0"],
-                 ["export", "rrd", root, out / "peg-0.rrd", "--episode", "peg-0"],
-                 ["export", "lerobot", root, out / "lerobot", "--labels", "human,truth"], ["tasks"]):
-        r = msbot(*args, user=nobody)
-        assert r.returncode == 0, (args, r.stderr)
+    reads = (["label", "eval", root, "--source", "human", "--against", "truth"],
+             ["export", "mcap", root, out / "copy"], ["label", "prompt", root, "peg-0"],
+             ["export", "rrd", root, out / "peg-0.rrd", "--episode", "peg-0"],
+             ["export", "lerobot", root, out / "lerobot", "--labels", "human,truth"], ["tasks"])
     sample = Path(__file__).resolve().parents[1] / "data" / "lerobot-v21-lerobot-0.3.3-so101"
-    for args in (["label", "rules", root], ["review", root, "peg-0", "accepted"], ["catalog", "rebuild", root],
-                 ["import", "lerobot", sample, root]):
-        r = msbot(*args, user=nobody)
+    writes = (["label", "rules", root], ["review", root, "peg-0", "accepted"], ["catalog", "rebuild", root],
+              ["import", "lerobot", sample, root])
+    with ThreadPoolExecutor(2) as pool:   # independent processes, two at a time: readers share a read-only dataset
+        done = list(pool.map(lambda args: msbot(*args, user=nobody), reads + writes))
+    for args, r in zip(reads, done):
+        assert r.returncode == 0, (args, r.stderr)
+    for args, r in zip(writes, done[len(reads):]):
         assert r.returncode == 2 and "read-only" in r.stderr and r.stderr.count("\n") == 1, (args, r.stderr)
     assert not list(root.glob("*-wal")) and not list(root.glob("*-shm"))
 

@@ -232,7 +232,7 @@ def test_fixed_modalities_are_centre_cropped_and_unjittered_in_training(pouring_
     assert not torch.equal(moved["tactile"], test["tactile"])
 
 
-@pytest.mark.parametrize("method", ["msbot", "concat", "du", "mulsa"])
+@pytest.mark.parametrize("method", ["msbot", "du"])   # the head is the shared readout's: MS-Bot's and an LSTM's
 def test_progress_head_learns_the_steps_until_the_stage_ends(pouring_ts, method):
     """With `progress`, every method also regresses the steps until the stage ends off its action head's hidden
     layer; without it the output has no such entry."""

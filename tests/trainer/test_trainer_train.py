@@ -122,7 +122,8 @@ def test_bf16_trains_on_any_cpu(pouring_ts, tmp_path, method):
         m = train(pouring_ts / "ts", tmp_path / precision, tiny(method, train__epochs=1, train__max_batches=2,
                                                                   train__precision=precision), quiet=True)
         losses[precision] = m["train_loss"]
-        assert json.loads((tmp_path / precision / "config.json").read_text())["train"]["precision"] == precision
+        run = json.loads((tmp_path / precision / "config.json").read_text())
+        assert run["train"]["precision"] == run["machine"]["precision"] == precision   # what it computed in
     assert np.isfinite(losses["bf16"]) and losses["bf16"] != losses["fp32"]
 
 
