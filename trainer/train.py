@@ -17,6 +17,7 @@ import json
 import math
 import os
 import random
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -29,7 +30,7 @@ from collector.format.atomic import write_bytes, write_text
 from collector.progress import progress
 
 from .config import RunConfig, TrainConfig, check, check_device
-from .model import arithmetic, build_model, loss_fn, prepare, progress_error, resolve_precision
+from .model import arithmetic, build_model, cpu_bf16_native, loss_fn, prepare, progress_error, resolve_precision
 from .priors import action_priors, log_prior
 from .trainset import TrainSet
 
@@ -363,7 +364,10 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         if not len(train_idx):
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
-        resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
+        dtype = resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
+        if dtype == torch.bfloat16 and device.type == "cpu" and not cpu_bf16_native() and dist.main and not quiet:
+            print("msbot train: note: this CPU has no native bf16 (AVX512-BF16/AMX): bf16 is emulated, about 10x "
+                  "slower than fp32 (research/bf16_cost.py)", file=sys.stderr)
         prior = log_prior(ts, train_idx, ts.info.num_actions).to(device)
         sample_weights = balanced_weights(ts, train_idx, prior.cpu(), tc.balance, tc.balance_by) if tc.balance else None
         metrics = {}
