@@ -245,10 +245,12 @@ def test_a_killed_import_continues_where_it_stopped(tmp_path):
         err = p.communicate()[1]
         if sig == signal.SIGINT and p.returncode != 0:
             assert p.returncode == 130 and "interrupted" in err
-    with Dataset(ds) as d:
-        registered = {r.id for r in d.catalog.episodes()}
-    finished = {p.stem for p in (ds / "episodes").glob("*.mcap")}   # a kill between rename and catalog write
-    assert registered <= finished and 1 <= len(finished) < 6          # leaves a file the rerun registers
+        with Dataset(ds) as d:
+            registered = {r.id for r in d.catalog.episodes()}
+        finished = {p.stem for p in (ds / "episodes").glob("*.mcap")}   # a kill between rename and catalog write
+        assert registered <= finished                                     # leaves a file the rerun registers
+        if sig == signal.SIGKILL:   # killed right after its first episode; Ctrl-C may land after the last one
+            assert 1 <= len(finished) < 6
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert r.returncode == 0 and f"({len(finished)} already there)" in r.stdout, r.stdout + r.stderr
     with Dataset(ds) as d:
