@@ -25,6 +25,14 @@ SIM_SMALL = {"sensors": {"rgb_size": (80, 60), "depth_size": (80, 60), "tactile_
                          "rgb_hz": 5.0, "depth_hz": 5.0, "tactile_hz": 5.0}}
 
 
+def record_sim_takes(ds, tasks=("pouring", "peg_insertion"), seed=1):
+    """One scripted simulator take of each task into ds, at SIM_SMALL's sizes (needs the sim package)."""
+    from collector.record.scripted import record_scripted
+    for task in tasks:
+        spec = load_task(task)
+        record_scripted(ds, spec, spec.resolve_params({}), seed=seed, sim_params=SIM_SMALL)
+
+
 @pytest.fixture
 def pouring():
     return load_task("pouring")

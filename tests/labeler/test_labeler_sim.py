@@ -1,22 +1,19 @@
 """Rule labels of simulated demonstrations scored against the simulator's physics truth."""
 import pytest
 
-from collector import Dataset, load_task
+from collector import Dataset
 from collector.format.stages import boundaries_from_labels
 from labeler.evaluate import evaluate
 from labeler.rules import label_dataset
-from labeler_testkit import SIM_SMALL
+from labeler_testkit import record_sim_takes
 
 pytest.importorskip("sim", reason="the simulator package is not importable")
-from collector.record.scripted import record_scripted  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def sim_ds(tmp_path_factory):
     ds = Dataset(tmp_path_factory.mktemp("sim") / "ds", create=True)
-    for task in ("pouring", "peg_insertion"):
-        spec = load_task(task)
-        record_scripted(ds, spec, spec.resolve_params({}), seed=1, sim_params=SIM_SMALL)
+    record_sim_takes(ds)
     yield ds
     ds.close()
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from labeler_testkit import SIM_SMALL
+from labeler_testkit import record_sim_takes
 
 from collector import Dataset, Episode, EpisodeError, load_task
 from collector.format import episode as episode_format
@@ -22,7 +22,6 @@ from labeler import changepoint, rules
 from labeler.changepoint import ChangepointConfig, segment
 
 pytest.importorskip("sim", reason="the simulator package is not importable")
-from collector.record.scripted import record_scripted  # noqa: E402
 
 SO101 = "tests/data/specs/so101_pick.toml"
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,9 +31,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def sim_ds(tmp_path_factory):
     """A simulated pouring take and a peg insertion, and a continuous-vector pick-and-place with a state."""
     ds = Dataset(tmp_path_factory.mktemp("steps") / "ds", create=True)
-    for task in ("pouring", "peg_insertion"):
-        spec = load_task(task)
-        record_scripted(ds, spec, spec.resolve_params({}), seed=1, sim_params=SIM_SMALL)
+    record_sim_takes(ds)
     arm = load_task(SO101)
     actions, states, truth = pick_and_place(0, arm.control_hz)
     make_episode(ds, arm, actions, truth=truth, states=states, episode_id="pick-0", size=(16, 12),
