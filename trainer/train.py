@@ -284,9 +284,9 @@ def rng_state() -> dict:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
 
 
-def run_config_json(cfg: RunConfig, ts: TrainSet, device: torch.device) -> dict:
+def run_config_json(cfg: RunConfig, ts: TrainSet, machine: dict) -> dict:
     return {"format": "msbot-run/1", **cfg.to_dict(), "trainset": str(ts.root.resolve()), "task": ts.info.name,
-            "machine": arithmetic(resolve_precision(cfg.train.precision, device), device),
+            "machine": machine,
             "info": asdict(ts.info), "preprocess": asdict(ts.pre), "spec": ts.manifest["spec"],
             "action_prior": action_priors(ts, ts.indices("train"), cfg),
             "episodes": [{k: e[k] for k in ("id", "checksum", "split", "label_revision", "label_source")}
@@ -330,6 +330,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
     dist = Dist(tc.device)
     device = torch.device(dist.device)
     try:
+        dtype = resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
         torch.manual_seed(tc.seed)
         model = build_model(ts.info, cfg.model, ts.pre.frames).to(device)
         optim = torch.optim.Adam(model.parameters(), lr=tc.lr)
@@ -353,7 +354,7 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
                                           find_unused_parameters=True)   # stage tokens sit unused during warm-up
         if dist.main:
             out.mkdir(parents=True, exist_ok=True)
-            run_json = run_config_json(cfg, ts, device)
+            run_json = run_config_json(cfg, ts, arithmetic(dtype, device))
             write_text(out / "config.json", json.dumps(run_json, indent=1))
             _trim_metrics(out / "metrics.jsonl", start)
         train_idx, val_idx = ts.indices("train"), ts.indices("val")
@@ -364,7 +365,6 @@ def train(trainset: str | Path, out: str | Path, cfg: RunConfig, resume: bool = 
         if not len(train_idx):
             raise UserError(f"{ts.root}: has no training samples")
         has_stage = cfg.model.method == "msbot" and cfg.model.stage
-        dtype = resolve_precision(tc.precision, device)   # a bad --precision fails here, in one line
         if dtype == torch.bfloat16 and device.type == "cpu" and not cpu_bf16_native() and dist.main and not quiet:
             print("msbot train: note: this CPU has no native bf16 (AVX512-BF16/AMX): bf16 is emulated, about 10x "
                   "slower than fp32 (research/bf16_cost.py)", file=sys.stderr)
